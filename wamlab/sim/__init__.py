@@ -1,0 +1,1 @@
+"""wamlab.sim — the MuJoCo loco-manipulation world (see DESIGN.md, "Simulation")."""

@@ -1,0 +1,1 @@
+"""wamlab.studies — the analyses the notebooks call (one function per study, each tested)."""

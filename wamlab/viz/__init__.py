@@ -1,0 +1,1 @@
+"""wamlab.viz — plotting/saving helpers, meshcat live view, Rerun logging."""

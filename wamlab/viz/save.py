@@ -1,0 +1,77 @@
+"""Saving what a notebook shows: figures as PNG (+ HTML for plotly) and numbers as JSON/CSV.
+
+Notebooks receive ``FIGURE_DIR`` from ``wamlab figures`` and pass it here; run
+interactively, they default to ``figures/<notebook>/`` as well. Every file is written
+atomically, so an interrupted regeneration never leaves half a figure.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from wamlab.io import atomic_write, save_json
+
+
+def _check_name(name: str) -> str:
+    if not name or any(c in name for c in "/\\") or name.startswith("."):
+        raise ValueError(f"figure name must be a plain file stem, got {name!r}")
+    return name
+
+
+def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int = 150) -> list[Path]:
+    """Save a matplotlib figure as PNG, or a plotly figure as HTML (+ PNG if kaleido exists)."""
+    _check_name(name)
+    out = Path(figure_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    if hasattr(fig, "savefig"):  # matplotlib
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        path = out / f"{name}.png"
+        with atomic_write(path, "wb") as f:
+            f.write(buf.getvalue())
+        written.append(path)
+    elif hasattr(fig, "to_html"):  # plotly
+        path = out / f"{name}.html"
+        with atomic_write(path, "w") as f:
+            f.write(fig.to_html(include_plotlyjs=True, full_html=True))
+        written.append(path)
+    else:
+        raise TypeError(f"save_figure({name!r}): expected a matplotlib or plotly figure, got {type(fig)}")
+    return written
+
+
+def save_numbers(
+    data: Mapping[str, Any] | Sequence[Mapping[str, Any]], name: str, figure_dir: str | os.PathLike
+) -> Path:
+    """Save the numbers behind a figure: a mapping as JSON, a list of rows as CSV (and JSON)."""
+    _check_name(name)
+    out = Path(figure_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if isinstance(data, Mapping):
+        path = out / f"{name}.json"
+        save_json(path, dict(data))
+        return path
+    rows = list(data)
+    if not rows:
+        raise ValueError(f"save_numbers({name!r}): no rows")
+    fields = list(dict.fromkeys(k for row in rows for k in row))
+    path = out / f"{name}.csv"
+    with atomic_write(path, "w") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    save_json(out / f"{name}.json", {"rows": rows})
+    return path
+
+
+def default_figure_dir(notebook_stem: str) -> Path:
+    """``figures/<stem>`` relative to the repository root (notebooks run from notebooks/)."""
+    here = Path.cwd()
+    root = here.parent if here.name == "notebooks" else here
+    return root / "figures" / _check_name(notebook_stem)
