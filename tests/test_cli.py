@@ -88,3 +88,9 @@ def test_save_numbers_and_figure(tmp_path):
     with pytest.raises(ValueError, match="plain file stem"):
         save_numbers({"x": 1}, "../escape", tmp_path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["line.png", "table.csv", "table.json"]
+    import plotly.graph_objects as go
+
+    (html,) = save_figure(go.Figure(go.Scatter(x=[0, 1], y=[1, 0])), "inter", tmp_path / "nb")
+    text = html.read_text()
+    assert 'src="../plotly.min.js"' in text and len(text) < 100_000
+    assert (tmp_path / "plotly.min.js").stat().st_size > 1_000_000

@@ -27,7 +27,7 @@ class FakeNode:
     def set_object(self, geometry, material=None):
         self.log.setdefault("objects", {})[self.path] = geometry
 
-    def set_transform(self, T=np.eye(4)):
+    def set_transform(self, T):
         self.log.setdefault("transforms", {})[self.path] = np.array(T)
 
     def delete(self):

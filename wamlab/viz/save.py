@@ -24,7 +24,7 @@ def _check_name(name: str) -> str:
 
 
 def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int = 150) -> list[Path]:
-    """Save a matplotlib figure as PNG, or a plotly figure as HTML (+ PNG if kaleido exists)."""
+    """Save a matplotlib figure as PNG, or a plotly figure as HTML (plotly.js shared, offline)."""
     _check_name(name)
     out = Path(figure_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -37,13 +37,31 @@ def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int 
             f.write(buf.getvalue())
         written.append(path)
     elif hasattr(fig, "to_html"):  # plotly
+        # plotly.js (~4.6 MB) is written once, beside the figure folders, and referenced
+        # relatively: the HTML works offline and the repository holds one copy.
+        js = _ensure_plotly_js(out.parent)
         path = out / f"{name}.html"
         with atomic_write(path, "w") as f:
-            f.write(fig.to_html(include_plotlyjs=True, full_html=True))
+            f.write(fig.to_html(include_plotlyjs=os.path.relpath(js, out), full_html=True))
         written.append(path)
     else:
         raise TypeError(f"save_figure({name!r}): expected a matplotlib or plotly figure, got {type(fig)}")
     return written
+
+
+PLOTLY_JS = "plotly.min.js"
+
+
+def _ensure_plotly_js(folder: Path) -> Path:
+    """Write plotly's bundled JavaScript to ``folder/plotly.min.js`` if missing or stale."""
+    from plotly.offline import get_plotlyjs
+
+    path = folder / PLOTLY_JS
+    source = get_plotlyjs()
+    if not path.exists() or path.stat().st_size != len(source.encode()):
+        with atomic_write(path, "w") as f:
+            f.write(source)
+    return path
 
 
 def save_numbers(
