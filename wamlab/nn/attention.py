@@ -183,6 +183,19 @@ class CapturableAttention(nn.Module):
         if self._recorder is not None:
             self._recorder.record(self._record_name, probs)
 
+    def _attend(
+        self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor | None, rope, return_probs: bool
+    ) -> tuple[Tensor, Tensor | None]:
+        """RoPE (if given) on q and k, then attention; probabilities when asked or recorded."""
+        if rope is not None:
+            cos, sin = rope
+            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        if self._wants_probs(return_probs):
+            out, probs = attention(q, k, v, mask, return_probs=True)
+            self._record(probs)
+            return out, probs
+        return attention(q, k, v, mask), None
+
 
 @contextmanager
 def capture_attention(
@@ -279,15 +292,7 @@ class Attention(CapturableAttention):
         q = self.q_norm(self._heads(self.q(x)))
         k = self.k_norm(self._heads(self.k(source)))
         v = self._heads(self.v(source))
-        if rope is not None:
-            cos, sin = rope
-            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
-        probs = None
-        if self._wants_probs(return_probs):
-            out, probs = attention(q, k, v, mask, return_probs=True)
-            self._record(probs)
-        else:
-            out = attention(q, k, v, mask)
+        out, probs = self._attend(q, k, v, mask, rope, return_probs)
         out = self.proj(out.transpose(1, 2).flatten(2))
         if return_probs:
             return out, probs

@@ -27,9 +27,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
-from wamlab.nn.attention import Attention, CapturableAttention, attention
+from wamlab.nn.attention import Attention, CapturableAttention
 from wamlab.nn.embed import AdaLNModulation
-from wamlab.nn.rope import apply_rope
 from wamlab.nn.transformer import (
     FeedForward,
     TransformerBlock,
@@ -109,15 +108,7 @@ class MoTAttention(CapturableAttention):
             ks.append(self.k_norm[m](self._heads(self.k[m](h))))
             vs.append(self._heads(self.v[m](h)))
         q, k, v = torch.cat(qs, dim=2), torch.cat(ks, dim=2), torch.cat(vs, dim=2)
-        if rope is not None:
-            cos, sin = rope
-            q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
-        probs = None
-        if self._wants_probs(return_probs):
-            out, probs = attention(q, k, v, mask, return_probs=True)
-            self._record(probs)
-        else:
-            out = attention(q, k, v, mask)
+        out, probs = self._attend(q, k, v, mask, rope, return_probs)
         out = out.transpose(1, 2).flatten(2)  # [B, N, dim]
         sizes = [hs[m].shape[1] for m in names]
         outs = {m: self.proj[m](o) for m, o in zip(names, out.split(sizes, dim=1))}
