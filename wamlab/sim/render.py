@@ -41,6 +41,33 @@ import numpy as np  # noqa: E402
 
 from wamlab.sim.camera import camera_pose, intrinsics  # noqa: E402
 
+
+def ensure_headless_gl() -> str:
+    """Make mujoco.Renderer use EGL when mujoco was imported before MUJOCO_GL was set.
+
+    MuJoCo picks its OpenGL backend once, when ``mujoco`` is first imported. A notebook
+    that runs ``import mujoco`` before ``import wamlab`` on a machine without a display
+    would otherwise get GLFW and fail with "an OpenGL platform library has not been
+    loaded". On Linux without ``DISPLAY``, when MuJoCo chose GLFW by default, this
+    switches its context class to EGL (the same thing ``MUJOCO_GL=egl`` selects).
+    Returns the backend in use.
+    """
+    import platform
+
+    from mujoco.rendering.classic import gl_context
+
+    chosen = getattr(gl_context, "_MUJOCO_GL", "")
+    if platform.system() != "Linux" or os.environ.get("DISPLAY") or chosen not in ("", "glfw"):
+        return chosen or "glfw"
+    if getattr(gl_context, "_wamlab_switched", False):
+        return "egl"
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from mujoco.egl import GLContext
+
+    gl_context.GLContext = GLContext
+    gl_context._wamlab_switched = True
+    return "egl"
+
 __all__ = ["Frame", "Renderer", "segmentation_to_body"]
 
 
@@ -92,6 +119,7 @@ class Renderer:
     ) -> None:
         if width <= 0 or height <= 0:
             raise ValueError(f"width and height must be positive, got {width} x {height}")
+        ensure_headless_gl()
         self.model = model
         model.vis.quality.shadowsize = 0
         model.vis.quality.offsamples = 0
