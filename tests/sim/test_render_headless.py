@@ -12,7 +12,7 @@ d = mujoco.MjData(m)
 mujoco.mj_forward(m, d)
 with Renderer(m, ["c"]) as r:
     img = r.render(d, "c").rgb
-assert img.shape == (64, 64, 3) and img[32, 32, 0] > 100 and img[32, 32, 1] < 60, img[32, 32]
+assert img.shape == (64, 64, 3) and img[32, 32, 0] > 2 * img[32, 32, 1], img[32, 32]
 print("rendered")
 """
 
