@@ -1,0 +1,162 @@
+"""Rerun logging of episodes and rollouts on a time line (DESIGN.md, "Live views").
+
+:func:`log_episode` takes one episode as a mapping of feature name to per-frame arrays
+(what ``wamlab.data`` readers return, or what a rollout collects) and logs, per frame
+on the ``frame`` sequence timeline and the ``time`` timeline (seconds = frame / fps):
+
+* ``observation.images.<cam>``  -> ``cameras/<cam>/rgb``   (``rr.Image``)
+* ``observation.depth.<cam>``   -> ``cameras/<cam>/depth`` (``rr.DepthImage``, metres)
+* ``observation.tracks`` [N,3] (+ ``observation.tracks_visible`` [N]) -> ``scene/tracks``
+  (``rr.Points3D``, invisible points grey)
+* ``observation.scene_flow`` [N,3] -> ``scene/flow`` (``rr.Arrows3D`` from the track
+  origins at the window start)
+* ``observation.motion`` [22] -> ``motion/<dim name>`` scalars and the decoded head,
+  hands and feet as ``motion/keypoints`` (``rr.Points3D`` in the canonical frame)
+* ``action`` [A] -> ``action/<i>`` scalars; ``gating`` [M] -> ``gating/expert_<i>``
+* ``subtask_index`` / ``subtask`` -> ``events`` text log whenever the subtask changes
+
+Sinks: :func:`open_recording` writes an ``.rrd`` file (``save=``) and/or streams to a
+viewer served by the ``rerun`` CLI bound to 127.0.0.1 (:func:`serve_viewer`). Rerun's
+Python ``serve_web_viewer`` listens on every interface, so it is never used here.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from wamlab import keys
+
+TRACKS = "observation.tracks"
+TRACKS_VISIBLE = "observation.tracks_visible"
+SCENE_FLOW = "observation.scene_flow"
+DEPTH_PREFIX = "observation.depth."
+GATING = "gating"
+SUBTASK = "subtask"
+
+
+def open_recording(app_id: str = "wamlab", *, save: str | Path | None = None, connect: str | None = None):
+    """A new ``rr.RecordingStream`` writing to ``save`` (.rrd) and/or a gRPC viewer URL."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(app_id)
+    if save is not None:
+        path = Path(save)
+        if path.suffix != ".rrd":
+            raise ValueError(f"save={str(path)!r}: Rerun recordings end in .rrd")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(path))
+    if connect is not None:
+        rec.connect_grpc(connect)
+    return rec
+
+
+def _free_port(host: str) -> int:
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_port: int | None = None,
+                 wait_s: float = 20.0) -> tuple[subprocess.Popen, str, str]:
+    """Start ``rerun --serve-web --bind BIND`` and return ``(process, grpc_url, web_url)``.
+
+    Loopback by default; pass another ``bind`` explicitly to expose it.
+    """
+    beside = Path(sys.executable).parent / "rerun"  # the venv's own, even when not on PATH
+    exe = str(beside) if beside.exists() else shutil.which("rerun")
+    if exe is None:
+        raise FileNotFoundError("the `rerun` command (from rerun-sdk) is not on PATH")
+    grpc_port = grpc_port or _free_port(bind)
+    web_port = web_port or _free_port(bind)
+    proc = subprocess.Popen(
+        [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"rerun viewer exited with code {proc.returncode}")
+        try:
+            with socket.create_connection((bind, grpc_port), timeout=0.5):
+                break
+        except OSError:
+            time.sleep(0.2)
+    else:
+        proc.terminate()
+        raise RuntimeError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
+    return proc, f"rerun+http://{bind}:{grpc_port}/proxy", f"http://{bind}:{web_port}"
+
+
+def _frame_count(episode: Mapping[str, Any]) -> int:
+    lengths = {k: len(v) for k, v in episode.items() if hasattr(v, "__len__") and not isinstance(v, str)}
+    if not lengths:
+        raise ValueError("log_episode: the episode has no per-frame features")
+    n = max(lengths.values())
+    short = {k: m for k, m in lengths.items() if m != n}
+    if short:
+        raise ValueError(f"log_episode: features have different lengths (expected {n}): {short}")
+    return n
+
+
+def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = "") -> int:
+    """Log one episode frame by frame into ``rec``; returns the number of frames logged."""
+    import rerun as rr
+
+    from wamlab.sim.motion import MotionSpec, decode_motion
+
+    if fps <= 0:
+        raise ValueError(f"fps must be positive, got {fps}")
+    n = _frame_count(episode)
+    root = f"{prefix.rstrip('/')}/" if prefix else ""
+    image_keys = sorted(k for k in episode if k.startswith(keys.OBS_IMAGES + "."))
+    depth_keys = sorted(k for k in episode if k.startswith(DEPTH_PREFIX))
+    motion = np.asarray(episode[keys.OBS_MOTION], dtype=np.float64) if keys.OBS_MOTION in episode else None
+    decoded = decode_motion(motion) if motion is not None else None
+    subtask_index = episode.get(keys.SUBTASK_INDEX)
+    subtask_label = episode.get(SUBTASK)
+    last_subtask = None
+    for t in range(n):
+        rec.set_time("frame", sequence=t)
+        rec.set_time("time", duration=t / fps)
+        for k in image_keys:
+            cam = k[len(keys.OBS_IMAGES) + 1:]
+            rec.log(f"{root}cameras/{cam}/rgb", rr.Image(np.asarray(episode[k][t])))
+        for k in depth_keys:
+            cam = k[len(DEPTH_PREFIX):]
+            rec.log(f"{root}cameras/{cam}/depth", rr.DepthImage(np.asarray(episode[k][t]), meter=1.0))
+        if TRACKS in episode:
+            pts = np.asarray(episode[TRACKS][t], dtype=np.float32)
+            vis = np.asarray(episode[TRACKS_VISIBLE][t], bool) if TRACKS_VISIBLE in episode else np.ones(len(pts), bool)
+            colors = np.where(vis[:, None], [[255, 80, 0]], [[128, 128, 128]]).astype(np.uint8)
+            rec.log(f"{root}scene/tracks", rr.Points3D(pts, colors=colors, radii=0.004))
+            if SCENE_FLOW in episode:
+                flow = np.asarray(episode[SCENE_FLOW][t], dtype=np.float32)
+                rec.log(f"{root}scene/flow", rr.Arrows3D(origins=pts - flow, vectors=flow))
+        if motion is not None:
+            for i, name in enumerate(MotionSpec.NAMES):
+                rec.log(f"{root}motion/{name}", rr.Scalars(float(motion[t, i])))
+            kp = np.concatenate([decoded.head_pos[t][None], decoded.hands[t], decoded.feet[t]], axis=0)
+            rec.log(f"{root}motion/keypoints", rr.Points3D(kp, labels=["head", "left_hand", "right_hand",
+                                                                      "left_foot", "right_foot"], radii=0.02))
+        if keys.ACTION in episode:
+            for i, v in enumerate(np.asarray(episode[keys.ACTION][t], dtype=np.float64).ravel()):
+                rec.log(f"{root}action/{i}", rr.Scalars(float(v)))
+        if GATING in episode:
+            for i, v in enumerate(np.asarray(episode[GATING][t], dtype=np.float64).ravel()):
+                rec.log(f"{root}gating/expert_{i}", rr.Scalars(float(v)))
+        if subtask_index is not None or subtask_label is not None:
+            current = (int(subtask_index[t]) if subtask_index is not None else None,
+                       str(subtask_label[t]) if subtask_label is not None else None)
+            if current != last_subtask:
+                rec.log(f"{root}events", rr.TextLog(f"subtask {current[0]}: {current[1] or ''}".strip()))
+                last_subtask = current
+    return n
