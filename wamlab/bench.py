@@ -20,7 +20,7 @@ SuiteFn = Callable[[bool], dict[str, Any]]
 SUITES: dict[str, SuiteFn] = {}
 
 # Modules that define suites; imported lazily so `wamlab --help` stays fast.
-_SUITE_MODULES = {"nn": "wamlab.bench", "sim": "wamlab.sim.bench"}
+_SUITE_MODULES = {"nn": "wamlab.bench", "data": "wamlab.data.bench", "sim": "wamlab.sim.bench", "train": "wamlab.train_bench"}
 
 
 def suite(name: str) -> Callable[[SuiteFn], SuiteFn]:
