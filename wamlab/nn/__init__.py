@@ -10,8 +10,9 @@ Modules:
     mot        Mixture-of-Transformers block (Being-M0.7 §3.3)
     moe        task-routed MoE FFN (LaST 1.0 §III-B.2)
     sparsemax  sparsemax with its exact gradient (RISE Eq. 14)
+    vision     small convolutional image encoders (spatial-softmax keypoints / tokens)
 """
 
-from wamlab.nn import attention, embed, flow, moe, mot, rope, sparsemax, transformer
+from wamlab.nn import attention, embed, flow, moe, mot, rope, sparsemax, transformer, vision
 
-__all__ = ["attention", "embed", "flow", "moe", "mot", "rope", "sparsemax", "transformer"]
+__all__ = ["attention", "embed", "flow", "moe", "mot", "rope", "sparsemax", "transformer", "vision"]

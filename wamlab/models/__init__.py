@@ -1,0 +1,7 @@
+"""wamlab.models — one folder per system (being/ flomo/ mimo/ last/ rise/ baselines/).
+
+Each holds ``config.py`` (a :class:`wamlab.policy.PolicyConfig` subclass with "cpu" and
+"paper" presets) and its model module, a :class:`wamlab.policy.Policy` registered with
+:func:`wamlab.policy.register_policy`; build one by name with
+:func:`wamlab.policy.make_policy`.
+"""
