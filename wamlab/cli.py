@@ -42,6 +42,86 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.run(args.suite, out_dir=args.out, quick=args.quick)
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from wamlab.sim import view
+
+    results = view.view_task(
+        args.task,
+        embodiment=args.embodiment,
+        seed=args.seed,
+        episodes=args.episodes,
+        realtime=args.realtime,
+        open_browser=not args.no_browser,
+        record=args.record,
+        max_steps=args.max_steps,
+    )
+    if args.record is None and not args.exit:
+        import time
+
+        print("meshcat: the server stays up until Ctrl-C (--exit to quit after the episodes)")
+        while True:
+            time.sleep(3600)
+    return 0 if all(r.error is None for r in results) else 1
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from wamlab import train
+
+    train.train_cli(args.model, args.data, preset=args.preset, steps=args.steps, out_dir=args.out,
+                    overrides=args.set)
+    return 0
+
+
+def _cmd_collect(args: argparse.Namespace) -> int:
+    from wamlab.data.collect import CollectConfig, collect, dataset_size
+
+    axes = None
+    if args.randomize is not None:
+        axes = () if args.randomize.strip().lower() in ("", "none") else tuple(
+            a.strip() for a in args.randomize.split(",") if a.strip())
+    cfg = CollectConfig(
+        task=args.task, episodes=args.episodes, embodiment=args.embodiment, segmented=args.segmented,
+        randomize=axes, seed=args.seed, image_size=args.image_size, depth=args.depth,
+        tracks=args.tracks, track_grid=args.track_grid, only_success=args.only_success,
+        action_mode=args.action_mode, max_steps=args.max_steps,
+    )
+    res = collect(cfg, args.out, workers=args.workers, progress=not args.no_progress,
+                  keep_staging=args.keep_staging)
+    what = "already complete" if res.skipped else f"{res.wall_s:.1f} s, {res.frames_per_s:.1f} frames/s"
+    print(f"{res.root}: {res.episodes} episodes ({res.successes} successful), {res.frames} frames, "
+          f"{dataset_size(res.root) / 1e6:.1f} MB ({what})")
+    return 0
+
+
+def _cmd_view_episode(args: argparse.Namespace) -> int:
+    from wamlab.viz.episode import view_episode
+
+    out = view_episode(args.dir, args.episode, save=args.save, serve=args.serve)
+    if out["viewer"] is not None:
+        import time
+
+        proc = out["viewer"][0]
+        print("rerun: the viewer stays up until Ctrl-C")
+        try:
+            while proc.poll() is None:
+                time.sleep(1.0)
+        finally:
+            proc.terminate()
+    return 0
+
+
+def _alias_view_episode(argv: Sequence[str]) -> list[str]:
+    """``wamlab view episode DIR ...`` is ``wamlab view-episode DIR ...`` (no task is named
+    "episode"; ``wamlab view TASK`` is unchanged)."""
+    argv = list(argv)
+    for i, a in enumerate(argv):
+        if not a.startswith("-"):
+            if a == "view" and argv[i + 1:i + 2] == ["episode"]:
+                return argv[:i] + ["view-episode"] + argv[i + 2:]
+            break
+    return argv
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wamlab",
@@ -73,16 +153,99 @@ def build_parser() -> argparse.ArgumentParser:
     from wamlab import bench
 
     p = sub.add_parser("bench", help="benchmarks: print and save JSON")
-    p.add_argument("suite", choices=sorted(bench.SUITES) + ["all"], help="which benchmark")
+    p.add_argument("suite", choices=sorted(bench._SUITE_MODULES) + ["all"], help="which benchmark")
     p.add_argument("--out", default="figures/bench", help="folder for the JSON (default: figures/bench)")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser(
+        "view",
+        help="watch a scripted expert solve a task in meshcat",
+        description="Stream scripted-expert episodes of TASK to meshcat (server on 127.0.0.1; "
+        "the URL is printed), with markers on the current subtask's targets. With --record, "
+        "no server: write meshcat's static HTML (final frame + an animation) instead.",
+    )
+    p.add_argument("task", help="task name (see wamlab.sim.tasks.task_names())")
+    p.add_argument("--embodiment", choices=["robot", "human"], default="robot")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then +1 each)")
+    p.add_argument("--episodes", type=int, default=1, help="number of episodes")
+    p.add_argument("--realtime", action="store_true", help="pace the stream at the control rate")
+    p.add_argument("--no-browser", action="store_true", help="print the URL, do not open a browser")
+    p.add_argument("--record", metavar="OUT.html", default=None,
+                   help="write a static HTML (no live server) instead of serving")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
+    p.add_argument("--exit", action="store_true", help="live mode: exit after the episodes")
+    p.set_defaults(func=_cmd_view)
+
+    p = sub.add_parser(
+        "train",
+        help="train a policy on a dataset (checkpoints, metrics, resume)",
+        description="Train MODEL (e.g. bc) on the LeRobot-v3 dataset in DIR through wamlab.train. "
+        "State/action sizes and cameras come from the data; an existing run in --out is resumed.",
+    )
+    p.add_argument("model", help="policy name (see wamlab.policy.policy_names())")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (LeRobot v3 layout)")
+    p.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="model size preset (default: cpu)")
+    p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: TrainConfig.steps)")
+    p.add_argument("--out", default=None, metavar="DIR", help="run folder (default: runs/MODEL-PRESET)")
+    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override config fields: policy.FIELD=V, train.FIELD=V, or a bare FIELD=V")
+    p.set_defaults(func=_cmd_train)
+    p = sub.add_parser(
+        "collect",
+        help="record scripted-expert episodes into a LeRobot v3 dataset",
+        description="Run TASK's scripted expert for N episodes (episode i: seed S+i) and write "
+        "images of the three cameras, state, actions, motion, privileged poses, subtask labels "
+        "(optionally depth and head-camera point tracks) to a LeRobot v3 dataset in DIR. "
+        "Resumable: rerunning the same command finishes an interrupted run (see "
+        "wamlab.data.collect).",
+    )
+    p.add_argument("task", help="task name (see wamlab.sim.tasks.task_names())")
+    p.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes to record")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder")
+    p.add_argument("--embodiment", choices=["robot", "human"], default="robot",
+                   help="human: video + motion, action zero-filled with action_available False")
+    p.add_argument("--segmented", action="store_true",
+                   help="each episode records one subtask from its start state (RISE), cycling")
+    p.add_argument("--randomize", default=None, metavar="AXES",
+                   help="comma-separated axes (object,background,position,camera,distractors) or "
+                   "'none' (default: the task's)")
+    p.add_argument("--workers", type=int, default=1, help="processes (the bytes do not depend on it)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
+    p.add_argument("--image-size", type=int, default=64, help="square image size (default 64)")
+    p.add_argument("--depth", action="store_true", help="also record the cameras' depth")
+    p.add_argument("--tracks", action="store_true",
+                   help="head-camera point tracks + visibility (query grid re-sampled every 16 frames)")
+    p.add_argument("--track-grid", type=int, default=32, metavar="G", help="G x G query points (default 32)")
+    p.add_argument("--only-success", action="store_true",
+                   help="keep only successful episodes (episode i = the i-th successful seed)")
+    p.add_argument("--action-mode", choices=["joint", "ee"], default="joint", help="robot action space")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
+    p.add_argument("--keep-staging", action="store_true",
+                   help="keep the staging area after finalizing (allows extending with more episodes)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_collect)
+
+    p = sub.add_parser(
+        "view-episode",
+        help="log a dataset episode to Rerun (also: wamlab view episode DIR)",
+        description="Log episode i of the dataset in DIR to Rerun on a time line: images, depth, "
+        "point tracks and scene flow (Points3D / Arrows3D), motion, actions and subtask labels. "
+        "To an .rrd file (--save; default ./<DIR name>_episode<i>.rrd) and/or a live viewer on "
+        "127.0.0.1 (--serve). Also spelled `wamlab view episode DIR --episode i`.",
+    )
+    p.add_argument("dir", metavar="DIR", help="dataset folder (LeRobot v3 layout)")
+    p.add_argument("--episode", type=int, default=0, metavar="I", help="episode index (default 0)")
+    p.add_argument("--save", default=None, metavar="FILE.rrd", help="write a Rerun recording")
+    p.add_argument("--serve", action="store_true",
+                   help="serve a live web viewer on 127.0.0.1 (until Ctrl-C)")
+    p.set_defaults(func=_cmd_view_episode)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_alias_view_episode(sys.argv[1:] if argv is None else argv))
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
