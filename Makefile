@@ -11,7 +11,7 @@ TORCH_PIN := torch==2.13.0
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv figures figures-quick test test-fast lab lint format bench clean-venv help
+.PHONY: venv figures figures-quick test test-fast lab lint format bench samples clean-venv help
 
 help:
 	@echo "make figures   - set up .venv if missing, regenerate every figure (executes notebooks/)"
@@ -19,6 +19,7 @@ help:
 	@echo "make lab       - JupyterLab on the project's kernel"
 	@echo "make lint      - ruff check"
 	@echo "make bench     - run the benchmarks (JSON under figures/bench/)"
+	@echo "make samples   - regenerate the small shipped datasets in data_samples/"
 
 venv: $(STAMP)
 
@@ -59,6 +60,10 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/wamlab bench all
+
+# the shipped sample datasets (deterministic: an unchanged library reproduces the bytes)
+samples: $(STAMP)
+	$(PY) scripts/make_samples.py $(SAMPLES_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

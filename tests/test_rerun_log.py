@@ -27,7 +27,7 @@ def _episode(T=6, N=5):
     tracks = rng.normal(size=(T, N, 3))
     return {
         keys.image_key("head"): rng.integers(0, 255, (T, 8, 8, 3), dtype=np.uint8),
-        "observation.depth.head": rng.random((T, 8, 8)).astype(np.float32),
+        keys.depth_key("head"): rng.random((T, 8, 8)).astype(np.float32),
         rerun_log.TRACKS: tracks,
         rerun_log.TRACKS_VISIBLE: rng.random((T, N)) > 0.3,
         rerun_log.SCENE_FLOW: tracks - tracks[:1],
@@ -36,6 +36,12 @@ def _episode(T=6, N=5):
         keys.SUBTASK_INDEX: np.array([0, 0, 0, 1, 1, 1]),
         rerun_log.SUBTASK: np.array(["pick apple"] * 3 + ["place apple"] * 3),
     }
+
+
+def test_logged_keys_are_the_dataset_keys():
+    assert rerun_log.TRACKS == keys.OBS_TRACKS and rerun_log.TRACKS_VISIBLE == keys.OBS_TRACKS_VISIBLE
+    assert rerun_log.DEPTH_PREFIX + "head" == keys.depth_key("head")
+    assert rerun_log.SUBTASK == keys.SUBTASK
 
 
 def test_log_episode_logs_every_stream_on_the_timeline():
@@ -100,5 +106,5 @@ def test_live_viewer_binds_loopback_only():
         assert addrs == {"0100007F"}, addrs  # 127.0.0.1, and nothing else
         assert web_url.startswith("http://127.0.0.1:")
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        rerun_log.stop_viewer(proc)
+    assert _listening_addresses(port) == set()  # the real viewer binary is gone too

@@ -93,8 +93,24 @@ def _cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from wamlab.evaluate import eval_cli
+
+    eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
+             out=args.out, embodiment=args.embodiment, randomize=args.randomize, max_steps=args.max_steps,
+             image_size=args.image_size, rerun_save=args.rerun_save, device=args.device,
+             progress=not args.no_progress, normalizer="identity" if args.no_normalization else None)
+    if args.live is not None and not args.exit:
+        import time
+
+        print(f"{args.live}: the viewer stays up until Ctrl-C (--exit to quit after the episodes)")
+        while True:
+            time.sleep(3600)
+    return 0
+
+
 def _cmd_view_episode(args: argparse.Namespace) -> int:
-    from wamlab.viz.episode import view_episode
+    from wamlab.viz.episode import stop_viewer, view_episode
 
     out = view_episode(args.dir, args.episode, save=args.save, serve=args.serve)
     if out["viewer"] is not None:
@@ -106,7 +122,7 @@ def _cmd_view_episode(args: argparse.Namespace) -> int:
             while proc.poll() is None:
                 time.sleep(1.0)
         finally:
-            proc.terminate()
+            stop_viewer(proc)
     return 0
 
 
@@ -240,6 +256,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--serve", action="store_true",
                    help="serve a live web viewer on 127.0.0.1 (until Ctrl-C)")
     p.set_defaults(func=_cmd_view_episode)
+
+    p = sub.add_parser(
+        "eval",
+        help="closed-loop evaluation of a checkpoint (or the scripted expert): SR, TP, latency",
+        description="Roll out the policy of CKPT (a train output folder or a checkpoint dir; "
+        "'expert' = the task's scripted expert) in the simulator for N episodes (episode i: seed S+i) "
+        "and report success rate, task progress (FLOMO), per-subtask success (MIMO Table I) and the "
+        "select_action latency (MIMO Table III). See wamlab.evaluate.",
+    )
+    p.add_argument("ckpt", metavar="CKPT", help="train output folder, checkpoint dir, or 'expert'")
+    p.add_argument("--task", required=True, help="task name (see wamlab.sim.tasks.task_names())")
+    p.add_argument("--episodes", type=int, required=True, metavar="N", help="number of rollouts")
+    p.add_argument("--workers", type=int, default=1, metavar="W", help="processes (results do not depend on it)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
+    p.add_argument("--live", choices=["meshcat", "rerun"], default=None, help="live view (needs --workers 1)")
+    p.add_argument("--out", default=None, metavar="FILE.json", help="save the results as JSON")
+    p.add_argument("--embodiment", choices=["robot", "human"], default="robot", help="human: expert only")
+    p.add_argument("--randomize", default=None, metavar="AXES",
+                   help="comma-separated axes or 'none' (default: the task's)")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
+    p.add_argument("--image-size", type=int, default=64, help="rendered image size (default 64, as collected)")
+    p.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="also log the rollouts to a file")
+    p.add_argument("--device", default=None, help="policy device (default: CUDA when available)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--exit", action="store_true", help="with --live: exit after the episodes")
+    p.add_argument("--no-normalization", action="store_true",
+                   help="the checkpoint was trained without normalization stats: raw inputs and actions")
+    p.set_defaults(func=_cmd_eval)
     return parser
 
 

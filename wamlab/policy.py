@@ -455,6 +455,10 @@ _REGISTRY: dict[str, type[Policy]] = {}
 # is still found by make_policy(name) if it lives at wamlab.models.<name>.
 _POLICY_MODULES: dict[str, str] = {
     "bc": "wamlab.models.baselines.bc",
+    "act": "wamlab.models.baselines.act",
+    "diffusion": "wamlab.models.baselines.diffusion",
+    "flow_dit": "wamlab.models.baselines.flow_dit",
+    "bet": "wamlab.models.baselines.bet",
 }
 
 

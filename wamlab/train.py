@@ -737,13 +737,17 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     if not isinstance(sampler, StepSampler):
         raise TypeError("sampler must implement batch_indices(step, batch_size), state_dict(), load_state_dict()")
 
+    out = Path(config.out_dir) if config.out_dir else None
+    if callable(getattr(policy, "prepare", None)) and (out is None or latest_checkpoint(out) is None):
+        # data-dependent set-up before the first step (e.g. BeT's k-means action bins);
+        # a resumed run restores it from the checkpoint's buffers instead
+        policy.prepare(dataset, normalizer=normalizer)
     policy.to(device)
     optimizer = torch.optim.AdamW(_param_groups(policy, config.weight_decay), lr=config.lr,
                                   betas=config.betas, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
     ema = EMA(policy, config.ema_decay) if config.ema_decay is not None else None
-    out = Path(config.out_dir) if config.out_dir else None
 
     start = 0
     ckpt = latest_checkpoint(out) if out is not None else None

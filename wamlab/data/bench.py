@@ -19,6 +19,14 @@ On a synthetic dataset (two 64x64 RGB cameras, 32-D state and action, 22-D motio
 * ``loader_keeps_model_fed``: best loader rate / model rate (>= 1: the loader keeps
   up). On the 2-core CPU the workers share cores with the training step, so the real
   margin is lower than this ratio suggests.
+
+Collection (:func:`wamlab.data.collect.collect`, the scripted expert of ``PutInBowl`` on
+the G1, three 64x64 RGB cameras; ``quick``: 2 episodes of at most 10 steps, else 4 of
+at most 60): ``collect_w{1,2}_frames_per_s`` (recorded frames / wall time of the whole
+call: worker start-up, simulation, rendering, PNG encoding, staging, finalize) with 1 and
+2 worker processes, ``collect_w{1,2}_frames_per_s_per_worker`` (that / workers) and, not
+in ``quick``, ``collect_w1_tracks_depth_frames_per_s`` (also depth of the three cameras
+and 32 x 32 head-camera point tracks).
 """
 
 from __future__ import annotations
@@ -95,9 +103,30 @@ def _policy():
     return SmallPolicy()
 
 
+def bench_collect(root: Path, quick: bool) -> dict[str, Any]:
+    """Collection frames/s with 1 and 2 workers (see the module docstring)."""
+    from wamlab.data.collect import CollectConfig, collect
+
+    episodes, steps = (2, 10) if quick else (4, 60)
+    cfg = CollectConfig("PutInBowl", episodes, max_steps=steps)
+    out: dict[str, Any] = {"collect_task": cfg.task, "collect_episodes": episodes,
+                           "collect_max_steps": steps, "collect_image_size": cfg.image_size}
+    for workers in (1, 2):
+        res = collect(cfg, root / f"collect_w{workers}", workers=workers, progress=False)
+        out[f"collect_w{workers}_frames_per_s"] = res.frames_per_s
+        out[f"collect_w{workers}_frames_per_s_per_worker"] = res.frames_per_s / workers
+    out["collect_frames"] = res.frames
+    if not quick:
+        full = CollectConfig("PutInBowl", episodes, max_steps=steps, depth=True, tracks=True)
+        out["collect_w1_tracks_depth_frames_per_s"] = collect(
+            full, root / "collect_full", progress=False).frames_per_s
+    return out
+
+
 @suite("data")
 def bench_data(quick: bool) -> dict[str, Any]:
-    """Writer frames/s, window-loader samples/s (0 and 2 workers), small-model step time."""
+    """Writer frames/s, window-loader samples/s (0 and 2 workers), small-model step time,
+    collection frames/s (1 and 2 workers)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -160,4 +189,5 @@ def bench_data(quick: bool) -> dict[str, Any]:
         best = max(out["loader_w0_samples_per_s"], out["loader_w2_samples_per_s"])
         out["loader_keeps_model_fed"] = best / out["model_samples_per_s"]
         out["model_params"] = sum(p.numel() for p in model.parameters())
+        out.update(bench_collect(Path(tmp), quick))
     return out

@@ -35,12 +35,12 @@ import numpy as np
 
 from wamlab import keys
 
-TRACKS = "observation.tracks"
-TRACKS_VISIBLE = "observation.tracks_visible"
-SCENE_FLOW = "observation.scene_flow"
-DEPTH_PREFIX = "observation.depth."
+TRACKS = keys.OBS_TRACKS
+TRACKS_VISIBLE = keys.OBS_TRACKS_VISIBLE
+SCENE_FLOW = "observation.scene_flow"  # derived for logging (a dataset stores tracks only)
+DEPTH_PREFIX = keys.OBS_DEPTH + "."
 GATING = "gating"
-SUBTASK = "subtask"
+SUBTASK = keys.SUBTASK
 
 
 def open_recording(app_id: str = "wamlab", *, save: str | Path | None = None, connect: str | None = None):
@@ -80,6 +80,7 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
     proc = subprocess.Popen(
         [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        start_new_session=True,  # its own process group: stop_viewer ends the real binary too
     )
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
@@ -91,7 +92,7 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
         except OSError:
             time.sleep(0.2)
     else:
-        proc.terminate()
+        stop_viewer(proc)
         raise RuntimeError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
     return proc, f"rerun+http://{bind}:{grpc_port}/proxy", f"http://{bind}:{web_port}"
 
@@ -105,6 +106,27 @@ def _frame_count(episode: Mapping[str, Any]) -> int:
     if short:
         raise ValueError(f"log_episode: features have different lengths (expected {n}): {short}")
     return n
+
+
+def stop_viewer(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """Stop a viewer started by :func:`serve_viewer`, with every process of its group.
+
+    The ``rerun`` entry point is a Python wrapper that runs the real viewer binary as a
+    child; terminating the wrapper alone would leave the binary listening.
+    """
+    import os
+    import signal
+
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=timeout_s)
 
 
 def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = "") -> int:
