@@ -7,7 +7,8 @@ Usage::
 
 Prints one row per task (successes/N, success rate, mean task progress TP, mean
 steps, mean wall seconds per episode) and writes the table atomically as JSON
-(``wamlab.io.save_json``). Seeds are ``seed0 .. seed0 + N - 1``. Cameras are not
+(``wamlab.io.save_json``), each row with the task's "position" randomisation ranges
+(``TaskSpec.randomization_radii``). Seeds are ``seed0 .. seed0 + N - 1``. Cameras are not
 rendered (the experts use privileged state only), so wall times are simulation +
 expert time. Segment tasks are skipped unless named in ``--tasks``.
 """
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             "failed_seeds": [r.seed for r in results if not r.success],
             "errors": sorted({r.error for r in results if r.error}),
             "randomize": list(spec.randomize),
+            "randomization_radii": spec.randomization_radii(),
             "subtasks": [st.kind for st in spec.subtasks],
         }
         rows.append(row)

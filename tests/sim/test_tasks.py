@@ -172,8 +172,9 @@ def test_human_world_and_errors():
         w.apply_human(None, np.array([np.nan, 0.0]), np.zeros(3))
     with pytest.raises(ValueError, match="command"):
         w.apply_human(None, np.zeros(2), np.zeros(2))
+    x0 = w.base_pose()[0]
     w.apply_human(None, np.zeros(2), np.array([0.2, 0.0, 0.0]))
-    assert w.steps == 1 and w.base_pose()[0] > get_task("PutInBowl").start[0] - 0.1
+    assert w.steps == 1 and w.base_pose()[0] > x0 - 0.05
     assert w.observation()["state"].shape == (17,)
 
 
@@ -188,3 +189,35 @@ def test_build_time_axes_rebuild_and_appearance_axes():
     rgba = w.model.mat_rgba.copy()
     w.reset(5)
     assert not np.allclose(rgba, w.model.mat_rgba) or w.model is not model0
+
+
+@pytest.mark.parametrize("task,radius", [("BoxStowing", 0.15), ("BoxTransport", 0.15), ("ObjectSorting", 0.20)])
+def test_mimo_tasks_use_the_papers_radii(task, radius):
+    """MIMO §IV-B: objects within 15 / 20 cm, robot start within 30 cm; draws are collision-free."""
+    from wamlab.sim.tasks import _object_rect, _rects_overlap, start_is_clear
+
+    spec = get_task(task)
+    radii = spec.randomization_radii()
+    assert radii["robot_start_m"] == 0.30 and set(radii["objects_m"].values()) == {radius}
+    rng = np.random.default_rng(0)
+    offsets, starts = [], []
+    for _ in range(60):
+        pl = {o: spec.scene.placement(o) for o in spec.scene.objects}
+        pl.update(spec.sampler(rng, spec, {}))
+        names = list(pl)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                if pl[a][0] == pl[b][0]:
+                    assert not _rects_overlap(_object_rect(a, *pl[a]), _object_rect(b, *pl[b]))
+        x, y, yaw = spec.start_sampler(rng, spec, {}, pl)
+        assert start_is_clear(spec, pl, x, y, yaw)
+        starts.append(np.hypot(x - spec.start[0], y - spec.start[1]))
+        o = spec.movable[0]
+        offsets.append(np.hypot(pl[o][1] - spec.scene.placement(o)[1], pl[o][2] - spec.scene.placement(o)[2]))
+    assert max(starts) <= 0.30 + 1e-9 and max(starts) > 0.2  # the whole 30 cm disc is used
+    assert max(offsets) > 0.6 * radius  # objects move well beyond the old 5 cm jitter
+    w = make(task)
+    w.reset(5)
+    q = w.data.qpos.copy()
+    w.reset(5)
+    assert np.allclose(q, w.data.qpos)  # deterministic per seed

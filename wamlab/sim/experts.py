@@ -52,6 +52,10 @@ IDLE_OFFSET = np.array(
     [-0.04, 0.0, 0.15]
 )  # robot arms with nothing to do: ready pose, raised over the table
 MAX_CMD = {"robot": (0.6, 0.3, 1.0), "human": (0.8, 0.4, 1.2)}
+# how far past its stand pose (towards the fixture) the base may step to reach an object; the cart's
+# top starts 30 cm from its stand pose (tables: 20 cm), so the body can close in further there
+MAX_FWD = {"cart": 0.22}
+DEFAULT_MAX_FWD = 0.12
 
 DROP_REGIONS = ("trash", "bin_white", "bin_black")
 ROUTES: dict[tuple[str, str], list[tuple[float, float, float]]] = {
@@ -296,7 +300,7 @@ class Expert:
         r = _rot2(syaw)
         local = r.T @ (np.asarray(point[:2], float) - [sx, sy])
         reach = REACH[self.kind] if reach is None else reach
-        fwd = float(np.clip(local[0] - reach, -0.3, 0.12))
+        fwd = float(np.clip(local[0] - reach, -0.3, MAX_FWD.get(fixture, DEFAULT_MAX_FWD)))
         xy = np.array([sx, sy]) + r @ [fwd, local[1] - lateral]
         return np.array([xy[0], xy[1], syaw])
 

@@ -149,7 +149,11 @@ class TaskSpec:
     "position" axis; ``sampler`` (optional) replaces that with a custom
     ``(rng, spec, params) -> {obj: (support, dx, dy, yaw)}``. The body starts at
     ``start`` (x, y, yaw), within ``start_radius`` (and +-``start_yaw`` rad) under
-    "position". ``segment_of`` / ``segment`` make a single-subtask segment task.
+    "position"; ``start_sampler`` (optional) replaces that with a custom
+    ``(rng, spec, params, placements) -> (x, y, yaw)`` (e.g. rejecting starts whose
+    ready-posture hands would sit in an object). ``object_radii`` (optional) gives a
+    radius per movable object (else ``object_radius`` for all); ``randomization_radii()``
+    reports them. ``segment_of`` / ``segment`` make a single-subtask segment task.
     """
 
     name: str
@@ -165,6 +169,9 @@ class TaskSpec:
     start_radius: float = 0.30
     start_yaw: float = math.radians(10.0)
     door_angle: tuple[float, float] | None = None  # (lo, hi) sampled under "position"
+    start_sampler: Callable[..., tuple[float, float, float]] | None = None
+    object_radii: dict[str, float] | None = None  # per-object radius (reporting / samplers)
+    randomization_note: str = ""
     randomize: tuple[str, ...] = ("position",)
     max_steps: int = 400
     source: str = ""
@@ -178,6 +185,20 @@ class TaskSpec:
     @property
     def instruction(self) -> str:
         return self.instantiate(self.defaults)[1]
+
+    def randomization_radii(self) -> dict[str, Any]:
+        """The "position" axis' ranges: object radius per movable object (m), start radius (m), yaw (deg)."""
+        radii = self.object_radii or {o: self.object_radius for o in self.movable}
+        out: dict[str, Any] = {
+            "objects_m": {o: float(radii.get(o, self.object_radius)) for o in self.movable},
+            "robot_start_m": float(self.start_radius),
+            "robot_start_yaw_deg": round(math.degrees(self.start_yaw), 2),
+        }
+        if self.door_angle is not None:
+            out["door_angle_deg"] = [round(math.degrees(a), 1) for a in self.door_angle]
+        if self.randomization_note:
+            out["note"] = self.randomization_note
+        return out
 
     def sample_params(self, rng: np.random.Generator) -> dict[str, Any]:
         params = dict(self.defaults)
@@ -290,6 +311,133 @@ register_task(TaskSpec(
 ))  # fmt: skip
 
 
+# Collision-free placement sampling (MIMO radii) ---------------------------------------
+
+# Footprint half extents (x, y) in the object's frame, handles included (scene._build_object).
+FOOTPRINT: dict[str, tuple[float, float]] = {
+    "white_box": (0.04, 0.06), "white_box_2": (0.04, 0.06), "black_box": (0.04, 0.06),
+    "storage_bin": (0.12, 0.16), "tote": (0.16, 0.245), "bowl": (0.08, 0.08),
+    "apple": (0.04, 0.04), "cup": (0.05, 0.05), "bottle": (0.035, 0.035), "can": (0.035, 0.035),
+    "block": (0.03, 0.03),
+}  # fmt: skip
+# Ready posture (G1Robot.reset): palms and fingers occupy this heading-frame box (x0, x1, |y|)
+# just above table height, so a start must keep it clear of the objects.
+READY_HANDS_BOX = (0.20, 0.48, 0.19)
+BODY_BOX = (-0.16, 0.09, 0.26)  # the standing body (x0, x1, |y|), kept clear of support edges
+
+
+def _rect(cx: float, cy: float, yaw: float, hx: float, hy: float) -> np.ndarray:
+    """Corners [4, 2] of an oriented rectangle."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    return local @ np.array([[c, s], [-s, c]]) + [cx, cy]
+
+
+def _rects_overlap(a: np.ndarray, b: np.ndarray, gap: float = 0.0) -> bool:
+    """Separating-axis test of two convex quads; ``gap`` is the clearance still counted as overlap."""
+    for poly in (a, b):
+        for i in range(4):
+            e = poly[(i + 1) % 4] - poly[i]
+            n = np.array([-e[1], e[0]]) / (np.linalg.norm(e) + 1e-12)
+            pa, pb = a @ n, b @ n
+            if pa.max() + gap <= pb.min() or pb.max() + gap <= pa.min():
+                return False
+    return True
+
+
+def _object_rect(obj: str, support: str, dx: float, dy: float, yaw: float) -> np.ndarray:
+    """World footprint of ``obj`` resting on ``support`` at (dx, dy, yaw)."""
+    hx, hy = FOOTPRINT.get(obj, (0.05, 0.05))
+    p = scene.support_point(support, dx, dy)
+    fyaw = scene.LAYOUT[scene.SUPPORTS[support][0]][2]
+    return _rect(float(p[0]), float(p[1]), yaw + fyaw, hx, hy)
+
+
+def _fits_support(obj: str, support: str, dx: float, dy: float, yaw: float,
+                  overhang: float) -> bool:  # fmt: skip
+    """The footprint stays on ``support`` (corners at most ``overhang`` past its edges)."""
+    hx, hy = FOOTPRINT.get(obj, (0.05, 0.05))
+    c = _rect(dx, dy, yaw, hx, hy)
+    shx, shy = scene.SUPPORTS[support][4:]
+    return bool((np.abs(c[:, 0]) <= shx + overhang).all() and (np.abs(c[:, 1]) <= shy + overhang).all())
+
+
+def sample_clear_placements(
+    rng: np.random.Generator,
+    spec: TaskSpec,
+    fixed: dict[str, tuple[str, float, float, float]],
+    yaw_range: float = 0.3,
+    gap: float = 0.03,
+    overhang: float | dict[str, float] = 0.0,
+    accept: Callable[[str, tuple[str, float, float, float]], bool] | None = None,
+    max_tries: int = 400,
+) -> dict[str, tuple[str, float, float, float]]:
+    """Each of ``spec.movable`` uniformly in the disc of its radius (``object_radii`` /
+    ``object_radius``) around its scene placement, yaw +-``yaw_range``; rejects draws that
+    overhang the support (more than ``overhang``), come within ``gap`` of an object already
+    placed (``fixed`` ones included) or fail ``accept(obj, placement)``. Deterministic in ``rng``;
+    falls back to the nominal placement if nothing fits in ``max_tries``."""
+    placed = dict(fixed)
+    out = {}
+    for o in spec.movable:
+        sup, dx0, dy0, yaw0 = spec.scene.placement(o)
+        radius = (spec.object_radii or {}).get(o, spec.object_radius)
+        over = overhang.get(o, 0.0) if isinstance(overhang, dict) else overhang
+        choice = (sup, dx0, dy0, yaw0)
+        for _ in range(max_tries):
+            dx, dy = scene.sample_in_disc(rng, (dx0, dy0), radius)
+            cand = (sup, float(dx), float(dy), float(yaw0 + rng.uniform(-yaw_range, yaw_range)))
+            if not _fits_support(o, *cand, overhang=over):
+                continue
+            rect = _object_rect(o, *cand)
+            if any(_rects_overlap(rect, _object_rect(q, *pq), gap) for q, pq in placed.items()):
+                continue
+            if accept is not None and not accept(o, cand):
+                continue
+            choice = cand
+            break
+        placed[o] = out[o] = choice
+    return out
+
+
+def start_is_clear(spec: TaskSpec, placements: dict, x: float, y: float, yaw: float,
+                   gap: float = 0.02) -> bool:  # fmt: skip
+    """Whether the body standing at (x, y, yaw) in its ready posture keeps its hands clear of every
+    object in ``placements`` and its body clear of the scene's support surfaces (tables, cart)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+
+    def box(x0, x1, hy):
+        cx = 0.5 * (x0 + x1)
+        return _rect(x + c * cx, y + s * cx, yaw, 0.5 * (x1 - x0), hy)
+
+    hands, body = box(*READY_HANDS_BOX), box(*BODY_BOX)
+    for o, pl in placements.items():
+        if _rects_overlap(hands, _object_rect(o, *pl), gap) or _rects_overlap(body, _object_rect(o, *pl), gap):
+            return False
+    for name, (fixture, *_r) in scene.SUPPORTS.items():
+        if fixture in spec.scene.fixtures and _rects_overlap(body, _object_rect_support(name), gap):
+            return False
+    return True
+
+
+def _object_rect_support(name: str) -> np.ndarray:
+    fixture, cx, cy, _top, hx, hy = scene.SUPPORTS[name]
+    p = scene.support_point(name, 0.0, 0.0)
+    return _rect(float(p[0]), float(p[1]), scene.LAYOUT[fixture][2], hx, hy)
+
+
+def clear_start_sampler(rng: np.random.Generator, spec: TaskSpec, params, placements,
+                        max_tries: int = 200) -> tuple[float, float, float]:  # fmt: skip
+    """Body start uniform in the disc of ``spec.start_radius`` (yaw +-``start_yaw``) around
+    ``spec.start``, rejecting starts that are not ``start_is_clear``; nominal start as fallback."""
+    for _ in range(max_tries):
+        (x, y), yaw = scene.sample_robot_start(rng, spec.start[:2], spec.start[2], spec.start_radius,
+                                               spec.start_yaw)  # fmt: skip
+        if start_is_clear(spec, placements, float(x), float(y), float(yaw)):
+            return float(x), float(y), float(yaw)
+    return tuple(float(v) for v in spec.start)  # type: ignore[return-value]
+
+
 # MIMO Box Stowing ---------------------------------------------------------------------
 
 STOW_SCENE = scene.SceneConfig(
@@ -314,11 +462,23 @@ def _stow(params):
                   "from the cart and stow it in the bin too.")  # fmt: skip
 
 
+def _stow_sampler(rng: np.random.Generator, spec: TaskSpec, params) -> dict:
+    """Both white boxes within MIMO's 15 cm of their nominal spots (table / cart), on the
+    surface, 4 cm clear of the storage bin and each other."""
+    fixed = {"storage_bin": spec.scene.placement("storage_bin")}
+    return sample_clear_placements(rng, spec, fixed, yaw_range=0.3, gap=0.04, overhang=-0.02)
+
+
+# MIMO: boxes within 15 cm, robot start within 30 cm. The start disc is centred 35 cm
+# behind table_a's stand pose; starts whose ready hands would sit in a box are redrawn.
 register_task(TaskSpec(
     name="BoxStowing",
     description="Stow a white box into the storage bin on the table, then fetch a second one from the cart.",
-    scene=STOW_SCENE, build=_stow, movable=("white_box", "white_box_2"), object_radius=0.05,
-    start_radius=0.03, max_steps=900, source="MIMO §IV-B (Box Stowing; the bin stays on the table)",
+    scene=STOW_SCENE, build=_stow, movable=("white_box", "white_box_2"), sampler=_stow_sampler,
+    object_radius=0.15, start=(0.30, 0.0, 0.0), start_radius=0.30, start_sampler=clear_start_sampler,
+    max_steps=900, source="MIMO §IV-B (Box Stowing; the bin stays on the table)",
+    randomization_note=("disc sampling with rejection: footprint 2 cm inside the support, 4 cm clear of "
+                        "the bin / other box; starts with the ready hands over an object redrawn"),
 ))  # fmt: skip
 
 
@@ -348,11 +508,25 @@ def _transport(params):
     )
 
 
+TOTE_REACH_DX = -0.08  # tote centres further onto table_a than this are out of the arms' reach
+
+
+def _transport_sampler(rng: np.random.Generator, spec: TaskSpec, params) -> dict:
+    """The tote within MIMO's 15 cm of its nominal spot, overhanging table_a's edge by at most
+    4 cm and with its handles within reach from the table's edge (yaw +-0.2 rad)."""
+    return sample_clear_placements(
+        rng, spec, {}, yaw_range=0.2, overhang=0.04, accept=lambda o, pl: pl[1] <= TOTE_REACH_DX
+    )
+
+
 register_task(TaskSpec(
     name="BoxTransport",
     description="Bimanually carry the tote from table_a through the partition's doorway to table_b.",
-    scene=TRANSPORT_SCENE, build=_transport, movable=("tote",), object_radius=0.05, start=(0.25, 0.0, 0.0),
-    start_radius=0.10, max_steps=800, source="MIMO §IV-B (Box Transport)",
+    scene=TRANSPORT_SCENE, build=_transport, movable=("tote",), sampler=_transport_sampler, object_radius=0.15,
+    start=(0.10, 0.0, 0.0), start_radius=0.30, start_sampler=clear_start_sampler, max_steps=800,
+    source="MIMO §IV-B (Box Transport)",
+    randomization_note=("disc sampling with rejection: tote overhang <= 4 cm, handles within reach "
+                        "(centre dx <= -0.08 on table_a); starts with the ready hands over the tote redrawn"),
 ))  # fmt: skip
 
 
@@ -407,7 +581,11 @@ register_task(TaskSpec(
     name="ObjectSorting",
     description="Grasp a white and a black box at once and drop each into the bin of its colour.",
     scene=SORT_SCENE, build=_sort, movable=("white_box", "black_box"), sampler=_sort_sampler,
-    object_radius=0.20, start=(0.45, 0.0, 0.0), start_radius=0.10, max_steps=700, source="MIMO §IV-B (Object Sorting)",
+    object_radius=0.20, start=(0.25, 0.0, 0.0), start_radius=0.30, start_sampler=clear_start_sampler,
+    max_steps=700, source="MIMO §IV-B (Object Sorting)",
+    randomization_note=("boxes in a 20 cm disc about (-0.22, 0) on table_a, one each side (>= 20 cm apart "
+                        "in y, depth difference <= 10 cm, 8-26 cm from the front edge); starts with the "
+                        "ready hands over a box redrawn"),
 ))  # fmt: skip
 
 
@@ -436,7 +614,8 @@ register_task(TaskSpec(
     name="PutInBowl",
     description="Tabletop: pick the apple or the cup and put it into the bowl.",
     scene=TABLETOP_SCENE, build=_bowl, choices={"object": ("apple", "cup")}, defaults={"object": "apple"},
-    movable=("apple", "cup", "bowl"), object_radius=0.05, start_radius=0.03, start_yaw=math.radians(3),
+    movable=("apple", "cup", "bowl"), object_radius=0.05, start_radius=0.10, start_sampler=clear_start_sampler,
+    start_yaw=math.radians(3),
     max_steps=250, source="FLOMO / LaST tabletop (put object in bowl)",
 ))  # fmt: skip
 
@@ -453,7 +632,8 @@ def _cabinet(params):
 register_task(TaskSpec(
     name="CloseCabinet",
     description="Tabletop: push the open hinged cabinet door shut (door starts 50-63 deg open).",
-    scene=CABINET_SCENE, build=_cabinet, start=(0.50, -2.05, 1.2), start_radius=0.03,
+    scene=CABINET_SCENE, build=_cabinet, start=(0.50, -2.05, 1.2), start_radius=0.10,
+    start_sampler=clear_start_sampler,
     start_yaw=math.radians(3), door_angle=(0.85, 1.1), max_steps=300,
     source="FLOMO / LaST tabletop (close a hinged cabinet door)",
 ))  # fmt: skip
@@ -483,8 +663,9 @@ register_task(TaskSpec(
     scene=replace(TABLETOP_SCENE, placements={**TABLETOP_SCENE.placements,
                                                "block": ("table_a", scene.MARK_OFFSET[0] - 0.15, scene.MARK_OFFSET[1], 0.0)}),
     build=_push, movable=("block",), sampler=_push_sampler, start=(0.50, scene.MARK_OFFSET[1] + 0.09, 0.0),
-    start_radius=0.03, start_yaw=math.radians(3), max_steps=250,
-    source="FLOMO / LaST tabletop (push to a mark)",
+    start_radius=0.10, start_sampler=clear_start_sampler, start_yaw=math.radians(3), max_steps=250,
+    source="FLOMO / LaST tabletop (push to a mark)", object_radii={"block": 0.02},
+    randomization_note="block 13-17 cm in front of the mark, +-2 cm sideways (custom sampler)",
 ))  # fmt: skip
 
 

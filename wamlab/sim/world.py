@@ -12,7 +12,8 @@ Randomisation axes (``RANDOMIZATION_AXES``), all drawn from ``reset(seed)``:
 
 * ``position``: start (dx, dy) of the task's movable objects on their supports
   (task's ``object_radius`` or custom sampler), the body's start pose within the
-  task's ``start_radius`` / ``start_yaw``, the cabinet door's start angle;
+  task's ``start_radius`` / ``start_yaw`` (or the task's ``start_sampler``), the
+  cabinet door's start angle;
 * ``object``: object appearance (hue / saturation / value jitter of the objects;
   colour-coded ones keep their class) -- object OOD of FLOMO / LaST;
 * ``background``: floor / wall textures and tints, fixture colours, lighting;
@@ -250,9 +251,12 @@ class World:
         # body start
         x, y, yaw = parent.start
         if "position" in axes:
-            (x, y), yaw = scene.sample_robot_start(
-                r_pos, (x, y), yaw, parent.start_radius, parent.start_yaw
-            )
+            if parent.start_sampler is not None:
+                x, y, yaw = parent.start_sampler(r_pos, parent, self.params, placements)
+            else:
+                (x, y), yaw = scene.sample_robot_start(
+                    r_pos, (x, y), yaw, parent.start_radius, parent.start_yaw
+                )
         if parent.door_angle is not None and h.door_qpos >= 0:
             lo, hi = parent.door_angle
             angle = float(r_pos.uniform(lo, hi)) if "position" in axes else 0.5 * (lo + hi)
