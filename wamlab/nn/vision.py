@@ -24,6 +24,7 @@ pooling for models that attend over spatial features (e.g. MIMO's decoder).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -167,3 +168,17 @@ class ConvEncoder(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.head(self.pool(self.feature_map(images)))
+
+
+def camera_encoders(
+    cameras: Sequence[str], make: Callable[[], nn.Module], *, share: bool = False
+) -> nn.ModuleDict:
+    """One encoder per camera (independent weights), or one module shared by all cameras.
+
+    ``make()`` builds a fresh encoder; with ``share`` it is called once and the same
+    module is registered under every camera name (so its parameters count once).
+    """
+    if share and cameras:
+        shared = make()
+        return nn.ModuleDict({cam: shared for cam in cameras})
+    return nn.ModuleDict({cam: make() for cam in cameras})

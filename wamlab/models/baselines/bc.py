@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from wamlab import keys
 from wamlab.models.baselines.config import BCConfig
-from wamlab.nn.vision import ConvEncoder
+from wamlab.nn.vision import ConvEncoder, camera_encoders
 from wamlab.policy import Policy, register_policy
 
 __all__ = ["BCPolicy", "masked_regression_loss"]
@@ -78,11 +78,7 @@ class BCPolicy(Policy):
             return ConvEncoder(3, c.vision_width, c.vision_out_dim, c.image_size,
                                pooling=c.pooling, num_keypoints=c.num_keypoints)
 
-        if c.share_vision and c.cameras:
-            shared = encoder()
-            self.vision = nn.ModuleDict({cam: shared for cam in c.cameras})
-        else:
-            self.vision = nn.ModuleDict({cam: encoder() for cam in c.cameras})
+        self.vision = camera_encoders(c.cameras, encoder, share=c.share_vision)
         self._text = None  # frozen text encoder, built lazily (not part of the state dict)
         self.text_proj = None
         if c.text_encoder is not None:

@@ -50,7 +50,7 @@ from wamlab.models.baselines.bc import masked_regression_loss
 from wamlab.models.baselines.config import BeTConfig
 from wamlab.models.baselines.flow_dit import action_target, obs_history
 from wamlab.nn.transformer import TransformerBlock
-from wamlab.nn.vision import ConvEncoder
+from wamlab.nn.vision import ConvEncoder, camera_encoders
 from wamlab.policy import Policy, register_policy
 
 __all__ = ["BeTPolicy", "assign_bins", "decode_actions", "encode_actions", "fit_bins", "focal_loss"]
@@ -176,11 +176,7 @@ class BeTPolicy(Policy):
             return ConvEncoder(3, c.vision_width, c.vision_out_dim, c.image_size,
                                pooling="spatial_softmax", num_keypoints=c.num_keypoints)
 
-        if c.share_vision and c.cameras:
-            shared = encoder()
-            self.vision = nn.ModuleDict({cam: shared for cam in c.cameras})
-        else:
-            self.vision = nn.ModuleDict({cam: encoder() for cam in c.cameras})
+        self.vision = camera_encoders(c.cameras, encoder, share=c.share_vision)
         self.obs_proj = nn.Linear(c.state_dim + len(c.cameras) * c.vision_out_dim, c.dim)
         self.pos = nn.Parameter(torch.randn(c.window, c.dim) * 0.02)
         self.dropout = nn.Dropout(c.dropout)

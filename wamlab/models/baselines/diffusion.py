@@ -45,7 +45,7 @@ from wamlab.models.baselines.flow_dit import (
 )
 from wamlab.nn.embed import TimestepEmbedder
 from wamlab.nn.flow import FlowMatching, flow_loss
-from wamlab.nn.vision import ConvEncoder
+from wamlab.nn.vision import ConvEncoder, camera_encoders
 from wamlab.policy import Policy, register_policy
 
 __all__ = ["ConditionalUnet1D", "DiffusionPolicy", "FiLMResidualBlock"]
@@ -158,11 +158,7 @@ class DiffusionPolicy(Policy):
             return ConvEncoder(3, c.vision_width, c.vision_out_dim, c.image_size,
                                pooling="spatial_softmax", num_keypoints=c.num_keypoints)
 
-        if c.share_vision and c.cameras:
-            shared = encoder()
-            self.vision = nn.ModuleDict({cam: shared for cam in c.cameras})
-        else:
-            self.vision = nn.ModuleDict({cam: encoder() for cam in c.cameras})
+        self.vision = camera_encoders(c.cameras, encoder, share=c.share_vision)
         self.obs_dim = c.state_dim + len(c.cameras) * c.vision_out_dim
         self.unet = ConditionalUnet1D(c.action_dim, c.n_obs_steps * self.obs_dim, c.down_dims,
                                       c.kernel_size, c.n_groups, c.time_embed_dim, c.film_scale)
