@@ -1,0 +1,628 @@
+"""Frozen encoders by name: trained once on the simulator's frames, cached, loaded frozen.
+
+Three encoders stand in for the frozen pretrained encoders of the papers:
+
+=================  =======================================  ==============================
+name               module / stands in for                   output of the frozen module
+=================  =======================================  ==============================
+``semantic``       ``semantic.SemanticEncoder``: DINO        ``forward(img) -> [B, 1+N, D]``
+                   (Being-M0.7 §3.3 latent visual tokens)   (CLS first; cpu: N=64, D=96)
+``reconstruction`` ``reconstruction.ConvAutoencoder``:      ``encode(img) -> [B, C, h, w]``,
+                   Wan video VAE (FLOMO §3.3; video and     ``decode(z) -> [B, 3, S, S]``
+                   RGB-rendered scene flow)                 (cpu: 16 x 8 x 8)
+``geometry``       ``geometry.GeometryEncoder``: VGGT-Omega ``forward(img) -> [B, R, D]``
+                   registers (LaST 1.0 §III-D)              (cpu: R=16, D=96)
+=================  =======================================  ==============================
+
+Images are ``[..., 3, H, W]``, uint8 or float in [0, 1] (``frames.to_float_images``).
+
+API:
+
+* ``get_encoder(name, preset="cpu", train_if_missing=True) -> nn.Module``: the encoder in
+  eval mode with ``requires_grad`` False on every parameter (:func:`freeze`). It loads
+  the cached checkpoint, or trains one first (:func:`train_encoder`) -- or raises
+  :class:`EncoderNotTrainedError` with ``train_if_missing=False``. The stand-ins have no
+  dropout and no batch norm, so a parent model's ``.train()`` (which flips the mode
+  flag of its children) does not change their outputs.
+* ``train_encoder(name, preset="cpu", steps=None, resume=True, ...) -> TrainResult``:
+  collects (or loads) the preset's frame corpus (``frames.collect_frames``), trains with
+  a tqdm bar, writes a resumable partial checkpoint every ``checkpoint_every`` steps
+  (``<key>.partial/``: weights + the full trainer state: optimiser, EMA teacher, DINO
+  center, random generator) and the final one atomically; an interrupted run resumes
+  from its last partial checkpoint. Frames of the preset's ``holdout_seeds`` episodes are
+  kept out of training and give the ``eval_*`` metrics.
+* ``cache_key(name, preset, overrides, corpus)``: the first 16 hex digits of SHA-256 over
+  the encoder config (model *and* training hyper-parameters, after ``overrides``), the
+  corpus key (``frames.corpus_key``: its config and code version, or the hash of the
+  arrays of a corpus made with ``FrameCorpus.from_arrays``), the held-out seeds, the
+  encoder module's ``VERSION``, :data:`REGISTRY_VERSION` and ``wamlab.__version__``.
+  Checkpoints live in ``<wamlab cache dir>/encoders/<name>/<preset>-<key>/``
+  (``wamlab.io.save_checkpoint`` layout: ``model.safetensors``, ``config.json``,
+  ``extra.json`` with wall time, final losses and the loss history).
+
+Presets: ``"cpu"`` (sized so each encoder trains in about 5 minutes on 2 busy CPU cores,
+on a corpus of 6 tasks x 12 seeds, two of them held out), ``"paper"`` (paper-sized models: ViT-S/14 at 224 px,
+a 256-px f16c16 autoencoder, a ViT-S register model; needs a GPU and a larger corpus)
+and ``"test"`` (tiny, for unit tests).
+
+**Plugging in real weights** (never downloaded -- pass files you already have):
+
+* ``get_encoder(name, weights=PATH)`` or the environment variable
+  ``WAMLAB_SEMANTIC_WEIGHTS`` / ``WAMLAB_RECONSTRUCTION_WEIGHTS`` /
+  ``WAMLAB_GEOMETRY_WEIGHTS`` loads ``PATH`` instead of the stand-in (frozen as well).
+* ``PATH`` may be a wamlab encoder checkpoint folder (what :func:`train_encoder` writes),
+  or anything a registered loader understands. Built in: a Hugging Face **DINOv2**
+  folder (``config.json`` with ``model_type`` ``dinov2``, e.g. a local copy of
+  facebook/dinov2-small) for ``semantic``, read with ``local_files_only`` and wrapped by
+  ``semantic.HFDinoV2Encoder`` (same interface, 224 px, tokens ``[B, 1 + 256, 384]``).
+* For the **Wan VAE** or **VGGT**, register a loader that builds the model from your
+  local files and returns a module with the interface in the table above::
+
+      from wamlab.encoders import registry
+
+      def load_wan_vae(path, device):
+          from diffusers import AutoencoderKLWan          # your own install
+          vae = AutoencoderKLWan.from_pretrained(path, local_files_only=True).to(device)
+          return MyWanAdapter(vae)   # encode(img)->[B,C,h,w], decode(z)->[B,3,H,W] in [0,1]
+
+      registry.register_weights_loader("reconstruction", load_wan_vae)
+      vae = registry.get_encoder("reconstruction", weights="/data/wan2.2-vae")
+
+  Loaders are tried newest first; a loader returns ``None`` for a path it does not
+  recognise, so several can coexist.
+
+Command line (no ``wamlab`` sub-command needed)::
+
+    python -m wamlab.encoders.registry train NAME|all [--preset cpu] [--steps N] [--no-resume]
+    python -m wamlab.encoders.registry info NAME|all [--preset cpu]
+    python -m wamlab.encoders.registry collect [--preset cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+
+import torch
+from torch import nn
+
+from wamlab.encoders import frames as _frames
+from wamlab.encoders import geometry as _geometry
+from wamlab.encoders import reconstruction as _reconstruction
+from wamlab.encoders import semantic as _semantic
+from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames, corpus_key
+
+__all__ = [
+    "CORPUS_PRESETS",
+    "ENCODERS",
+    "REGISTRY_VERSION",
+    "EncoderNotTrainedError",
+    "TrainResult",
+    "cache_key",
+    "checkpoint_path",
+    "encoder_config",
+    "encoder_info",
+    "freeze",
+    "get_encoder",
+    "load_encoder_checkpoint",
+    "load_weights",
+    "main",
+    "register_weights_loader",
+    "train_encoder",
+]
+
+REGISTRY_VERSION = "1"
+"""Part of every encoder cache key: bump when the training loop here changes."""
+
+
+@dataclass(frozen=True)
+class _Spec:
+    name: str
+    module: ModuleType
+    config_cls: type
+    model_cls: type
+    trainer_cls: type
+    stands_in_for: str
+
+
+ENCODERS: dict[str, _Spec] = {
+    "semantic": _Spec("semantic", _semantic, _semantic.SemanticConfig, _semantic.SemanticEncoder,
+                      _semantic.DinoTrainer, "DINO (Being-M0.7 latent visual tokens)"),
+    "reconstruction": _Spec("reconstruction", _reconstruction, _reconstruction.ReconstructionConfig,
+                            _reconstruction.ConvAutoencoder, _reconstruction.AutoencoderTrainer,
+                            "Wan 2.2 video VAE (FLOMO video + scene-flow latents)"),
+    "geometry": _Spec("geometry", _geometry, _geometry.GeometryConfig, _geometry.GeometryEncoder,
+                      _geometry.GeometryTrainer, "VGGT-Omega register tokens (LaST geometry latents)"),
+}  # fmt: skip
+
+# (corpus config, held-out seeds) per preset
+CORPUS_PRESETS: dict[str, tuple[FrameCorpusConfig, tuple[int, ...]]] = {
+    # 12 seeds (= 12 colour / texture / lighting draws) x 6 tasks, 60 steps each; 10, 11 held out
+    "cpu": (
+        FrameCorpusConfig(seeds=tuple(range(12)), max_steps=60, stride=3, flow_every=30),
+        (10, 11),
+    ),
+    "paper": (
+        FrameCorpusConfig(
+            tasks=(
+                "MovePick",
+                "PickMovePlace",
+                "MovePickMovePlace",
+                "BoxStowing",
+                "BoxTransport",
+                "ObjectSorting",
+                "PutInBowl",
+                "CloseCabinet",
+                "PushToMark",
+            ),
+            seeds=tuple(range(40)),
+            randomize=("position", "object", "background", "camera", "distractors"),
+            image_size=256,
+            max_steps=900,
+            stride=2,
+            flow_every=32,
+        ),  # fmt: skip
+        (38, 39),
+    ),
+    "test": (
+        FrameCorpusConfig(tasks=("PutInBowl",), seeds=(0, 1), image_size=32, max_steps=6, stride=3),
+        (1,),
+    ),
+}
+
+ENV_WEIGHTS = {name: f"WAMLAB_{name.upper()}_WEIGHTS" for name in ENCODERS}
+
+
+class EncoderNotTrainedError(FileNotFoundError):
+    """No cached checkpoint for this encoder / preset / config (and training was not allowed)."""
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train_encoder` returns: the frozen encoder, its checkpoint and the run's info."""
+
+    encoder: nn.Module
+    path: Path
+    info: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- configs and keys
+
+
+def _spec(name: str) -> _Spec:
+    if name not in ENCODERS:
+        raise ValueError(f"unknown encoder {name!r}; known: {sorted(ENCODERS)}")
+    return ENCODERS[name]
+
+
+def encoder_config(name: str, preset: str = "cpu", overrides: dict | None = None):
+    """The preset's config dataclass with ``overrides`` (field -> value) applied."""
+    spec = _spec(name)
+    presets = spec.module.PRESETS
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r} for {name}; known: {sorted(presets)}")
+    cfg = presets[preset]
+    if overrides:
+        fields = {f.name for f in dataclasses.fields(cfg)}
+        bad = sorted(set(overrides) - fields)
+        if bad:
+            raise ValueError(f"{name}: unknown config fields {bad}; known: {sorted(fields)}")
+        cfg = dataclasses.replace(cfg, **overrides)
+    return cfg
+
+
+def _corpus_id(
+    preset: str, corpus: FrameCorpus | FrameCorpusConfig | None
+) -> tuple[str, tuple[int, ...]]:
+    cfg, holdout = CORPUS_PRESETS.get(preset, CORPUS_PRESETS["cpu"])
+    if corpus is None:
+        return corpus_key(cfg), holdout
+    if isinstance(corpus, FrameCorpusConfig):
+        return corpus_key(corpus), tuple(
+            s for s in holdout if s in corpus.seeds and len(corpus.seeds) > 1
+        )
+    if isinstance(corpus, FrameCorpus):
+        seeds = set(corpus.seed.tolist())
+        return corpus.key, tuple(s for s in holdout if s in seeds and len(seeds) > 1)
+    raise TypeError(
+        f"corpus must be a FrameCorpus, a FrameCorpusConfig or None, got {type(corpus).__name__}"
+    )
+
+
+def cache_key(
+    name: str,
+    preset: str = "cpu",
+    overrides: dict | None = None,
+    corpus: FrameCorpus | FrameCorpusConfig | None = None,
+) -> str:
+    """Cache key of an encoder checkpoint (see the module docstring); collects nothing."""
+    import wamlab
+
+    spec = _spec(name)
+    cfg = encoder_config(name, preset, overrides)
+    cid, holdout = _corpus_id(preset, corpus)
+    payload = {
+        "name": name, "config": dataclasses.asdict(cfg), "corpus": cid, "holdout": list(holdout),
+        "encoder_version": spec.module.VERSION, "registry": REGISTRY_VERSION, "wamlab": wamlab.__version__,
+    }  # fmt: skip
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[
+        :16
+    ]
+
+
+def checkpoint_path(
+    name: str,
+    preset: str = "cpu",
+    overrides: dict | None = None,
+    corpus: FrameCorpus | FrameCorpusConfig | None = None,
+) -> Path:
+    """``<cache dir>/encoders/<name>/<preset>-<key>`` (a checkpoint directory)."""
+    from wamlab.sim.assets import cache_dir
+
+    return (
+        cache_dir() / "encoders" / name / f"{preset}-{cache_key(name, preset, overrides, corpus)}"
+    )
+
+
+def _partial_path(path: Path) -> Path:
+    return path.with_name(path.name + ".partial")
+
+
+# ----------------------------------------------------------------------------- freezing and loading
+
+
+def freeze(module: nn.Module) -> nn.Module:
+    """Eval mode and ``requires_grad_(False)`` on every parameter; returns ``module``."""
+    module.eval()
+    module.requires_grad_(False)
+    return module
+
+
+def _config_from_dict(cls: type, d: dict):
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+    return cls(**kw)
+
+
+def load_encoder_checkpoint(
+    path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> nn.Module:
+    """Rebuild a stand-in encoder from a checkpoint folder written by :func:`train_encoder`
+    (frozen). ``CheckpointNotFoundError`` / ``CorruptFileError`` from ``wamlab.io``."""
+    from wamlab.io import load_checkpoint
+
+    tensors, config, _extra = load_checkpoint(path, device=device)
+    spec = _spec(config.get("encoder", ""))
+    cfg = _config_from_dict(spec.config_cls, config["config"])
+    model = spec.model_cls(cfg).to(device)
+    model.load_state_dict(tensors)
+    return freeze(model)
+
+
+def _is_wamlab_checkpoint(path: Path) -> bool:
+    cfg = path / "config.json"
+    if not cfg.is_file():
+        return False
+    try:
+        return "encoder" in json.loads(cfg.read_text()) and (path / "model.safetensors").is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def _hf_dinov2_loader(path: Path, device) -> nn.Module | None:
+    """Built-in ``semantic`` loader: a local Hugging Face DINOv2 folder."""
+    cfg = path / "config.json"
+    if not (path.is_dir() and cfg.is_file()):
+        return None
+    try:
+        model_type = json.loads(cfg.read_text()).get("model_type", "")
+    except (OSError, ValueError):
+        return None
+    if not str(model_type).startswith("dinov2"):
+        return None
+    return _semantic.HFDinoV2Encoder.from_local(path).to(device)
+
+
+_LOADERS: dict[str, list[Callable]] = {name: [] for name in ENCODERS}
+_LOADERS["semantic"].append(_hf_dinov2_loader)
+
+
+def register_weights_loader(
+    name: str, loader: Callable[[Path, str | torch.device], nn.Module | None]
+) -> None:
+    """Add ``loader(path, device) -> module | None`` for encoder ``name`` (tried before the
+    ones registered earlier; ``None`` = "not mine"). The module must have the interface of
+    that encoder (see the module docstring); it is frozen after loading."""
+    _spec(name)
+    if not callable(loader):
+        raise TypeError("loader must be callable (path, device) -> nn.Module | None")
+    _LOADERS[name].insert(0, loader)
+
+
+def load_weights(
+    name: str, path: str | os.PathLike, device: str | torch.device = "cpu"
+) -> nn.Module:
+    """Load user-supplied weights for ``name`` from a local ``path`` (frozen); never downloads."""
+    _spec(name)
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise FileNotFoundError(f"{name} weights not found at {p} (wamlab never downloads weights)")
+    if p.is_dir() and _is_wamlab_checkpoint(p):
+        return load_encoder_checkpoint(p, device)
+    for loader in _LOADERS[name]:
+        module = loader(p, device)
+        if module is not None:
+            return freeze(module)
+    raise ValueError(
+        f"no loader recognises {p} as {name} weights: pass a wamlab encoder checkpoint or register "
+        f"one with wamlab.encoders.registry.register_weights_loader({name!r}, loader)"
+    )
+
+
+# ----------------------------------------------------------------------------- training
+
+
+def _default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def _resolve_corpus(preset: str, corpus, progress: bool) -> FrameCorpus:
+    if corpus is None:
+        corpus = CORPUS_PRESETS.get(preset, CORPUS_PRESETS["cpu"])[0]
+    if isinstance(corpus, FrameCorpusConfig):
+        return collect_frames(corpus, progress=progress)
+    if isinstance(corpus, FrameCorpus):
+        return corpus
+    raise TypeError(
+        f"corpus must be a FrameCorpus, a FrameCorpusConfig or None, got {type(corpus).__name__}"
+    )
+
+
+def _mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
+    keys = rows[0].keys() if rows else ()
+    return {k: sum(r[k] for r in rows) / len(rows) for k in keys}
+
+
+def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
+    from wamlab.io import save_checkpoint
+
+    buf = io.BytesIO()
+    torch.save(trainer.state_dict(), buf)
+    save_checkpoint(_partial_path(path), trainer.encoder.state_dict(), config_dict, extra,
+                    extra_files={"trainer.pt": buf.getvalue()})  # fmt: skip
+
+
+def _load_partial(path: Path, trainer) -> dict | None:
+    from wamlab.io import load_checkpoint
+
+    part = _partial_path(path)
+    if not (part / "trainer.pt").is_file():
+        return None
+    try:
+        _, _, extra = load_checkpoint(part)
+        state = torch.load(part / "trainer.pt", map_location=trainer.device, weights_only=True)
+        trainer.load_state_dict(state)
+    except Exception as exc:  # an unreadable partial checkpoint only costs a restart
+        print(
+            f"[wamlab.encoders] ignoring unreadable partial checkpoint {part}: {exc}",
+            file=sys.stderr,
+        )
+        return None
+    return extra
+
+
+def train_encoder(
+    name: str,
+    preset: str = "cpu",
+    *,
+    steps: int | None = None,
+    overrides: dict | None = None,
+    corpus: FrameCorpus | FrameCorpusConfig | None = None,
+    resume: bool = True,
+    force: bool = False,
+    progress: bool = True,
+    device: str | torch.device | None = None,
+    checkpoint_every: int = 100,
+    log_every: int = 10,
+) -> TrainResult:
+    """Train encoder ``name`` with ``preset`` (see the module docstring) and cache it.
+
+    Args:
+        steps: optimiser steps (overrides the preset's ``steps``; part of the cache key).
+        overrides: config fields to change (part of the cache key).
+        corpus: a ``FrameCorpus``, a ``FrameCorpusConfig`` to collect, or None for the
+            preset's corpus (``CORPUS_PRESETS``).
+        resume: continue from a partial checkpoint of the same key if there is one.
+        force: retrain even if a final checkpoint exists (else it is loaded and returned).
+        device: default CUDA if available, else CPU.
+        checkpoint_every: steps between partial checkpoints (0: none).
+        log_every: steps averaged into one entry of the saved loss history.
+    """
+    spec = _spec(name)
+    overrides = dict(overrides or {})
+    if steps is not None:
+        overrides["steps"] = int(steps)
+    cfg = encoder_config(name, preset, overrides)
+    path = checkpoint_path(name, preset, overrides, corpus)
+    if (path / "model.safetensors").is_file() and not force:
+        from wamlab.io import load_checkpoint
+
+        _, _, extra = load_checkpoint(path)
+        return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
+
+    device = device or _default_device()
+    corpus_obj = _resolve_corpus(preset, corpus, progress)
+    _, holdout = _corpus_id(preset, corpus_obj if corpus is not None else None)
+    train_c, eval_c = corpus_obj.split_by_seed(holdout) if holdout else (corpus_obj, None)
+    if len(train_c) == 0:
+        raise ValueError(f"{name}: no training frames left after holding out seeds {holdout}")
+    trainer = spec.trainer_cls(cfg, device)
+    data = trainer.prepare(train_c, cfg)
+    eval_data = trainer.prepare(eval_c, cfg) if eval_c is not None and len(eval_c) else None
+    config_dict = {"encoder": name, "preset": preset, "config": dataclasses.asdict(cfg),
+                   "key": path.name, "stands_in_for": spec.stands_in_for}  # fmt: skip
+
+    start, history, prev_wall = 0, [], 0.0
+    if resume:
+        extra = _load_partial(path, trainer)
+        if extra is not None:
+            start, history, prev_wall = (
+                int(extra["step"]),
+                list(extra.get("history", [])),
+                float(extra.get("wall_s", 0.0)),
+            )
+    elif _partial_path(path).exists():
+        shutil.rmtree(_partial_path(path), ignore_errors=True)
+
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    window: list[dict[str, float]] = []
+    recent: list[dict[str, float]] = []
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"{name}/{preset}",
+               disable=not progress, dynamic_ncols=True)  # fmt: skip
+    for step in bar:
+        m = trainer.train_step(data, step)
+        window.append(m)
+        recent = (recent + [m])[-50:]
+        if len(window) >= log_every or step + 1 == cfg.steps:
+            history.append({"step": step + 1, **_mean_metrics(window)})
+            window = []
+            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}")
+        if checkpoint_every and (step + 1) % checkpoint_every == 0 and step + 1 < cfg.steps:
+            _save_partial(path, trainer, config_dict, {
+                "step": step + 1, "history": history, "wall_s": prev_wall + time.perf_counter() - t0,
+            })  # fmt: skip
+    bar.close()
+    train_wall = prev_wall + time.perf_counter() - t0
+    final = trainer.finalize(data, eval_data)
+    extra = {
+        "steps": cfg.steps, "wall_s": train_wall, "resumed_from": start, "device": str(device),
+        "final_train": _mean_metrics(recent) if recent else {}, "final": final, "history": history,
+        "corpus": corpus_obj.key, "train_frames": len(train_c),
+        "eval_frames": 0 if eval_c is None else len(eval_c), "holdout_seeds": list(holdout),
+    }  # fmt: skip
+    from wamlab.io import save_checkpoint
+
+    save_checkpoint(path, trainer.encoder.state_dict(), config_dict, extra)
+    shutil.rmtree(_partial_path(path), ignore_errors=True)
+    return TrainResult(freeze(trainer.encoder), path, extra)
+
+
+# ----------------------------------------------------------------------------- get
+
+
+def get_encoder(
+    name: str,
+    preset: str = "cpu",
+    train_if_missing: bool = True,
+    *,
+    weights: str | os.PathLike | None = None,
+    overrides: dict | None = None,
+    corpus: FrameCorpus | FrameCorpusConfig | None = None,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+) -> nn.Module:
+    """The frozen encoder ``name`` (eval mode, no gradients); see the module docstring.
+
+    Order: ``weights`` (or ``$WAMLAB_<NAME>_WEIGHTS``) if given; else the cached
+    checkpoint of (preset, overrides, corpus); else train it (``train_if_missing``) or
+    raise :class:`EncoderNotTrainedError`.
+    """
+    _spec(name)
+    weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
+    if weights:
+        return load_weights(name, weights, device)
+    path = checkpoint_path(name, preset, overrides, corpus)
+    if not (path / "model.safetensors").is_file():
+        if not train_if_missing:
+            raise EncoderNotTrainedError(
+                f"no cached {name} encoder for preset {preset!r} at {path}; train it with "
+                f"`python -m wamlab.encoders.registry train {name} --preset {preset}` or call "
+                f"get_encoder(..., train_if_missing=True)"
+            )
+        train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
+    return load_encoder_checkpoint(path, device)
+
+
+def encoder_info(
+    name: str, preset: str = "cpu", overrides: dict | None = None, corpus=None
+) -> dict:
+    """Key, checkpoint path, whether it is trained (and its saved info) -- collects nothing."""
+    path = checkpoint_path(name, preset, overrides, corpus)
+    out = {"name": name, "preset": preset, "key": cache_key(name, preset, overrides, corpus),
+           "path": str(path), "trained": (path / "model.safetensors").is_file(),
+           "partial": _partial_path(path).exists(), "stands_in_for": _spec(name).stands_in_for}  # fmt: skip
+    if out["trained"]:
+        from wamlab.io import load_checkpoint
+
+        _, _, extra = load_checkpoint(path)
+        out.update(
+            {
+                k: extra.get(k)
+                for k in ("steps", "wall_s", "final_train", "final", "train_frames", "eval_frames")
+            }
+        )
+    return out
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m wamlab.encoders.registry", description=__doc__.split("\n")[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    names = [*ENCODERS, "all"]
+    p_train = sub.add_parser("train", help="train (or resume) an encoder and cache it")
+    p_train.add_argument("name", choices=names)
+    p_train.add_argument("--preset", default="cpu")
+    p_train.add_argument("--steps", type=int, default=None)
+    p_train.add_argument("--no-resume", action="store_true", help="discard a partial checkpoint")
+    p_train.add_argument("--force", action="store_true", help="retrain even if cached")
+    p_train.add_argument("--device", default=None)
+    p_train.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p_train.add_argument("--checkpoint-every", type=int, default=100)
+    p_info = sub.add_parser("info", help="show the cache key, path and saved metrics")
+    p_info.add_argument("name", choices=names)
+    p_info.add_argument("--preset", default="cpu")
+    p_collect = sub.add_parser("collect", help="collect (or load) the preset's frame corpus")
+    p_collect.add_argument("--preset", default="cpu")
+    args = parser.parse_args(argv)
+
+    if args.command == "collect":
+        cfg = CORPUS_PRESETS[args.preset][0]
+        t0 = time.perf_counter()
+        c = collect_frames(cfg, progress=True)
+        print(json.dumps({"path": str(_frames.corpus_path(cfg)), "frames": len(c), "flow_frames": c.num_flow,
+                          "wall_s": round(time.perf_counter() - t0, 1)}, indent=2))  # fmt: skip
+        return 0
+    todo = list(ENCODERS) if args.name == "all" else [args.name]
+    if args.command == "info":
+        for n in todo:
+            print(json.dumps(encoder_info(n, args.preset), indent=2, default=str))
+        return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for n in todo:
+        res = train_encoder(n, args.preset, steps=args.steps, resume=not args.no_resume, force=args.force,
+                            device=args.device, checkpoint_every=args.checkpoint_every)  # fmt: skip
+        summary = {k: res.info.get(k) for k in ("steps", "wall_s", "resumed_from", "final_train", "final",
+                                                  "train_frames", "eval_frames")}  # fmt: skip
+        print(json.dumps({"name": n, "path": str(res.path), **summary}, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
