@@ -31,14 +31,17 @@ error's neighbouring differences; total = ``dense_weight`` x dense + ``register_
 x register.
 
 **Outputs**: ``GeometryEncoder(images [..., 3, H, W]) -> registers [..., R, D]`` (uint8
-or float in [0, 1], resized to ``image_size``), ``predict_depth(images, source="dense" |
-"registers") -> [..., S, S]`` metres, ``point_map(images, K, source) -> [..., S, S, 3]``
-camera-frame (OpenCV) 3-D points from
-the predicted depth and intrinsics ``K [3, 3]`` (``wamlab.sim.camera`` conventions; K of
-the wrist cameras from the corpus is stored as buffer ``default_K``). cpu preset: R = 16,
-D = 96; paper preset: R = 16, D = 384. Frames are encoded independently (VGGT-Omega fuses the F future frames of a
-sequence jointly); encode ``[B, F, 3, H, W]`` and get ``[B, F, R, D]``, then flatten to
-LaST's ``R * F`` tokens per arm.
+or float in [0, 1], resized to ``image_size``); ``predict_depth(images, source="dense" |
+"registers") -> [..., S, S]`` metres; ``point_map(images, K, source) -> [..., S, S, 3]``
+camera-frame (OpenCV) 3-D points from the predicted depth and intrinsics ``K [3, 3]``
+(``wamlab.sim.camera`` conventions; the wrist cameras' K from the corpus is stored as
+buffer ``default_K``). cpu preset: R = 16, D = 96; paper preset: R = 16, D = 384.
+Frames are encoded independently (VGGT-Omega fuses the F future frames of a sequence
+jointly): encode ``[B, F, 3, H, W]`` to get ``[B, F, R, D]``, then flatten to LaST's
+``R * F`` tokens per arm.
+
+At the cpu scale the register path is clearly weaker than the dense head (see the
+``eval_*_registers`` metrics that ``GeometryTrainer.finalize`` saves with the checkpoint).
 
 **Plugging in the real VGGT-Omega**: ``wamlab.encoders.registry.register_weights_loader(
 "geometry", loader)`` with ``loader(path, device) -> module`` whose ``forward(images)``
