@@ -38,15 +38,13 @@ from torch import Tensor, nn
 from wamlab import keys
 from wamlab.models.baselines.config import DiffusionConfig
 from wamlab.models.baselines.flow_dit import (
-    action_target,
-    batch_size,
-    fill_padded_actions,
+    FlowChunkPolicy,
     obs_history,
 )
 from wamlab.nn.embed import TimestepEmbedder
-from wamlab.nn.flow import FlowMatching, flow_loss
+from wamlab.nn.flow import FlowMatching
 from wamlab.nn.vision import ConvEncoder, camera_encoders
-from wamlab.policy import Policy, register_policy
+from wamlab.policy import register_policy
 
 __all__ = ["ConditionalUnet1D", "DiffusionPolicy", "FiLMResidualBlock"]
 
@@ -145,7 +143,7 @@ class ConditionalUnet1D(nn.Module):
 
 
 @register_policy("diffusion")
-class DiffusionPolicy(Policy):
+class DiffusionPolicy(FlowChunkPolicy):
     """Diffusion-Policy U-Net over the action chunk, trained and sampled by flow matching."""
 
     config_class = DiffusionConfig
@@ -187,23 +185,4 @@ class DiffusionPolicy(Policy):
     def velocity(self, x: Tensor, tau: Tensor, cond: Tensor) -> Tensor:
         """``u_hat = eps - x0`` at ``(x_tau, tau)`` given the global condition."""
         return self.unet(x, tau, cond)
-
-    def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        self.check_batch(batch, training=True)
-        target, pad = action_target(batch, self.config, self._device(), "diffusion")
-        cond = self.encode_observation(batch)
-        x_tau, tau, _, u = self.flow.noisy(fill_padded_actions(target, pad))
-        loss = flow_loss(self.velocity(x_tau, tau, cond), u, None if pad is None else ~pad)
-        value = float(loss.detach())
-        return loss, {"loss": value, "flow": value}
-
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Mapping[str, Any], *, noise: Tensor | None = None,
-                             generator: torch.Generator | None = None) -> Tensor:
-        """Euler-integrate the flow from ``noise`` (default ``N(0, I)``) at tau = 1 to tau = 0."""
-        self.check_batch(obs, training=False)
-        cond = self.encode_observation(obs)
-        shape = (batch_size(obs, self.config), self.config.chunk_size, self.config.action_dim)
-        return self.flow.sample(lambda x, t: self.velocity(x, t, cond), shape, device=self._device(),
-                                dtype=torch.float32, generator=generator, noise=noise)
 

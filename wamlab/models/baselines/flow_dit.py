@@ -355,8 +355,37 @@ class FlowActionHead(nn.Module):
 # the policy
 
 
+class FlowChunkPolicy(Policy):
+    """The flow-matching action-chunk objective and sampler shared by the flow baselines.
+
+    Subclasses define ``encode_observation(obs)`` (any conditioning object) and
+    ``velocity(x_tau, tau, cond)``, and carry ``self.flow`` (a
+    :class:`wamlab.nn.flow.FlowMatching`). Training: masked velocity loss on the chunk,
+    padded actions forward-filled before noising. Inference: Euler from noise at tau = 1.
+    """
+
+    def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        self.check_batch(batch, training=True)
+        target, pad = action_target(batch, self.config, self._device(), self.name)
+        cond = self.encode_observation(batch)
+        x_tau, tau, _, u = self.flow.noisy(fill_padded_actions(target, pad))
+        loss = flow_loss(self.velocity(x_tau, tau, cond), u, None if pad is None else ~pad)
+        value = float(loss.detach())
+        return loss, {"loss": value, "flow": value}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: Mapping[str, Any], *, noise: Tensor | None = None,
+                             generator: torch.Generator | None = None) -> Tensor:
+        """Euler-integrate the flow from ``noise`` (default ``N(0, I)``) at tau = 1 to tau = 0."""
+        self.check_batch(obs, training=False)
+        cond = self.encode_observation(obs)
+        shape = (batch_size(obs, self.config), self.config.chunk_size, self.config.action_dim)
+        return self.flow.sample(lambda x, t: self.velocity(x, t, cond), shape, device=self._device(),
+                                dtype=torch.float32, generator=generator, noise=noise)
+
+
 @register_policy("flow_dit")
-class FlowDiTPolicy(Policy):
+class FlowDiTPolicy(FlowChunkPolicy):
     """GR00T-style flow-matching DiT action head over conv image tokens (+ text)."""
 
     config_class = FlowDiTConfig
@@ -423,23 +452,3 @@ class FlowDiTPolicy(Policy):
     def velocity(self, x: Tensor, tau: Tensor, ctx: Mapping[str, Tensor | None]) -> Tensor:
         """``u_hat = eps - x0`` estimated at ``(x_tau, tau)`` given the encoded observation."""
         return self.head(x, tau, **ctx)
-
-    def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
-        self.check_batch(batch, training=True)
-        target, pad = action_target(batch, self.config, self._device(), "flow_dit")
-        ctx = self.encode_observation(batch)
-        x0 = fill_padded_actions(target, pad)
-        x_tau, tau, _, u = self.flow.noisy(x0)
-        loss = flow_loss(self.velocity(x_tau, tau, ctx), u, None if pad is None else ~pad)
-        value = float(loss.detach())
-        return loss, {"loss": value, "flow": value}
-
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Mapping[str, Any], *, noise: Tensor | None = None,
-                             generator: torch.Generator | None = None) -> Tensor:
-        """Euler-integrate the flow from ``noise`` (default ``N(0, I)``) at tau = 1 to tau = 0."""
-        self.check_batch(obs, training=False)
-        ctx = self.encode_observation(obs)
-        shape = (batch_size(obs, self.config), self.config.chunk_size, self.config.action_dim)
-        return self.flow.sample(lambda x, t: self.velocity(x, t, ctx), shape, device=self._device(),
-                                dtype=torch.float32, generator=generator, noise=noise)
