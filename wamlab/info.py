@@ -30,10 +30,3 @@ def environment_report() -> dict[str, str]:
     except ImportError as exc:  # pragma: no cover - mujoco is a hard dependency
         report["mujoco"] = f"not importable ({exc})"
     return report
-
-
-def default_device() -> str:
-    """``"cuda"`` when a GPU is visible, else ``"cpu"`` (every model runs on both)."""
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"

@@ -102,6 +102,7 @@ from wamlab.encoders import geometry as _geometry
 from wamlab.encoders import reconstruction as _reconstruction
 from wamlab.encoders import semantic as _semantic
 from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames, corpus_key
+from wamlab.policy import resolve_device
 
 __all__ = [
     "CORPUS_PRESETS",
@@ -372,10 +373,6 @@ def load_weights(
 # ----------------------------------------------------------------------------- training
 
 
-def _default_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
 def _resolve_corpus(preset: str, corpus, progress: bool) -> FrameCorpus:
     if corpus is None:
         corpus = CORPUS_PRESETS.get(preset, CORPUS_PRESETS["cpu"])[0]
@@ -460,7 +457,7 @@ def train_encoder(
         _, _, extra = load_checkpoint(path)
         return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
 
-    device = device or _default_device()
+    device = device or str(resolve_device(None))
     corpus_obj = _resolve_corpus(preset, corpus, progress)
     _, holdout = _corpus_id(preset, corpus_obj if corpus is not None else None)
     train_c, eval_c = corpus_obj.split_by_seed(holdout) if holdout else (corpus_obj, None)
