@@ -46,18 +46,18 @@ def test_figures_runs_notebooks_reports_missing_and_names_failing_cell(tmp_path)
     nbformat.write(_notebook([
         "from wamlab.viz.save import save_numbers\nsave_numbers({'quick': QUICK, 'seed': SEED}, 'params', FIGURE_DIR)"
     ]), nb_dir / "00_tour.ipynb")
-    nbformat.write(_notebook(["x = 1", "raise RuntimeError('boom in cell')"]), nb_dir / "10_being_m07.ipynb")
+    nbformat.write(_notebook(["x = 1", "raise RuntimeError('boom in cell')"]), nb_dir / "06_being_latent_wam.ipynb")
     rc = figures.run(quick=True, seed=7, notebooks_dir=nb_dir, figures_dir=out)
     assert rc == 1  # one notebook failed
     summary = json.loads((out / "_quick" / "index.json").read_text())
     by_name = {r["name"]: r for r in summary["notebooks"]}
     assert by_name["00_tour"]["status"] == "ok"
     assert json.loads((out / "_quick" / "00_tour" / "params.json").read_text()) == {"quick": True, "seed": 7}
-    failed = by_name["10_being_m07"]
+    failed = by_name["06_being_latent_wam"]
     assert failed["status"] == "failed"
-    assert "10_being_m07.ipynb" in failed["error"] and "boom in cell" in failed["error"]
+    assert "06_being_latent_wam.ipynb" in failed["error"] and "boom in cell" in failed["error"]
     assert "cell" in failed["error"]
-    assert set(summary["missing_studies"]) == set(figures.EXPECTED_STUDIES) - {"00_tour", "10_being_m07"}
+    assert set(summary["missing_studies"]) == set(figures.EXPECTED_STUDIES) - {"00_tour", "06_being_latent_wam"}
     assert not (out / "00_tour").exists()  # quick runs never touch the full-budget folder
 
 

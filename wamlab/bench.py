@@ -20,7 +20,17 @@ SuiteFn = Callable[[bool], dict[str, Any]]
 SUITES: dict[str, SuiteFn] = {}
 
 # Modules that define suites; imported lazily so `wamlab --help` stays fast.
-_SUITE_MODULES = {"nn": "wamlab.bench", "data": "wamlab.data.bench", "sim": "wamlab.sim.bench", "train": "wamlab.train_bench"}
+_SUITE_MODULES = {
+    "nn": "wamlab.bench",
+    "data": "wamlab.data.bench",
+    "sim": "wamlab.sim.bench",
+    "train": "wamlab.train_bench",
+    "being": "wamlab.models.being.bench",
+    "flomo": "wamlab.models.flomo.bench",
+    "mimo": "wamlab.models.mimo.bench",
+    "last": "wamlab.models.last.bench",
+    "rise": "wamlab.models.rise.bench",
+}
 
 
 def suite(name: str) -> Callable[[SuiteFn], SuiteFn]:

@@ -22,12 +22,12 @@ from wamlab.io import save_json
 # Study notebooks the project is committed to (stem prefix -> what it reproduces).
 EXPECTED_STUDIES: dict[str, str] = {
     "00_tour": "foundations: flow matching with the shared core (DESIGN.md contracts)",
-    "10_being_m07": "Being-M0.7 latent WAM: prior + action expert, cached-prior inference",
-    "20_flomo_attention_share": "FLOMO Fig. 5: attention share by layer",
-    "21_flomo_id_scaling": "FLOMO Fig. 4: inverse-dynamics data scaling",
-    "30_mimo_alpha_k": "MIMO Fig. 7: alpha/k sensitivity heatmap",
-    "40_last_ridge_probe": "LaST 1.0 Table III: ridge probes of latent geometry",
-    "50_rise_gating": "RISE Fig. 7: gating-weight transition traces",
+    "01_attention_share": "FLOMO Fig. 5: action-query attention share by layer",
+    "02_ridge_probes": "LaST 1.0 Table III/IV: ridge probes of predicted latent geometry",
+    "03_inverse_dynamics_scaling": "FLOMO Fig. 4: inverse-dynamics data scaling, flow vs RGB",
+    "04_alpha_k_sensitivity": "MIMO Fig. 7 / Tables I, III: alpha/k sensitivity heatmap",
+    "05_gating_transitions": "RISE Fig. 7 / Table I: gating-weight traces and transitions",
+    "06_being_latent_wam": "Being-M0.7 Table 1: latent WAM, cached-prior inference",
 }
 
 

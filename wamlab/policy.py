@@ -459,6 +459,11 @@ _POLICY_MODULES: dict[str, str] = {
     "diffusion": "wamlab.models.baselines.diffusion",
     "flow_dit": "wamlab.models.baselines.flow_dit",
     "bet": "wamlab.models.baselines.bet",
+    "being": "wamlab.models.being.model",
+    "flomo": "wamlab.models.flomo.model",
+    "mimo": "wamlab.models.mimo.model",
+    "last": "wamlab.models.last.model",
+    "rise": "wamlab.models.rise.model",
 }
 
 

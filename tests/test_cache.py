@@ -1,0 +1,84 @@
+"""wamlab.cache: keys, hits/misses, resumable partial builds, fresh rebuilds."""
+
+import json
+
+import pytest
+
+from wamlab import cache
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "c"))
+    monkeypatch.delenv("WAMLAB_FRESH", raising=False)
+    cache.STATS.reset()
+
+
+def test_key_depends_on_config_and_code_not_order():
+    a = cache.artifact_key("x", {"a": 1, "b": [1, 2]}, code=["wamlab.io"])
+    assert a == cache.artifact_key("x", {"b": [1, 2], "a": 1}, code=["wamlab.io"])
+    assert a != cache.artifact_key("x", {"a": 2, "b": [1, 2]}, code=["wamlab.io"])
+    assert a != cache.artifact_key("x", {"a": 1.5, "b": [1, 2]}, code=["wamlab.io"])
+    assert a != cache.artifact_key("y", {"a": 1, "b": [1, 2]}, code=["wamlab.io"])
+    assert a != cache.artifact_key("x", {"a": 1, "b": [1, 2]}, code=["wamlab.keys"])
+
+
+def test_code_version_changes_with_source(tmp_path, monkeypatch):
+    pkg = tmp_path / "src" / "fakepkg_cache"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "src"))
+    v1 = cache.code_version(["fakepkg_cache"])
+    (pkg / "mod.py").write_text("Y = 2\n")
+    assert cache.code_version(["fakepkg_cache"]) != v1
+
+
+def test_hit_miss_and_result():
+    calls = []
+
+    def build(work):
+        calls.append(work)
+        (work / "f.txt").write_text("hello")
+        return {"n": 3}
+
+    p1 = cache.cached("unit/thing", {"k": 1}, build)
+    p2 = cache.cached("unit/thing", {"k": 1}, build)
+    assert p1 == p2 and len(calls) == 1
+    assert (p1 / "f.txt").read_text() == "hello"
+    assert cache.manifest(p1)["result"] == {"n": 3}
+    assert len(cache.STATS.hits) == 1 and len(cache.STATS.misses) == 1
+    assert "1 hit(s), 1 miss(es)" in cache.report()
+
+
+def test_interrupted_build_leaves_no_artifact_and_resumes():
+    def crash(work):
+        (work / "step1").write_text("done")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cache.cached("unit/r", {"k": 1}, crash)
+    assert not cache.is_cached("unit/r", {"k": 1})
+
+    def resume(work):
+        assert (work / "step1").read_text() == "done"  # the partial work is still there
+        (work / "step2").write_text("done")
+
+    p = cache.cached("unit/r", {"k": 1}, resume)
+    assert (p / "step1").exists() and (p / "step2").exists()
+
+
+def test_fresh_rebuilds(monkeypatch):
+    n = []
+    cache.cached_json("unit/j", {"k": 1}, lambda: n.append(1) or len(n))
+    monkeypatch.setenv("WAMLAB_FRESH", "1")
+    assert cache.cached_json("unit/j", {"k": 1}, lambda: n.append(1) or len(n)) == 2
+    monkeypatch.delenv("WAMLAB_FRESH")
+    assert cache.cached_json("unit/j", {"k": 1}, lambda: 99) == 2
+
+
+def test_bad_kind_and_config():
+    with pytest.raises(ValueError, match="kind"):
+        cache.cached("../evil", {}, lambda w: None)
+    with pytest.raises(TypeError, match="cannot hash"):
+        cache.artifact_key("x", {"f": object()})
+    assert json.loads(cache.config_json({"b": 1, "a": (1, 2)})) == {"a": [1, 2], "b": 1}

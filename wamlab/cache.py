@@ -1,0 +1,247 @@
+"""Artifact cache: datasets, checkpoints and study results keyed by config + code version.
+
+One home for "build it once, reuse it on the next ``make figures``":
+
+* :func:`artifact_key` -- the first 16 hex digits of SHA-256 over ``kind``, the
+  canonical JSON of ``config`` and the *code version*: a hash of the source files of
+  the modules named in ``code`` (plus ``wamlab.__version__``). Editing one of those
+  modules, or changing the config, gives a new key; editing an unrelated module does not.
+* :func:`cached` -- ``cached(kind, config, build, code=[...]) -> Path``. If
+  ``<cache>/artifacts/<kind>/<key>/`` holds a finished artifact (``_artifact.json``
+  written last) it is returned (a *hit*). Otherwise ``build(work_dir)`` is called with
+  the persistent folder ``<key>.partial/`` -- a builder that checkpoints into it (e.g.
+  ``wamlab.train.train`` with ``out_dir=work_dir``, or ``collect``) resumes after an
+  interruption -- then the manifest is written and the folder renamed atomically to
+  ``<key>/`` (a *miss*). Nothing half-built is ever returned.
+* :func:`cached_dataset` -- a collected dataset (``wamlab.data.collect``) for a
+  :class:`~wamlab.data.collect.CollectConfig`, keyed by its settings and the sim/data code.
+* :func:`cached_json` -- a small JSON-serialisable result (e.g. one cell of a sweep).
+* Fresh mode: ``WAMLAB_FRESH=1`` (``wamlab figures --fresh``) or ``fresh=True`` rebuilds
+  instead of reusing (the old artifact is replaced only once the new one is complete).
+* :data:`STATS` records every hit and miss of this process; :func:`report` formats them
+  (study notebooks print it beside their wall time).
+
+The cache root is ``$WAMLAB_CACHE`` or ``~/.cache/wamlab`` (``wamlab.sim.assets.cache_dir``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import asdict, dataclass, field, is_dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from wamlab.io import atomic_write
+
+MANIFEST = "_artifact.json"
+
+
+def cache_root() -> Path:
+    """``$WAMLAB_CACHE`` or ``~/.cache/wamlab``."""
+    from wamlab.sim.assets import cache_dir
+
+    return cache_dir()
+
+
+def fresh_mode() -> bool:
+    """Whether ``WAMLAB_FRESH`` asks to rebuild artifacts instead of reusing them."""
+    return os.environ.get("WAMLAB_FRESH", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _canonical(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return _canonical(asdict(obj))
+    if isinstance(obj, Mapping):
+        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(obj, (list, tuple)):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and obj == int(obj) and abs(obj) < 2**53:
+        return obj  # keep floats as floats: 1.0 and 1 are different configs on purpose
+    if hasattr(obj, "item") and callable(obj.item):  # numpy / torch scalars
+        return _canonical(obj.item())
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    raise TypeError(f"cache config: cannot hash value of type {type(obj).__name__}: {obj!r}")
+
+
+def config_json(config: Any) -> str:
+    """Canonical JSON of ``config`` (dataclasses, mappings, sequences, scalars)."""
+    return json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+
+
+def _module_files(mod: ModuleType) -> list[Path]:
+    f = getattr(mod, "__file__", None)
+    if f is None:
+        raise ValueError(f"cache code: module {mod.__name__} has no source file")
+    p = Path(f)
+    if p.name == "__init__.py":  # a package: every .py below it
+        return sorted(q for q in p.parent.rglob("*.py") if "__pycache__" not in q.parts)
+    return [p]
+
+
+def code_version(code: Iterable[str | ModuleType] = ()) -> str:
+    """SHA-256 (16 hex) of the source of the named modules/packages and wamlab's version."""
+    import wamlab
+
+    h = hashlib.sha256(f"wamlab {wamlab.__version__}".encode())
+    mods = [importlib.import_module(m) if isinstance(m, str) else m for m in code]
+    for mod in sorted(mods, key=lambda m: m.__name__):
+        root = Path(mod.__file__).parent if Path(mod.__file__).name == "__init__.py" else None
+        for path in _module_files(mod):
+            rel = path.relative_to(root).as_posix() if root else path.name
+            h.update(f"\0{mod.__name__}:{rel}\0".encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def artifact_key(kind: str, config: Any, code: Iterable[str | ModuleType] = ()) -> str:
+    """Key of an artifact: hash of ``kind``, canonical ``config`` and :func:`code_version`."""
+    h = hashlib.sha256()
+    h.update(kind.encode())
+    h.update(b"\0" + config_json(config).encode())
+    h.update(b"\0" + code_version(code).encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class CacheStats:
+    hits: list[str] = field(default_factory=list)
+    misses: list[str] = field(default_factory=list)
+    build_s: float = 0.0
+
+    def reset(self) -> None:
+        self.hits.clear()
+        self.misses.clear()
+        self.build_s = 0.0
+
+
+STATS = CacheStats()
+
+
+def report() -> str:
+    """One line: cache hits and misses of this process, and the time spent building."""
+    return (f"cache: {len(STATS.hits)} hit(s), {len(STATS.misses)} miss(es) "
+            f"(built in {STATS.build_s:.1f} s)"
+            + (f"; hits: {', '.join(STATS.hits)}" if STATS.hits else "")
+            + (f"; built: {', '.join(STATS.misses)}" if STATS.misses else ""))
+
+
+def _check_kind(kind: str) -> None:
+    parts = kind.split("/")
+    if not kind or any(p in ("", ".", "..") or not all(c.isalnum() or c in "-_." for c in p)
+                       for p in parts):
+        raise ValueError(f"cache kind must be '/'-separated names of [A-Za-z0-9-_.], got {kind!r}")
+
+
+def artifact_path(kind: str, config: Any, code: Iterable[str | ModuleType] = ()) -> Path:
+    """Where the finished artifact of (kind, config, code) lives (it may not exist yet)."""
+    _check_kind(kind)
+    return cache_root() / "artifacts" / kind / artifact_key(kind, config, code)
+
+
+def is_cached(kind: str, config: Any, code: Iterable[str | ModuleType] = ()) -> bool:
+    return (artifact_path(kind, config, code) / MANIFEST).is_file()
+
+
+def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
+           code: Iterable[str | ModuleType] = (), fresh: bool | None = None) -> Path:
+    """The folder of the artifact (kind, config, code), built by ``build(work_dir)`` if needed.
+
+    ``build`` writes its files into ``work_dir`` (persistent across interruptions, so a
+    resumable builder continues where it stopped; call with ``fresh=True`` to start over).
+    Whatever ``build`` returns, if JSON-serialisable, is stored in the manifest under
+    ``"result"`` (read it back with :func:`manifest`).
+    """
+    code = list(code)
+    final = artifact_path(kind, config, code)
+    fresh = fresh_mode() if fresh is None else fresh
+    label = f"{kind}/{final.name}"
+    if not fresh and (final / MANIFEST).is_file():
+        STATS.hits.append(label)
+        return final
+    work = final.with_name(final.name + ".partial")
+    if fresh and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    result = build(work)
+    dt = time.perf_counter() - t0
+    meta = {"kind": kind, "key": final.name, "config": json.loads(config_json(config)),
+            "code_version": code_version(code), "code": sorted(
+                m if isinstance(m, str) else m.__name__ for m in code),
+            "build_s": dt, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    try:
+        json.dumps(result)
+        meta["result"] = result
+    except (TypeError, ValueError):
+        pass
+    with atomic_write(work / MANIFEST, "w") as f:
+        json.dump(meta, f, indent=2)
+    if final.exists():  # fresh rebuild: swap the old one out only now
+        old = final.with_name(final.name + ".old")
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+        os.replace(work, final)
+        shutil.rmtree(old)
+    else:
+        os.replace(work, final)
+    STATS.misses.append(label)
+    STATS.build_s += dt
+    return final
+
+
+def manifest(path: str | os.PathLike) -> dict[str, Any]:
+    """The manifest of a finished artifact folder (config, code version, build time, result)."""
+    p = Path(path) / MANIFEST
+    if not p.is_file():
+        raise FileNotFoundError(f"{path} is not a finished cache artifact (no {MANIFEST})")
+    return json.loads(p.read_text())
+
+
+def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
+                code: Iterable[str | ModuleType] = (), fresh: bool | None = None) -> Any:
+    """A JSON-serialisable result of ``compute()``, cached like :func:`cached`."""
+
+    def build(work: Path) -> None:
+        value = compute()
+        with atomic_write(work / "result.json", "w") as f:
+            json.dump(value, f)
+
+    path = cached(kind, config, build, code=code, fresh=fresh)
+    return json.loads((path / "result.json").read_text())
+
+
+DATA_CODE = ("wamlab.sim", "wamlab.data")
+
+
+def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
+                   fresh: bool | None = None) -> Path:
+    """A collected dataset for ``cfg`` (a :class:`wamlab.data.collect.CollectConfig`).
+
+    Keyed by all of ``cfg`` (episodes included) and the source of ``wamlab.sim`` and
+    ``wamlab.data``; built with ``wamlab.data.collect.collect`` into the artifact folder
+    (``<artifact>/data``), which resumes an interrupted collection.
+    """
+    from wamlab.data.collect import collect
+
+    def build(work: Path) -> dict[str, Any]:
+        res = collect(cfg, work / "data", workers=workers, progress=progress)
+        return {"episodes": int(getattr(res, "episodes", cfg.episodes))}
+
+    return cached(f"datasets/{cfg.task}-{cfg.embodiment}", cfg, build,
+                  code=DATA_CODE, fresh=fresh) / "data"
+
+
+__all__ = ["cache_root", "fresh_mode", "config_json", "code_version", "artifact_key",
+           "artifact_path", "is_cached", "cached", "manifest", "cached_json", "cached_dataset",
+           "STATS", "CacheStats", "report", "DATA_CODE", "MANIFEST"]
