@@ -82,3 +82,30 @@ def test_bad_kind_and_config():
     with pytest.raises(TypeError, match="cannot hash"):
         cache.artifact_key("x", {"f": object()})
     assert json.loads(cache.config_json({"b": 1, "a": (1, 2)})) == {"a": [1, 2], "b": 1}
+
+
+def _build_slowly(args):
+    import time as _t
+
+    from wamlab import cache as c
+
+    root, tag = args
+    import os
+    os.environ["WAMLAB_CACHE"] = root
+
+    def build(work):
+        (work / "log").open("a").write(tag + "\n")
+        _t.sleep(0.3)
+
+    return str(c.cached("unit/lock", {"k": 1}, build))
+
+
+def test_concurrent_requests_build_once(tmp_path):
+    from concurrent.futures import ProcessPoolExecutor
+
+    root = str(tmp_path / "c")
+    with ProcessPoolExecutor(2) as pool:
+        paths = list(pool.map(_build_slowly, [(root, "a"), (root, "b")]))
+    assert paths[0] == paths[1]
+    from pathlib import Path
+    assert len(Path(paths[0], "log").read_text().split()) == 1

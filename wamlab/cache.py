@@ -12,7 +12,9 @@ One home for "build it once, reuse it on the next ``make figures``":
   the persistent folder ``<key>.partial/`` -- a builder that checkpoints into it (e.g.
   ``wamlab.train.train`` with ``out_dir=work_dir``, or ``collect``) resumes after an
   interruption -- then the manifest is written and the folder renamed atomically to
-  ``<key>/`` (a *miss*). Nothing half-built is ever returned.
+  ``<key>/`` (a *miss*). Nothing half-built is ever returned. An exclusive file lock
+  (``<key>.lock``) makes concurrent processes asking for the same artifact wait for one
+  build instead of writing into the same folder.
 * :func:`cached_dataset` -- a collected dataset (``wamlab.data.collect``) for a
   :class:`~wamlab.data.collect.CollectConfig`, keyed by its settings and the sim/data code.
 * :func:`cached_json` -- a small JSON-serialisable result (e.g. one cell of a sweep).
@@ -26,6 +28,8 @@ The cache root is ``$WAMLAB_CACHE`` or ``~/.cache/wamlab`` (``wamlab.sim.assets.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import importlib
 import json
@@ -168,6 +172,29 @@ def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
     if not fresh and (final / MANIFEST).is_file():
         STATS.hits.append(label)
         return final
+    final.parent.mkdir(parents=True, exist_ok=True)
+    with _locked(final.with_name(final.name + ".lock")):
+        if not fresh and (final / MANIFEST).is_file():  # built by another process meanwhile
+            STATS.hits.append(label)
+            return final
+        dt = _build(kind, config, build, code, final, fresh)
+    STATS.misses.append(label)
+    STATS.build_s += dt
+    return final
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, final: Path,
+           fresh: bool) -> float:
     work = final.with_name(final.name + ".partial")
     if fresh and work.exists():
         shutil.rmtree(work)
@@ -195,9 +222,7 @@ def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
         shutil.rmtree(old)
     else:
         os.replace(work, final)
-    STATS.misses.append(label)
-    STATS.build_s += dt
-    return final
+    return dt
 
 
 def manifest(path: str | os.PathLike) -> dict[str, Any]:
