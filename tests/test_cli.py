@@ -87,7 +87,7 @@ def test_save_numbers_and_figure(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="plain file stem"):
         save_numbers({"x": 1}, "../escape", tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["line.png", "table.csv", "table.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figures.json", "line.png", "table.csv", "table.json"]
     import plotly.graph_objects as go
 
     (html,) = save_figure(go.Figure(go.Scatter(x=[0, 1], y=[1, 0])), "inter", tmp_path / "nb")

@@ -18,8 +18,10 @@ One home for "build it once, reuse it on the next ``make figures``":
 * :func:`cached_dataset` -- a collected dataset (``wamlab.data.collect``) for a
   :class:`~wamlab.data.collect.CollectConfig`, keyed by its settings and the sim/data code.
 * :func:`cached_json` -- a small JSON-serialisable result (e.g. one cell of a sweep).
-* Fresh mode: ``WAMLAB_FRESH=1`` (``wamlab figures --fresh``) or ``fresh=True`` rebuilds
-  instead of reusing (the old artifact is replaced only once the new one is complete).
+* Fresh mode: ``fresh=True``, or ``WAMLAB_FRESH=1``, rebuilds instead of reusing (the old
+  artifact is replaced only once the new one is complete). ``wamlab figures --fresh`` sets
+  ``WAMLAB_FRESH_SINCE=<unix time of the run's start>`` instead: artifacts built before
+  that moment are rebuilt, those built during the run are reused by later notebooks.
 * :data:`STATS` records every hit and miss of this process; :func:`report` formats them
   (study notebooks print it beside their wall time).
 
@@ -57,6 +59,23 @@ def cache_root() -> Path:
 def fresh_mode() -> bool:
     """Whether ``WAMLAB_FRESH`` asks to rebuild artifacts instead of reusing them."""
     return os.environ.get("WAMLAB_FRESH", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def fresh_since() -> float | None:
+    """``WAMLAB_FRESH_SINCE`` (unix time): artifacts finished before it count as stale."""
+    v = os.environ.get("WAMLAB_FRESH_SINCE", "").strip()
+    if not v:
+        return None
+    try:
+        return float(v)
+    except ValueError:
+        raise ValueError(f"WAMLAB_FRESH_SINCE must be a unix time in seconds, got {v!r}") from None
+
+
+def is_stale(path: str | os.PathLike) -> bool:
+    """Whether a finished file/folder predates ``WAMLAB_FRESH_SINCE`` (False if unset)."""
+    since = fresh_since()
+    return since is not None and Path(path).stat().st_mtime < since
 
 
 def _canonical(obj: Any) -> Any:
@@ -169,15 +188,20 @@ def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
     final = artifact_path(kind, config, code)
     fresh = fresh_mode() if fresh is None else fresh
     label = f"{kind}/{final.name}"
-    if not fresh and (final / MANIFEST).is_file():
+
+    def usable() -> bool:
+        m = final / MANIFEST
+        return not fresh and m.is_file() and not is_stale(m)
+
+    if usable():
         STATS.hits.append(label)
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
     with _locked(final.with_name(final.name + ".lock")):
-        if not fresh and (final / MANIFEST).is_file():  # built by another process meanwhile
+        if usable():  # built by another process meanwhile
             STATS.hits.append(label)
             return final
-        dt = _build(kind, config, build, code, final, fresh)
+        dt = _build(kind, config, build, code, final, fresh or final.exists())
     STATS.misses.append(label)
     STATS.build_s += dt
     return final
@@ -267,6 +291,6 @@ def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
                   code=DATA_CODE, fresh=fresh) / "data"
 
 
-__all__ = ["cache_root", "fresh_mode", "config_json", "code_version", "artifact_key",
+__all__ = ["cache_root", "fresh_mode", "fresh_since", "is_stale", "config_json", "code_version", "artifact_key",
            "artifact_path", "is_cached", "cached", "manifest", "cached_json", "cached_dataset",
            "STATS", "CacheStats", "report", "DATA_CODE", "MANIFEST"]

@@ -33,6 +33,7 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         notebooks_dir=args.notebooks,
         figures_dir=args.out,
         timeout_s=args.timeout,
+        fresh=args.fresh,
     )
 
 
@@ -164,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--notebooks", default="notebooks", help="folder of notebooks (default: notebooks)")
     p.add_argument("--out", default="figures", help="output folder (default: figures)")
     p.add_argument("--timeout", type=int, default=None, help="per-cell timeout in seconds")
+    p.add_argument("--fresh", action="store_true",
+                   help="rebuild cached datasets, encoders and checkpoints instead of reusing them")
     p.set_defaults(func=_cmd_figures)
 
     from wamlab import bench

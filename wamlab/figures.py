@@ -12,6 +12,7 @@ notebook yet — those are reported as missing, never faked.
 from __future__ import annotations
 
 import os
+import re
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -98,6 +99,26 @@ def execute_notebook(
     return NotebookResult(path.stem, "ok", time.perf_counter() - start, str(output), files=files)
 
 
+def _set_environment(quick: bool, fresh: bool) -> dict[str, str | None]:
+    """Environment the notebook kernels inherit; returns the previous values."""
+    changes: dict[str, str | None] = {}
+    if quick:  # quick runs (and CI) use the tiny test-preset encoders instead of training cpu ones
+        changes["WAMLAB_ENCODER_PRESET"] = os.environ.get("WAMLAB_ENCODER_PRESET") or "test"
+    if fresh:  # artifacts built before this moment are rebuilt, those built during the run reused
+        changes["WAMLAB_FRESH_SINCE"] = repr(time.time())
+    old = {k: os.environ.get(k) for k in changes}
+    os.environ.update({k: v for k, v in changes.items() if v is not None})
+    return old
+
+
+def _restore_environment(old: dict[str, str | None]) -> None:
+    for k, v in old.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
 def run(
     *,
     quick: bool = False,
@@ -107,8 +128,24 @@ def run(
     notebooks_dir: str | os.PathLike = "notebooks",
     figures_dir: str | os.PathLike = "figures",
     timeout_s: int | None = None,
+    fresh: bool = False,
 ) -> int:
-    """Execute the notebooks; return a process exit code (non-zero if any failed)."""
+    """Execute the notebooks; return a process exit code (non-zero if any failed).
+
+    ``fresh`` rebuilds every cached artifact (datasets, encoders, checkpoints) once in this
+    run instead of reusing older ones. Quick runs write to ``<figures_dir>/_quick/`` and use
+    the ``test`` encoder preset (``WAMLAB_ENCODER_PRESET``). A full run (re)writes the
+    gallery ``<figures_dir>/README.md`` from every executed notebook present.
+    """
+    old_env = _set_environment(quick, fresh)
+    try:
+        return _run(quick=quick, only=only, jobs=jobs, seed=seed, notebooks_dir=notebooks_dir,
+                    figures_dir=figures_dir, timeout_s=timeout_s, fresh=fresh)
+    finally:
+        _restore_environment(old_env)
+
+
+def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh) -> int:
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
     nb_dir, fig_dir = Path(notebooks_dir), Path(figures_dir)
@@ -117,8 +154,10 @@ def run(
     notebooks = discover(nb_dir, only)
     missing = missing_studies(discover(nb_dir))
     fig_dir.mkdir(parents=True, exist_ok=True)
+    t_run = time.perf_counter()
     print(f"wamlab figures: {len(notebooks)} notebook(s) in {nb_dir}/ "
-          f"({'quick' if quick else 'full'} budgets, seed {seed})")
+          f"({'quick' if quick else 'full'} budgets, seed {seed}"
+          f"{', fresh artifacts' if fresh else ''})")
     results: list[NotebookResult] = []
     if jobs == 1 or len(notebooks) <= 1:
         for nb in notebooks:
@@ -143,8 +182,23 @@ def run(
         "notebooks": [asdict(r) for r in results],
         "missing_studies": missing,
     }
-    if only is None:  # a partial run does not overwrite the full summary
-        save_json(fig_dir / "index.json", summary)
+    summary["wall_s"] = time.perf_counter() - t_run
+    index_path = fig_dir / "index.json"
+    if only is not None and index_path.is_file():  # a partial run updates its notebooks' rows
+        from wamlab.io import load_json
+
+        prev = load_json(index_path)
+        ran = {r.name for r in results}
+        kept = [r for r in prev.get("notebooks", []) if r.get("name") not in ran]
+        summary["notebooks"] = sorted(kept + summary["notebooks"], key=lambda r: r["name"])
+        summary["wall_s"] = None  # not one run any more
+    save_json(index_path, summary)
+    if not quick:
+        write_gallery(fig_dir)
+    print("\n  notebook                          status   wall")
+    for r in results:
+        print(f"  {r.name:<32}  {r.status:<7} {r.wall_s:7.1f} s")
+    print(f"  {'total':<32}  {'':<7} {time.perf_counter() - t_run:7.1f} s")
     if missing:
         print(f"\nNot yet produced ({len(missing)} expected studies have no notebook yet):")
         for stem, what in missing.items():
@@ -159,7 +213,129 @@ def run(
     return 0
 
 
+# ----------------------------------------------------------------------------- gallery
+
+
+def _markdown_cells(nb_path: Path) -> list[str]:
+    import nbformat
+
+    nb = nbformat.read(str(nb_path), as_version=4)
+    return [c.source for c in nb.cells if c.cell_type == "markdown" and c.source.strip()]
+
+
+def write_gallery(fig_dir: str | os.PathLike) -> Path:
+    """Write ``<fig_dir>/README.md``: per executed notebook its figures (with captions from
+    ``figures.json``), its closing finding cell (which states the paper's number beside
+    ours), its wall time and the command that regenerates it. Built only from files on disk."""
+    from wamlab.io import load_json
+
+    fig_dir = Path(fig_dir)
+    index = load_json(fig_dir / "index.json") if (fig_dir / "index.json").is_file() else {}
+    walls = {r["name"]: r.get("wall_s") for r in index.get("notebooks", [])}
+    lines = ["# Figures", "",
+             "Every file here is written by `wamlab figures` (`make figures`) from data and "
+             "models the repository generates; the numbers behind each figure sit beside it as "
+             "JSON/CSV. Paper values appear only where labelled as the paper's. This page is "
+             "regenerated by every full run.", ""]
+    stems = sorted(p.name for p in fig_dir.iterdir() if p.is_dir() and (p / f"{p.name}.ipynb").is_file())
+    missing = [k for k in EXPECTED_STUDIES if k not in stems]
+    lines += ["| notebook | study | wall time |", "|---|---|---|"]
+    for stem in stems:
+        wall = walls.get(stem)
+        lines.append(f"| [`{stem}`](#{stem.replace('_', '-')}) | {EXPECTED_STUDIES.get(stem, '')} | "
+                     f"{'' if wall is None else f'{wall / 60:.1f} min'} |")
+    lines.append("")
+    for stem in stems:
+        folder = fig_dir / stem
+        cells = _markdown_cells(folder / f"{stem}.ipynb")
+        title = cells[0].splitlines()[0].lstrip("# ").strip() if cells else stem
+        lines += [f"## {stem}", "", f"**{title}** — regenerate with `wamlab figures --only {stem}` "
+                  f"(quick: `--quick`); executed notebook: [{stem}.ipynb]({stem}/{stem}.ipynb).", ""]
+        if (folder / "figures.json").is_file():
+            figs = load_json(folder / "figures.json")
+        else:  # saved before figures.json existed: every PNG, named by its stem
+            figs = {p.stem: {"files": [p.name], "caption": p.stem.replace("_", " ")}
+                    for p in sorted(folder.glob("*.png"))}
+        for name, entry in figs.items():
+            files = [f for f in entry.get("files", []) if (folder / f).is_file()]
+            pngs = [f for f in files if f.endswith(".png")]
+            htmls = [f for f in files if f.endswith(".html")]
+            cap = entry.get("caption") or name
+            for f in pngs:
+                lines += [f"![{cap}]({stem}/{f})", ""]
+            links = ", ".join(f"[interactive]({stem}/{f})" for f in htmls)
+            lines += [f"*{cap}*" + (f" ({links})" if links else ""), ""]
+        if len(cells) > 1:
+            finding = "\n".join("> " + ln if ln.strip() else ">" for ln in cells[-1].splitlines())
+            lines += ["Finding (the notebook's closing cell):", "", finding, ""]
+    if missing:
+        lines += ["## Not produced yet", ""] + [f"- `{k}`: {EXPECTED_STUDIES[k]}" for k in missing] + [""]
+    path = fig_dir / "README.md"
+    from wamlab.io import atomic_write
+
+    with atomic_write(path, "w") as f:
+        f.write("\n".join(lines))
+    return path
+
+
+# ----------------------------------------------------------------------------- determinism
+
+TIMING_KEY = re.compile(r"(wall|time|latency|elapsed|duration|created|_ms$|_s$|per_s|fps|hz$|"
+                        r"^ms$|^s$|speed|throughput|samples_per|steps_per)", re.IGNORECASE)
+"""Names of fields that hold timings; :func:`compare_numbers` ignores them."""
+
+
+def _numbers(folder: Path) -> dict[str, object]:
+    import csv
+    import json
+
+    out: dict[str, object] = {}
+
+    def walk(prefix: str, v: object) -> None:
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if not TIMING_KEY.search(str(k)):
+                    walk(f"{prefix}.{k}", x)
+        elif isinstance(v, list):
+            for i, x in enumerate(v):
+                walk(f"{prefix}[{i}]", x)
+        else:
+            out[prefix] = v
+
+    for p in sorted(folder.rglob("*")):
+        rel = p.relative_to(folder).as_posix()
+        if p.name in ("index.json", "figures.json", "params.json") or TIMING_KEY.search(p.stem):
+            continue
+        if p.suffix == ".json":
+            walk(rel, json.loads(p.read_text()))
+        elif p.suffix == ".csv":
+            with open(p, newline="") as f:
+                walk(rel, [dict(r) for r in csv.DictReader(f)])
+    return out
+
+
+def compare_numbers(a: str | os.PathLike, b: str | os.PathLike, *, rtol: float = 0.0) -> list[str]:
+    """Differences between the numbers (JSON/CSV, timing fields ignored) under two figure
+    folders; ``[]`` means the two runs agree (exactly, or within ``rtol`` for numbers)."""
+    na, nb = _numbers(Path(a)), _numbers(Path(b))
+    diffs = [f"only in {a}: {k}" for k in sorted(set(na) - set(nb))]
+    diffs += [f"only in {b}: {k}" for k in sorted(set(nb) - set(na))]
+    for k in sorted(set(na) & set(nb)):
+        x, y = na[k], nb[k]
+        if x == y:
+            continue
+        try:
+            fx, fy = float(x), float(y)  # CSV cells are strings
+            if fx == fy or (fx != fx and fy != fy) or abs(fx - fy) <= rtol * max(abs(fx), abs(fy)):
+                continue
+        except (TypeError, ValueError):
+            pass
+        diffs.append(f"{k}: {x!r} != {y!r}")
+    return diffs
+
+
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(run())
 
-__all__ = ["EXPECTED_STUDIES", "run", "discover", "missing_studies", "execute_notebook"]
+__all__ = ["EXPECTED_STUDIES", "run", "discover", "missing_studies", "execute_notebook",
+           "write_gallery", "compare_numbers", "TIMING_KEY"]

@@ -435,9 +435,11 @@ def collect_frames(
     With ``cache`` the ``.npz`` at :func:`corpus_path` is read if present, else the corpus
     is collected and written there atomically; a corrupt cache file is re-collected.
     """
+    from wamlab.cache import is_stale
+
     config = config or FrameCorpusConfig()
     path = corpus_path(config)
-    if cache and path.is_file():
+    if cache and path.is_file() and not is_stale(path):  # stale: `wamlab figures --fresh`
         try:
             return FrameCorpus.load(path)
         except Exception as exc:  # a cache is only a cache

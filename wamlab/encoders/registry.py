@@ -519,6 +519,22 @@ def train_encoder(
 # ----------------------------------------------------------------------------- get
 
 
+ENV_PRESET = "WAMLAB_ENCODER_PRESET"
+"""If set (``wamlab figures --quick`` sets it to ``"test"``), requests for the ``"cpu"``
+preset get this preset instead: quick runs and CI then never train the cpu encoders."""
+
+
+def effective_preset(preset: str) -> str:
+    """``preset``, or ``$WAMLAB_ENCODER_PRESET`` when ``preset`` is ``"cpu"`` and it is set."""
+    override = os.environ.get(ENV_PRESET, "").strip()
+    if override and preset == "cpu":
+        if override not in CORPUS_PRESETS:
+            raise ValueError(f"{ENV_PRESET}={override!r} is not an encoder preset "
+                             f"(have: {', '.join(CORPUS_PRESETS)})")
+        return override
+    return preset
+
+
 def get_encoder(
     name: str,
     preset: str = "cpu",
@@ -540,8 +556,15 @@ def get_encoder(
     weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
     if weights:
         return load_weights(name, weights, device)
+    preset = effective_preset(preset)
     path = checkpoint_path(name, preset, overrides, corpus)
-    if not (path / "model.safetensors").is_file():
+    from wamlab.cache import is_stale
+
+    trained = (path / "model.safetensors").is_file()
+    if trained and is_stale(path / "model.safetensors"):  # `wamlab figures --fresh`
+        train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress,
+                      resume=False, force=True)
+    elif not trained:
         if not train_if_missing:
             raise EncoderNotTrainedError(
                 f"no cached {name} encoder for preset {preset!r} at {path}; train it with "

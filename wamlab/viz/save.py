@@ -23,15 +23,54 @@ def _check_name(name: str) -> str:
     return name
 
 
-def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int = 150) -> list[Path]:
-    """Save a matplotlib figure as PNG, or a plotly figure as HTML (plotly.js shared, offline)."""
+def figure_title(fig: Any) -> str:
+    """The title of a matplotlib (suptitle, else first axes title) or plotly figure, or ''."""
+    if hasattr(fig, "savefig"):
+        sup = getattr(fig, "_suptitle", None)
+        if sup is not None and sup.get_text().strip():
+            return sup.get_text().strip()
+        for ax in fig.get_axes():
+            if ax.get_title().strip():
+                return ax.get_title().strip()
+        return ""
+    title = getattr(getattr(getattr(fig, "layout", None), "title", None), "text", None)
+    return str(title or "").strip()
+
+
+FIGURE_INDEX = "figures.json"
+
+
+def _record(out: Path, name: str, files: list[Path], caption: str) -> None:
+    """Add ``name`` to ``<figure_dir>/figures.json`` (files and caption; the gallery reads it)."""
+    import json
+
+    index_path = out / FIGURE_INDEX
+    try:
+        index = json.loads(index_path.read_text()) if index_path.is_file() else {}
+    except ValueError:
+        index = {}
+    entry = index.get(name, {"files": []})
+    entry["files"] = sorted(set(entry["files"]) | {p.name for p in files})
+    entry["caption"] = caption or entry.get("caption", "")
+    index[name] = entry
+    save_json(index_path, dict(sorted(index.items())))
+
+
+def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int = 150,
+                caption: str | None = None) -> list[Path]:
+    """Save a matplotlib figure as PNG, or a plotly figure as HTML (plotly.js shared, offline).
+
+    ``caption`` (default: the figure's title) is recorded with the file names in
+    ``<figure_dir>/figures.json``, which the README gallery of ``wamlab figures`` reads.
+    Plotly HTML gets the div id ``name`` so re-saving the same figure gives the same bytes.
+    """
     _check_name(name)
     out = Path(figure_dir)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if hasattr(fig, "savefig"):  # matplotlib
         buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", metadata={"Software": None})
         path = out / f"{name}.png"
         with atomic_write(path, "wb") as f:
             f.write(buf.getvalue())
@@ -42,10 +81,12 @@ def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int 
         js = _ensure_plotly_js(out.parent)
         path = out / f"{name}.html"
         with atomic_write(path, "w") as f:
-            f.write(fig.to_html(include_plotlyjs=os.path.relpath(js, out), full_html=True))
+            f.write(fig.to_html(include_plotlyjs=os.path.relpath(js, out), full_html=True,
+                                div_id=name))
         written.append(path)
     else:
         raise TypeError(f"save_figure({name!r}): expected a matplotlib or plotly figure, got {type(fig)}")
+    _record(out, name, written, figure_title(fig) if caption is None else caption)
     return written
 
 

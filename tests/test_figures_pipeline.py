@@ -1,0 +1,85 @@
+"""wamlab figures: environment of the kernels (quick encoder preset, --fresh), the README
+gallery built from executed notebooks, partial-run index merging and number comparison."""
+
+import json
+import os
+
+import matplotlib
+import nbformat
+
+matplotlib.use("Agg")
+
+from wamlab import figures  # noqa: E402
+
+
+def _notebook(cells, finding="## Finding\nours 0.5 vs paper 0.6"):
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [nbformat.v4.new_markdown_cell("# 99 · A study title\nintro")]
+    nb.cells.append(nbformat.v4.new_code_cell("QUICK = False\nSEED = 0\nFIGURE_DIR = None",
+                                              metadata={"tags": ["parameters"]}))
+    nb.cells += [nbformat.v4.new_code_cell(c) for c in cells]
+    nb.cells.append(nbformat.v4.new_markdown_cell(finding))
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    return nb
+
+
+ENV_CELL = """import os, json
+import matplotlib
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from wamlab.viz.save import save_figure, save_numbers
+fig, ax = plt.subplots(); ax.plot([0, 1], [SEED, 1]); ax.set_title("the measured curve")
+save_figure(fig, "curve", FIGURE_DIR)
+save_numbers({"preset": os.environ.get("WAMLAB_ENCODER_PRESET"),
+              "fresh_since": os.environ.get("WAMLAB_FRESH_SINCE"), "value": 0.25 + SEED,
+              "wall_s": __import__("time").perf_counter()}, "numbers", FIGURE_DIR)
+"""
+
+
+def test_quick_and_fresh_environment_gallery_and_index(tmp_path, monkeypatch):
+    monkeypatch.delenv("WAMLAB_ENCODER_PRESET", raising=False)
+    monkeypatch.delenv("WAMLAB_FRESH_SINCE", raising=False)
+    nb_dir, out = tmp_path / "nb", tmp_path / "fig"
+    nb_dir.mkdir()
+    nbformat.write(_notebook([ENV_CELL]), nb_dir / "01_a.ipynb")
+    nbformat.write(_notebook([ENV_CELL], finding="## Finding\nsecond"), nb_dir / "02_b.ipynb")
+
+    assert figures.run(quick=True, notebooks_dir=nb_dir, figures_dir=out) == 0
+    q = json.loads((out / "_quick" / "01_a" / "numbers.json").read_text())
+    assert q["preset"] == "test" and q["fresh_since"] is None
+    assert "WAMLAB_ENCODER_PRESET" not in os.environ  # restored after the run
+    assert not (out / "_quick" / "README.md").exists()  # quick runs write no gallery
+
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out, fresh=True, seed=1) == 0
+    f = json.loads((out / "01_a" / "numbers.json").read_text())
+    assert f["preset"] is None and float(f["fresh_since"]) > 0
+    assert "WAMLAB_FRESH_SINCE" not in os.environ
+    gallery = (out / "README.md").read_text()
+    assert "## 01_a" in gallery and "## 02_b" in gallery
+    assert "![the measured curve](01_a/curve.png)" in gallery
+    assert "> ours 0.5 vs paper 0.6" in gallery and "> second" in gallery
+    assert "wamlab figures --only 01_a" in gallery
+    assert "A study title" in gallery
+
+    # a partial run keeps the other notebook's row in index.json
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out, only=["02_b"], seed=1) == 0
+    names = [r["name"] for r in json.loads((out / "index.json").read_text())["notebooks"]]
+    assert names == ["01_a", "02_b"]
+
+
+def test_compare_numbers_ignores_timings_and_finds_changes(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d, val, wall in ((a, 0.5, 1.0), (b, 0.5, 2.0)):
+        d.mkdir()
+        (d / "r.json").write_text(json.dumps({"sr": val, "wall_s": wall, "latency_ms": wall,
+                                              "rows": [{"x": 1, "time": wall}]}))
+        (d / "t.csv").write_text(f"k,v,elapsed\n1,{val},{wall}\n")
+    assert figures.compare_numbers(a, b) == []
+    (b / "r.json").write_text(json.dumps({"sr": 0.75, "wall_s": 3.0, "latency_ms": 1.0,
+                                          "rows": [{"x": 1, "time": 9}]}))
+    diffs = figures.compare_numbers(a, b)
+    assert diffs == ["r.json.sr: 0.5 != 0.75"]
+    (b / "t.csv").write_text("k,v,elapsed\n1,0.5\n")
+    (b / "extra.json").write_text("{\"n\": 1}")
+    diffs = figures.compare_numbers(a, b)
+    assert any("only in" in d and "extra.json.n" in d for d in diffs)
