@@ -88,6 +88,8 @@ class MIMOConfig(PolicyConfig):
             "n_mrf_layers": 2,
             "n_decoder_layers": 2,
             "latent_dim": 16,
+            "state_dim": 35,
+            "action_dim": 16,
             "state_split": (22, 2, 11),
         },
         "paper": {
@@ -105,6 +107,8 @@ class MIMOConfig(PolicyConfig):
             "n_decoder_layers": 7,
             "latent_dim": 32,
             "dropout": 0.1,
+            "state_dim": 35,
+            "action_dim": 16,
             "state_split": (22, 2, 11),
         },
         "test": {

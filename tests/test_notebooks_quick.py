@@ -1,0 +1,38 @@
+"""Every study notebook runs end to end in quick mode (what CI executes), and quick runs are
+deterministic: the same seed gives the same numbers after rebuilding every artifact.
+
+This is the CI form of ``wamlab figures --quick`` (issue 11): a failing notebook fails here
+with the notebook and cell named. The determinism re-run (``fresh=True``: datasets, encoders
+and checkpoints rebuilt) covers the notebooks whose quick run took under
+``DETERMINISM_BUDGET_S`` seconds, so CI stays inside its time budget; ``wamlab figures
+--quick --fresh`` twice plus ``wamlab.figures.compare_numbers`` checks the rest by hand.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from wamlab import figures
+
+ROOT = Path(__file__).resolve().parents[1]
+DETERMINISM_BUDGET_S = 60.0
+
+
+@pytest.mark.slow
+def test_every_notebook_runs_quick_and_is_deterministic(tmp_path):
+    nb_dir = ROOT / "notebooks"
+    first, second = tmp_path / "a", tmp_path / "b"
+    rc = figures.run(quick=True, notebooks_dir=nb_dir, figures_dir=first, seed=0)
+    index = json.loads((first / "_quick" / "index.json").read_text())
+    failed = [r["error"] for r in index["notebooks"] if r["status"] != "ok"]
+    assert rc == 0 and not failed, "\n".join(failed)
+    assert {r["name"] for r in index["notebooks"]} == {p.stem for p in nb_dir.glob("*.ipynb")}
+
+    cheap = [r["name"] for r in index["notebooks"] if r["wall_s"] < DETERMINISM_BUDGET_S]
+    assert cheap, "no notebook is cheap enough for the determinism re-run"
+    assert figures.run(quick=True, notebooks_dir=nb_dir, figures_dir=second, seed=0,
+                       only=cheap, fresh=True) == 0
+    for name in cheap:
+        diffs = figures.compare_numbers(first / "_quick" / name, second / "_quick" / name)
+        assert not diffs, f"{name}: quick run not deterministic:\n" + "\n".join(diffs[:20])
