@@ -22,10 +22,24 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _as_wamlab_error(fn: Callable[..., int], *a, **kw) -> int:
+    """Run ``fn``; its builtin ValueError / FileNotFoundError (bad arguments, in modules that
+    predate ``wamlab.errors``) become a :class:`~wamlab.errors.ConfigError`."""
+    from wamlab.errors import ConfigError, WamlabError
+
+    try:
+        return fn(*a, **kw)
+    except WamlabError:
+        raise
+    except (ValueError, FileNotFoundError) as exc:
+        raise ConfigError(str(exc)) from exc
+
+
 def _cmd_figures(args: argparse.Namespace) -> int:
     from wamlab import figures
 
-    return figures.run(
+    return _as_wamlab_error(
+        figures.run,
         quick=args.quick,
         only=args.only,
         jobs=args.jobs,
@@ -46,7 +60,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 def _cmd_view(args: argparse.Namespace) -> int:
     from wamlab.sim import view
 
-    results = view.view_task(
+    results = _as_wamlab_error(
+        view.view_task,
         args.task,
         embodiment=args.embodiment,
         seed=args.seed,
@@ -287,10 +302,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-normalization", action="store_true",
                    help="the checkpoint was trained without normalization stats: raw inputs and actions")
     p.set_defaults(func=_cmd_eval)
+    for p in sub.choices.values():  # --debug also after the subcommand
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show tracebacks on errors")
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    """The message of ``exc`` on one line (KeyError's quotes dropped)."""
+    if isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        text = exc.args[0]
+    else:
+        text = str(exc)
+    text = " | ".join(line.strip() for line in text.strip().splitlines() if line.strip())
+    return text or type(exc).__name__
+
+
+def _report_error(command: str | None, exc: BaseException) -> None:
+    from wamlab.errors import WamlabError
+
+    where = f"wamlab {command}" if command else "wamlab"
+    if isinstance(exc, WamlabError | ValueError | OSError | KeyError):
+        print(f"{where}: error: {_one_line(exc)}", file=sys.stderr)
+    else:  # not an input problem: probably a bug, say so
+        print(f"{where}: error: {type(exc).__name__}: {_one_line(exc)} "
+              "(unexpected; rerun with --debug for the traceback)", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``wamlab`` command; returns the exit status.
+
+    0 on success; 2 for a usage error (argparse) or an error wamlab reports
+    (:class:`wamlab.errors.WamlabError`, and the builtin errors wamlab raises), printed
+    as one line ``wamlab COMMAND: error: ...`` on stderr without a traceback;
+    ``--debug`` (before or after the subcommand) re-raises to show the traceback;
+    130 on Ctrl-C.
+    """
     parser = build_parser()
     args = parser.parse_args(_alias_view_episode(sys.argv[1:] if argv is None else argv))
     if getattr(args, "func", None) is None:
@@ -301,10 +348,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("wamlab: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - every error becomes one line (--debug: traceback)
         if args.debug:
             raise
-        print(f"wamlab {args.command}: error: {exc}", file=sys.stderr)
+        _report_error(args.command, exc)
         return 2
 
 

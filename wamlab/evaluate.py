@@ -102,6 +102,13 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.errors import (
+    CheckpointError,
+    CheckpointNotFoundError,
+    ConfigError,
+    MissingKeyError,
+    PolicyInputError,
+)
 
 __all__ = [
     "EXPERT",
@@ -190,7 +197,7 @@ def _as_normalizer(normalizer: Any) -> Any:
         try:
             return Normalizer.from_state_dict(normalizer)
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"normalization state is incomplete or invalid: {exc}") from None
+            raise CheckpointError(f"normalization state is incomplete or invalid: {exc}") from None
     if hasattr(normalizer, "normalize") and hasattr(normalizer, "unnormalize"):
         return normalizer
     raise TypeError(f"normalizer must be a Normalizer, its state_dict(), 'identity' or None, "
@@ -222,9 +229,9 @@ class ObservationAdapter:
                  embodiment: str = "robot", shapes: Mapping[str, Sequence[int]] | None = None) -> None:
         for name, v in (("context", context), ("decimation", decimation)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"ObservationAdapter: {name} must be an int >= 1, got {v!r}")
+                raise ConfigError(f"ObservationAdapter: {name} must be an int >= 1, got {v!r}")
         if image_dtype not in ("float32", "uint8"):
-            raise ValueError(f"ObservationAdapter: image_dtype must be 'float32' or 'uint8', got {image_dtype!r}")
+            raise ConfigError(f"ObservationAdapter: image_dtype must be 'float32' or 'uint8', got {image_dtype!r}")
         self.keys = [k for k in input_keys if k != keys.TASK]
         for k in self.keys:
             self._source(k)  # ValueError for keys no env observation provides
@@ -268,7 +275,7 @@ class ObservationAdapter:
             return "motion", None
         if key == keys.OBS_ENV_STATE:
             return "extra", None
-        raise ValueError(f"ObservationAdapter: the policy reads {key!r}, which closed-loop rollouts do not "
+        raise PolicyInputError(f"ObservationAdapter: the policy reads {key!r}, which closed-loop rollouts do not "
                          f"provide (supported: {keys.OBS_IMAGES}.<cam>, {keys.OBS_DEPTH}.<cam>, "
                          f"{keys.OBS_STATE}, {keys.OBS_MOTION}, {keys.OBS_ENV_STATE})")
 
@@ -303,27 +310,27 @@ class ObservationAdapter:
             if kind == "rgb":
                 images = obs.get("images", {})
                 if cam not in images:
-                    raise KeyError(f"ObservationAdapter: the policy reads {k!r} but the env renders no camera "
+                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the env renders no camera "
                                    f"{cam!r} (it renders: {sorted(images)})")
                 out[k] = np.asarray(images[cam], dtype=np.uint8)
             elif kind == "depth":
                 depth = obs.get("depth", {})
                 if cam not in depth:
-                    raise KeyError(f"ObservationAdapter: the policy reads {k!r} but the env gives no depth of "
+                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the env gives no depth of "
                                    f"camera {cam!r} (build it with depth=True and that camera)")
                 out[k] = depth_to_mm(depth[cam])
             elif kind in ("state", "motion"):
                 if kind not in obs:
-                    raise KeyError(f"ObservationAdapter: the policy reads {k!r} but the observation has no "
+                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the observation has no "
                                    f"{kind!r} (the human embodiment has no state)")
                 out[k] = np.asarray(obs[kind], dtype=np.float32)
             else:
                 if extra is None or k not in extra:
-                    raise KeyError(f"ObservationAdapter: the policy reads {k!r}; pass it in extra=")
+                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r}; pass it in extra=")
                 out[k] = np.asarray(extra[k], dtype=np.float32)
             want = self.shapes.get(k)
             if want is not None and tuple(out[k].shape) != want:
-                raise ValueError(f"ObservationAdapter: the env gives {k!r} of shape {tuple(out[k].shape)}, "
+                raise PolicyInputError(f"ObservationAdapter: the env gives {k!r} of shape {tuple(out[k].shape)}, "
                                  f"the policy was built for {want}")
         return out
 
@@ -370,7 +377,7 @@ class ObservationAdapter:
         if a.ndim == 1:
             a = a.unsqueeze(0)
         if a.ndim != 2 or a.shape[0] != 1:
-            raise ValueError(f"ObservationAdapter.action: expected [1, A], got {tuple(action.shape)}")
+            raise PolicyInputError(f"ObservationAdapter.action: expected [1, A], got {tuple(action.shape)}")
         if self.normalizer is not None:
             a = self.normalizer.unnormalize({keys.ACTION: a})[keys.ACTION]
         return a[0].to(dtype=torch.float64, device="cpu").numpy()
@@ -385,12 +392,12 @@ def _checkpoint_dir(path: str | os.PathLike) -> Path:
 
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
+        raise CheckpointNotFoundError(f"checkpoint not found: {path}")
     if (path / "model.safetensors").is_file():
         return path
     latest = latest_checkpoint(path)
     if latest is None:
-        raise FileNotFoundError(f"no wamlab checkpoint in {path} (expected model.safetensors there or "
+        raise CheckpointNotFoundError(f"no wamlab checkpoint in {path} (expected model.safetensors there or "
                                 f"checkpoints/step_*/ below it)")
     return latest
 
@@ -407,7 +414,7 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
     dict to override). A checkpoint of a policy that is not registered raises ValueError
     naming the checkpoint and the policy.
     """
-    from wamlab.io import CheckpointNotFoundError, load_json
+    from wamlab.io import load_json
     from wamlab.policy import policy_class, policy_names, resolve_device
     from wamlab.train import load_policy
 
@@ -415,22 +422,22 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
     try:
         config = load_json(ckpt / "config.json")
     except CheckpointNotFoundError:
-        raise FileNotFoundError(f"checkpoint {ckpt} has no config.json") from None
+        raise CheckpointNotFoundError(f"checkpoint {ckpt} has no config.json") from None
     rec = config.get("policy") if isinstance(config, Mapping) else None
     if not isinstance(rec, Mapping) or "name" not in rec:
-        raise ValueError(f"checkpoint {ckpt}: config.json has no 'policy' record (not written by wamlab.train)")
+        raise CheckpointError(f"checkpoint {ckpt}: config.json has no 'policy' record (not written by wamlab.train)")
     name = rec["name"]
     try:
         policy_class(name)
     except ValueError:
-        raise ValueError(f"checkpoint {ckpt} was written by policy {name!r}, which is not a known policy "
+        raise CheckpointError(f"checkpoint {ckpt} was written by policy {name!r}, which is not a known policy "
                          f"(known: {', '.join(policy_names()) or 'none'})") from None
     if normalizer is None:
         extra_path = ckpt / "extra.json"
         extra = load_json(extra_path) if extra_path.is_file() else {}
         state = extra.get("normalization") if isinstance(extra, Mapping) else None
         if state is None:
-            raise ValueError(
+            raise CheckpointError(
                 f"checkpoint {ckpt} has no normalization stats ({extra_path.name} 'normalization' is "
                 f"{'missing' if not isinstance(extra, Mapping) or 'normalization' not in extra else 'null'}): "
                 f"the policy's inputs and actions cannot be mapped to and from its training scale; pass "
@@ -438,7 +445,7 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
         try:
             normalizer = _as_normalizer(state)
         except ValueError as exc:
-            raise ValueError(f"checkpoint {ckpt}: {exc}") from None
+            raise CheckpointError(f"checkpoint {ckpt}: {exc}") from None
     else:
         normalizer = _as_normalizer(normalizer)
     dev = resolve_device("auto" if device is None else device)
@@ -720,7 +727,7 @@ class _PolicyActor:
         self.device = self.adapter.device
         dim = int(policy.config.action_dim)
         if dim not in _ACTION_MODES:
-            raise ValueError(f"policy {policy.name!r} has action_dim {dim}; the robot's actions are 16 "
+            raise ConfigError(f"policy {policy.name!r} has action_dim {dim}; the robot's actions are 16 "
                              f"('joint' mode) or 17 ('ee' mode)")
         self.action_mode = _ACTION_MODES[dim]
 
@@ -730,7 +737,7 @@ class _PolicyActor:
 
     def reset(self, env, obs, info) -> None:
         if env.action_space.shape != (self.policy.config.action_dim,):
-            raise ValueError(f"policy {self.name!r} predicts {self.policy.config.action_dim} actions, the env "
+            raise ConfigError(f"policy {self.name!r} predicts {self.policy.config.action_dim} actions, the env "
                              f"takes {env.action_space.shape}")
         self.policy.reset()
         self.adapter.reset()
@@ -847,42 +854,83 @@ def _run_episode(actor, rc: _RunConfig, index: int, hooks: Any = None) -> Episod
 
 
 class _LiveHooks:
-    """meshcat streaming and/or Rerun logging of the rollouts (main process only)."""
+    """meshcat streaming and/or Rerun logging of the rollouts (main process only).
+
+    Live viewers never stop the rollouts: a viewer that cannot be started, dies or stops
+    answering gives one ``ViewerWarning`` and is dropped (meshcat through
+    ``GuardedVisualizer``, Rerun through ``GuardedRecording``; any other exception of a live
+    hook is caught the same way). The ``rerun_save`` file has a recording of its own whose
+    errors do propagate: it is the user's output.
+    """
 
     def __init__(self, live: str | None, rerun_save: str | os.PathLike | None, vis: Any,
                  say: Callable[[str], None], fps: float) -> None:
         self.live, self.say, self.fps = live, say, fps
         self.vis = vis
         self.view = self.markers = None
-        self.rec = None
+        self.rec = None  # the .rrd file (errors propagate)
+        self.live_rec = None  # the live Rerun viewer (guarded)
         self.viewer = None
         self.frames: dict[str, list] | None = None
-        if live == "rerun" or rerun_save is not None:
-            from wamlab.viz.rerun_log import open_recording, serve_viewer, stop_viewer
+        if rerun_save is not None or live == "rerun":
+            from wamlab.viz.rerun_log import open_recording
 
-            connect = None
+            if rerun_save is not None:
+                self.rec = open_recording("wamlab-eval", save=rerun_save)
             if live == "rerun":
-                self.viewer, connect, web = serve_viewer()
-                import atexit
+                self._live(self._start_rerun)
 
-                atexit.register(stop_viewer, self.viewer)  # it outlives evaluate(), not the process
-                say(f"rerun: {web}")
-            self.rec = open_recording("wamlab-eval", save=rerun_save, connect=connect)
+    def _live(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run a live-view step; on failure warn once and drop the live view."""
+        if self.live is None:
+            return None
+        try:
+            return fn(*args)
+        except Exception as exc:  # noqa: BLE001 - a viewer fault must not stop the rollouts
+            import warnings
+
+            from wamlab.viz.rerun_log import ViewerWarning
+
+            warnings.warn(f"live view {self.live!r} failed ({type(exc).__name__}: {exc}); "
+                          "the evaluation continues without it", ViewerWarning, stacklevel=2)
+            self.live = None
+            self.view = self.markers = None
+            self.live_rec = None
+            return None
+
+    def _start_rerun(self) -> None:
+        import atexit
+
+        from wamlab.viz.rerun_log import open_recording, serve_viewer, stop_viewer
+
+        self.viewer, connect, web = serve_viewer()
+        atexit.register(stop_viewer, self.viewer)  # it outlives evaluate(), not the process
+        self.say(f"rerun: {web}")
+        self.live_rec = open_recording("wamlab-eval", connect=connect, guard=True)
+        self.live_rec.flush_timeout_s = 5.0  # per episode: a local viewer takes well under 1 s
+
+    def _reset_meshcat(self, env) -> None:
+        from wamlab.sim.view import _Markers, subtask_targets
+        from wamlab.viz.meshcat_view import MeshcatView
+
+        first = self.view is None
+        self.view = MeshcatView(env.world.model, self.vis)
+        self.vis = self.view.vis
+        if first and hasattr(self.vis, "url"):
+            self.say(f"meshcat: {self.view.url()}")
+        self.markers = _Markers(self.view)
+        self._targets = subtask_targets
+        self._step_meshcat(env)
+
+    def _step_meshcat(self, env) -> None:
+        if self.view is not None and self.view.alive:
+            self.view.update(env.world.data)
+            self.markers.update(self._targets(env.world))
 
     def reset(self, index: int, env) -> None:
         if self.live == "meshcat":
-            from wamlab.sim.view import _Markers, subtask_targets
-            from wamlab.viz.meshcat_view import MeshcatView
-
-            first = self.view is None
-            self.view = MeshcatView(env.world.model, self.vis)
-            self.vis = self.view.vis
-            if first and hasattr(self.vis, "url"):
-                self.say(f"meshcat: {self.view.url()}")
-            self.markers = _Markers(self.view)
-            self._targets = subtask_targets
-            self.step(env)
-        if self.rec is not None:
+            self._live(self._reset_meshcat, env)
+        if self.rec is not None or self.live_rec is not None:
             self.frames = {}
 
     def frame(self, env, obs) -> None:
@@ -901,19 +949,26 @@ class _LiveHooks:
         if self.frames is not None and action is not None:
             self.frames.setdefault(keys.ACTION, []).append(np.asarray(action, np.float32))
         if self.view is not None:
-            self.view.update(env.world.data)
-            self.markers.update(self._targets(env.world))
+            self._live(self._step_meshcat, env)
 
     def end(self, index: int, env, rec: EpisodeRecord) -> None:
-        if self.rec is not None and self.frames:
+        if self.frames:
             from wamlab.viz.rerun_log import log_episode
 
-            log_episode(self.rec, self.frames, fps=self.fps, prefix=f"episode_{index:03d}")
-            self.frames = None
+            prefix = f"episode_{index:03d}"
+            if self.rec is not None:
+                log_episode(self.rec, self.frames, fps=self.fps, prefix=prefix)
+            if self.live_rec is not None:
+                frames = self.frames
+                self._live(lambda: log_episode(self.live_rec, frames, fps=self.fps, prefix=prefix))
+                self._live(self.live_rec.flush)  # a dead viewer shows here (guarded: warns once)
+        self.frames = None
 
     def close(self) -> None:
         if self.rec is not None:
             self.rec.flush()
+        if self.live_rec is not None:
+            self._live(self.live_rec.flush)
 
 
 # ----------------------------------------------------------------------------------
@@ -957,13 +1012,16 @@ def _task_axes(task: str, randomize: Sequence[str] | str | None) -> tuple[str, .
     from wamlab.sim.tasks import get_task
     from wamlab.sim.world import RANDOMIZATION_AXES
 
-    spec = get_task(task)  # ValueError listing the known tasks
+    try:
+        spec = get_task(task)  # ValueError listing the known tasks
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(str(exc)) from None
     if randomize is None:
         return tuple(spec.randomize)
     axes = (randomize,) if isinstance(randomize, str) else tuple(randomize)
     bad = [a for a in axes if a not in RANDOMIZATION_AXES]
     if bad:
-        raise ValueError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
+        raise ConfigError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
     return axes
 
 
@@ -1013,19 +1071,19 @@ def evaluate(
     """
     t0 = time.perf_counter()
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+        raise ConfigError(f"episodes must be an int >= 1, got {episodes!r}")
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+        raise ConfigError(f"workers must be an int >= 1, got {workers!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        raise ConfigError(f"seed must be a non-negative int, got {seed!r}")
     if live not in (None, "meshcat", "rerun"):
-        raise ValueError(f"live must be 'meshcat', 'rerun' or None, got {live!r}")
+        raise ConfigError(f"live must be 'meshcat', 'rerun' or None, got {live!r}")
     if (live is not None or rerun_save is not None) and workers != 1:
-        raise ValueError("live views and rerun_save run in this process: use workers=1")
+        raise ConfigError("live views and rerun_save run in this process: use workers=1")
     if embodiment not in ("robot", "human"):
-        raise ValueError(f"embodiment must be 'robot' or 'human', got {embodiment!r}")
+        raise ConfigError(f"embodiment must be 'robot' or 'human', got {embodiment!r}")
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
-        raise ValueError(f"max_steps must be a positive int or None, got {max_steps!r}")
+        raise ConfigError(f"max_steps must be a positive int or None, got {max_steps!r}")
     axes = _task_axes(task, randomize)
 
     from wamlab.policy import Policy
@@ -1039,7 +1097,7 @@ def evaluate(
         policy_config = None
     else:
         if embodiment == "human":
-            raise ValueError("the human embodiment has no robot actions: only policy='expert' can be evaluated on it")
+            raise ConfigError("the human embodiment has no robot actions: only policy='expert' can be evaluated on it")
         if isinstance(policy, str | os.PathLike):
             pol, norm, ckpt = load_for_eval(policy, device=device, use_ema=use_ema,
                                             config_overrides=config_overrides, normalizer=normalizer)

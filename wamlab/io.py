@@ -25,7 +25,11 @@ layouts, chosen by the path given to :func:`save_checkpoint`:
 
 :func:`load_checkpoint` reads either layout and raises :class:`CheckpointNotFoundError`
 (a ``FileNotFoundError``) or :class:`CorruptFileError` (a ``ValueError``) naming the
-offending file.
+offending file; both are :class:`wamlab.errors.CheckpointError` (a ``WamlabError``).
+
+Safe loading: tensors are read with ``safetensors`` only (no pickle), configs and extras
+are JSON (data, never evaluated code); the one ``torch.load`` of wamlab (the optimizer
+state of a training checkpoint, ``wamlab.train``) passes ``weights_only=True``.
 """
 
 from __future__ import annotations
@@ -42,7 +46,12 @@ from typing import IO, Any
 
 import torch
 
+# the checkpoint family of wamlab.errors (re-exported here, where they were first defined)
+from wamlab.errors import CheckpointError, CheckpointNotFoundError, ConfigError, CorruptFileError
+
 __all__ = [
+    "CheckpointError",
+    "CheckpointExistsError",
     "CheckpointNotFoundError",
     "CorruptFileError",
     "atomic_write",
@@ -62,12 +71,8 @@ _RESERVED = (MODEL_FILE, CONFIG_FILE, EXTRA_FILE)
 PathLike = str | os.PathLike
 
 
-class CheckpointNotFoundError(FileNotFoundError):
-    """A checkpoint or JSON file (named in the message) does not exist."""
-
-
-class CorruptFileError(ValueError):
-    """A file (named in the message) exists but cannot be parsed."""
+class CheckpointExistsError(CheckpointError, FileExistsError):
+    """The target of a checkpoint save exists and is not a checkpoint (so it is not replaced)."""
 
 
 # ----------------------------------------------------------------------------------
@@ -156,7 +161,7 @@ def _dumps(obj: Any, what: str, allow_nan: bool = False) -> str:
     try:
         return json.dumps(obj, indent=2, default=_json_default, allow_nan=allow_nan) + "\n"
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{what} is not JSON serializable: {exc}") from exc
+        raise ConfigError(f"{what} is not JSON serializable: {exc}") from exc
 
 
 def save_json(path: PathLike, obj: Any, *, allow_nan: bool = False) -> None:
@@ -182,10 +187,16 @@ def load_json(path: PathLike) -> Any:
         raise CheckpointNotFoundError(f"JSON file not found: {path}") from exc
     except UnicodeDecodeError as exc:
         raise CorruptFileError(f"JSON file {path} is not valid UTF-8: {exc}") from exc
+    except IsADirectoryError as exc:
+        raise CorruptFileError(f"JSON file {path} is a directory") from exc
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise CorruptFileError(f"JSON file {path} is corrupt: {exc}") from exc
+    except ValueError as exc:  # e.g. integers too long to convert (a hostile or broken file)
+        raise CorruptFileError(f"JSON file {path} is corrupt: {exc}") from exc
+    except RecursionError as exc:  # nested too deeply
+        raise CorruptFileError(f"JSON file {path} is nested too deeply: {exc}") from exc
 
 
 # ----------------------------------------------------------------------------------
@@ -196,16 +207,16 @@ def _prepare_tensors(state_dict: Mapping[str, torch.Tensor]) -> dict[str, torch.
     """Detached, contiguous CPU tensors; storage shared between entries (tied weights)
     is cloned, since safetensors refuses aliased tensors."""
     if not isinstance(state_dict, Mapping):
-        raise ValueError(
+        raise CheckpointError(
             f"state_dict must be a mapping of str -> Tensor, got {type(state_dict).__name__}"
         )
     out: dict[str, torch.Tensor] = {}
     seen: set[int] = set()
     for key, value in state_dict.items():
         if not isinstance(key, str):
-            raise ValueError(f"state_dict keys must be str, got {key!r}")
+            raise CheckpointError(f"state_dict keys must be str, got {key!r}")
         if not isinstance(value, torch.Tensor):
-            raise ValueError(f"state_dict[{key!r}] must be a Tensor, got {type(value).__name__}")
+            raise CheckpointError(f"state_dict[{key!r}] must be a Tensor, got {type(value).__name__}")
         t = value.detach().to("cpu").contiguous()
         ptr = t.untyped_storage().data_ptr()
         if t.numel() > 0 and ptr in seen:
@@ -220,9 +231,9 @@ def _checkpoint_payload(
     state_dict: Mapping[str, torch.Tensor], config: dict, extra: dict | None
 ) -> tuple[dict[str, torch.Tensor], str, str | None]:
     if not isinstance(config, dict):
-        raise ValueError(f"config must be a dict, got {type(config).__name__}")
+        raise CheckpointError(f"config must be a dict, got {type(config).__name__}")
     if extra is not None and not isinstance(extra, dict):
-        raise ValueError(f"extra must be a dict or None, got {type(extra).__name__}")
+        raise CheckpointError(f"extra must be a dict or None, got {type(extra).__name__}")
     config_text = _dumps(config, "config")
     extra_text = _dumps(extra, "extra") if extra is not None else None
     return _prepare_tensors(state_dict), config_text, extra_text
@@ -269,23 +280,23 @@ def save_checkpoint(
 
     if path.suffix == ".safetensors":
         if extra_files:
-            raise ValueError("extra_files needs the directory layout, not a .safetensors path")
+            raise CheckpointError("extra_files needs the directory layout, not a .safetensors path")
         _write_safetensors(path, tensors, metadata)
         return path
 
     extra_files = dict(extra_files or {})
     for name, blob in extra_files.items():
         if name in _RESERVED or Path(name).name != name or name.startswith("."):
-            raise ValueError(
+            raise CheckpointError(
                 f"extra_files name {name!r} must be a plain file name other than {_RESERVED}"
             )
         if not isinstance(blob, bytes | bytearray | memoryview):
-            raise ValueError(f"extra_files[{name!r}] must be bytes, got {type(blob).__name__}")
+            raise CheckpointError(f"extra_files[{name!r}] must be bytes, got {type(blob).__name__}")
     if path.exists():
         if not path.is_dir():
-            raise FileExistsError(f"checkpoint directory {path} exists and is not a directory")
+            raise CheckpointExistsError(f"checkpoint directory {path} exists and is not a directory")
         if any(path.iterdir()) and not (path / MODEL_FILE).is_file():
-            raise FileExistsError(
+            raise CheckpointExistsError(
                 f"refusing to replace {path}: it is not empty and has no {MODEL_FILE}"
             )
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -345,7 +356,7 @@ def _read_safetensors(path: Path, device: str | torch.device) -> tuple[dict, dic
 def _parse_meta(text: str, path: Path, key: str) -> dict:
     try:
         value = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (ValueError, RecursionError) as exc:
         raise CorruptFileError(f"metadata {key!r} of {path} is corrupt: {exc}") from exc
     if not isinstance(value, dict):
         raise CorruptFileError(f"metadata {key!r} of {path} must be a JSON object")

@@ -52,6 +52,7 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
+from wamlab.errors import ConfigError, MissingKeyError, PolicyInputError
 
 __all__ = [
     "Policy",
@@ -130,49 +131,49 @@ class PolicyConfig:
                 if isinstance(value, list):
                     setattr(self, f, tuple(value))
         if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"PolicyConfig.name must be a non-empty string, got {self.name!r}")
+            raise ConfigError(f"PolicyConfig.name must be a non-empty string, got {self.name!r}")
         if not isinstance(self.preset, str) or not self.preset:
-            raise ValueError(f"{self._where('preset')} must be a non-empty string, got {self.preset!r}")
+            raise ConfigError(f"{self._where('preset')} must be a non-empty string, got {self.preset!r}")
         if self.PRESETS and self.preset not in self.PRESETS:
-            raise ValueError(
+            raise ConfigError(
                 f"{self._where('preset')} must be one of {sorted(self.PRESETS)}, got {self.preset!r}"
             )
         self._check_int("chunk_size", minimum=1)
         self._check_int("n_action_steps", minimum=1)
         if self.n_action_steps > self.chunk_size:
-            raise ValueError(
+            raise ConfigError(
                 f"{self._where('n_action_steps')} ({self.n_action_steps}) must be <= chunk_size "
                 f"({self.chunk_size})"
             )
         self._check_int("action_dim", minimum=1)
         self._check_int("state_dim", minimum=0)
         if isinstance(self.cameras, str) or not isinstance(self.cameras, tuple):
-            raise ValueError(
+            raise ConfigError(
                 f"{self._where('cameras')} must be a tuple of camera names, got {self.cameras!r}"
             )
         for cam in self.cameras:
             try:
                 keys.image_key(cam)
             except (ValueError, TypeError) as exc:
-                raise ValueError(f"{self._where('cameras')}: {exc}") from None
+                raise ConfigError(f"{self._where('cameras')}: {exc}") from None
         if len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"{self._where('cameras')} has duplicates: {self.cameras!r}")
+            raise ConfigError(f"{self._where('cameras')} has duplicates: {self.cameras!r}")
         if self.state_dim == 0 and not self.cameras:
-            raise ValueError(
+            raise ConfigError(
                 f"{type(self).__name__}: a policy needs an input: state_dim is 0 and cameras is empty"
             )
         try:
             resolve_device(self.device)
         except (RuntimeError, TypeError) as exc:
-            raise ValueError(f"{self._where('device')} is not a device: {self.device!r} ({exc})") from None
+            raise ConfigError(f"{self._where('device')} is not a device: {self.device!r} ({exc})") from None
         if self.temporal_ensemble_m is not None:
             m = self.temporal_ensemble_m
             if isinstance(m, bool) or not isinstance(m, int | float) or not math.isfinite(m):
-                raise ValueError(
+                raise ConfigError(
                     f"{self._where('temporal_ensemble_m')} must be a finite number or None, got {m!r}"
                 )
             if self.n_action_steps != 1:
-                raise ValueError(
+                raise ConfigError(
                     f"{self._where('temporal_ensemble_m')} is set, so n_action_steps must be 1 "
                     f"(a chunk is predicted every step), got n_action_steps={self.n_action_steps}"
                 )
@@ -184,9 +185,9 @@ class PolicyConfig:
     def _check_int(self, field: str, *, minimum: int | None = None) -> None:
         value = getattr(self, field)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{self._where(field)} must be an int, got {value!r}")
+            raise ConfigError(f"{self._where(field)} must be an int, got {value!r}")
         if minimum is not None and value < minimum:
-            raise ValueError(f"{self._where(field)} must be >= {minimum}, got {value}")
+            raise ConfigError(f"{self._where(field)} must be >= {minimum}, got {value}")
 
     def _check_float(self, field: str, *, minimum: float | None = None, maximum: float | None = None,
                      allow_none: bool = False) -> None:
@@ -194,16 +195,16 @@ class PolicyConfig:
         if value is None and allow_none:
             return
         if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-            raise ValueError(f"{self._where(field)} must be a finite number, got {value!r}")
+            raise ConfigError(f"{self._where(field)} must be a finite number, got {value!r}")
         if minimum is not None and value < minimum:
-            raise ValueError(f"{self._where(field)} must be >= {minimum}, got {value}")
+            raise ConfigError(f"{self._where(field)} must be >= {minimum}, got {value}")
         if maximum is not None and value > maximum:
-            raise ValueError(f"{self._where(field)} must be <= {maximum}, got {value}")
+            raise ConfigError(f"{self._where(field)} must be <= {maximum}, got {value}")
 
     def _check_choice(self, field: str, choices: Sequence[Any]) -> None:
         value = getattr(self, field)
         if value not in choices:
-            raise ValueError(f"{self._where(field)} must be one of {list(choices)}, got {value!r}")
+            raise ConfigError(f"{self._where(field)} must be one of {list(choices)}, got {value!r}")
 
     # -- serialisation
     def to_dict(self) -> dict[str, Any]:
@@ -222,18 +223,18 @@ class PolicyConfig:
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
         """Inverse of :meth:`to_dict`; an unknown key raises ValueError naming it."""
         if not isinstance(data, Mapping):
-            raise ValueError(f"{cls.__name__}.from_dict needs a mapping, got {type(data).__name__}")
+            raise ConfigError(f"{cls.__name__}.from_dict needs a mapping, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"{cls.__name__} has no field(s) {unknown} (fields: {sorted(names)})")
+            raise ConfigError(f"{cls.__name__} has no field(s) {unknown} (fields: {sorted(names)})")
         return cls(**dict(data))
 
     @classmethod
     def from_preset(cls, preset: str = "cpu", **overrides: Any) -> PolicyConfig:
         """The preset's values, then ``overrides`` (field names; unknown ones raise)."""
         if cls.PRESETS and preset not in cls.PRESETS:
-            raise ValueError(f"{cls.__name__}: unknown preset {preset!r} (have: {sorted(cls.PRESETS)})")
+            raise ConfigError(f"{cls.__name__}: unknown preset {preset!r} (have: {sorted(cls.PRESETS)})")
         values = dict(cls.PRESETS.get(preset, {}))
         values.update(overrides)
         values["preset"] = preset
@@ -280,9 +281,9 @@ class TemporalEnsembler:
 
     def __init__(self, m: float, chunk_size: int) -> None:
         if isinstance(m, bool) or not isinstance(m, int | float) or not math.isfinite(m):
-            raise ValueError(f"TemporalEnsembler: m must be a finite number, got {m!r}")
+            raise ConfigError(f"TemporalEnsembler: m must be a finite number, got {m!r}")
         if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
-            raise ValueError(f"TemporalEnsembler: chunk_size must be an int >= 1, got {chunk_size!r}")
+            raise ConfigError(f"TemporalEnsembler: chunk_size must be an int >= 1, got {chunk_size!r}")
         self.m = float(m)
         self.chunk_size = chunk_size
         self._w: Tensor | None = None
@@ -302,7 +303,7 @@ class TemporalEnsembler:
     def update(self, chunk: Tensor) -> Tensor:
         """Add the chunk ``[B, H, A]`` predicted now; return the action ``[B, A]`` for now."""
         if chunk.ndim != 3 or chunk.shape[1] != self.chunk_size:
-            raise ValueError(
+            raise PolicyInputError(
                 f"TemporalEnsembler.update: chunk must be [B, {self.chunk_size}, A], got {tuple(chunk.shape)}"
             )
         if self._w is None or self._w.dtype != chunk.dtype or self._w.device != chunk.device:
@@ -314,7 +315,7 @@ class TemporalEnsembler:
             self._steps = 0
         else:
             if self._num.shape[0] != chunk.shape[0] or self._num.shape[2] != chunk.shape[2]:
-                raise ValueError(
+                raise PolicyInputError(
                     f"TemporalEnsembler.update: chunk batch/action shape {tuple(chunk.shape)} differs "
                     f"from the previous chunks' [{self._num.shape[0]}, H, {self._num.shape[2]}]; call reset()"
                 )
@@ -342,7 +343,7 @@ def offline_temporal_ensemble(chunks: Sequence[Tensor] | Tensor, m: float) -> Te
     """
     chunks = list(chunks)
     if not chunks:
-        raise ValueError("offline_temporal_ensemble: no chunks")
+        raise PolicyInputError("offline_temporal_ensemble: no chunks")
     horizon = chunks[0].shape[1]
     dtype, device = chunks[0].dtype, chunks[0].device
     out = []
@@ -360,6 +361,21 @@ def offline_temporal_ensemble(chunks: Sequence[Tensor] | Tensor, m: float) -> Te
 
 # ----------------------------------------------------------------------------------
 # policy base
+
+
+class _BatchTypeError(PolicyInputError, TypeError):
+    """The batch is not a mapping (a ``TypeError`` too, as before the error hierarchy)."""
+
+
+def _real_tensor(value: Any) -> bool:
+    return (isinstance(value, Tensor) and not value.is_complex() and value.dtype != torch.bool)
+
+
+def _describe(value: Any) -> str:
+    if isinstance(value, Tensor):
+        return f"{value.dtype} tensor of shape {tuple(value.shape)}"
+    shape = getattr(value, "shape", None)
+    return f"{type(value).__name__}" + (f" of shape {tuple(shape)}" if shape is not None else "")
 
 
 class Policy(nn.Module):
@@ -399,15 +415,80 @@ class Policy(nn.Module):
         return [keys.ACTION]
 
     def check_batch(self, batch: Mapping[str, Any], *, training: bool = True) -> None:
-        """Raise KeyError naming the first missing key (and listing the batch's keys)."""
+        """Validate a batch (``training=True``) or an observation before the model sees it.
+
+        Raises :class:`~wamlab.errors.MissingKeyError` (a ``KeyError``) naming the first
+        missing key and listing the batch's keys, and :class:`~wamlab.errors.PolicyInputError`
+        (a ``ValueError``) naming the key whose value is wrong:
+
+        * ``observation.state``: a real-valued tensor ``[B, state_dim]`` or ``[B, T, state_dim]``,
+          finite;
+        * ``observation.images.<camera>``: a uint8 or float tensor ``[B, 3, H, W]`` or
+          ``[B, T, 3, H, W]``;
+        * ``action`` (training): a float tensor ``[B, H, action_dim]``, finite;
+          ``action_is_pad`` (if given): bool ``[B, H]``;
+        * ``task``: a string or a list of ``B`` strings;
+        * every tensor the same batch size ``B >= 1``.
+
+        Keys a model adds to :meth:`input_keys` / :meth:`target_keys` beyond these are
+        checked for presence only (models validate their own extras).
+        """
         if not isinstance(batch, Mapping):
-            raise TypeError(f"{self.name}: a batch must be a dict of tensors, got {type(batch).__name__}")
+            raise _BatchTypeError(
+                f"{self.name}: a batch must be a dict of tensors, got {type(batch).__name__}")
         needed = self.input_keys() + (self.target_keys() if training else [])
         for key in needed:
             if key not in batch:
-                raise KeyError(
-                    f"{self.name}: batch has no key {key!r} (it has: {sorted(batch)})"
+                raise MissingKeyError(
+                    f"{self.name}: batch has no key {key!r} (it has: {sorted(map(str, batch))})"
                 )
+        sizes: dict[str, int] = {}
+        for key in dict.fromkeys(needed):
+            self._check_value(key, batch[key], sizes)
+        pad_key = keys.pad_key(keys.ACTION)
+        if training and keys.ACTION in needed and batch.get(pad_key) is not None:
+            pad, act = batch[pad_key], batch[keys.ACTION]
+            if not isinstance(pad, Tensor) or pad.dtype != torch.bool or tuple(pad.shape) != tuple(act.shape[:2]):
+                raise PolicyInputError(
+                    f"{self.name}: {pad_key!r} must be a bool tensor of shape {tuple(act.shape[:2])} "
+                    f"(the action's [B, H]), got {_describe(pad)}")
+        if len(set(sizes.values())) > 1:
+            raise PolicyInputError(f"{self.name}: the batch sizes of the keys differ: {sizes}")
+
+    def _check_value(self, key: str, value: Any, sizes: dict[str, int]) -> None:
+        """Check one known key (see :meth:`check_batch`); record its batch size in ``sizes``."""
+        name, c = self.name, self.config
+        if key == keys.TASK:
+            if isinstance(value, str):
+                return
+            if not isinstance(value, list | tuple) or not all(isinstance(t, str) for t in value):
+                raise PolicyInputError(f"{name}: {key!r} must be a string or a list of strings, "
+                                       f"got {_describe(value)}")
+            sizes[key] = len(value)
+            return
+        if key == keys.OBS_STATE:
+            expect = f"a real-valued tensor [B, {c.state_dim}] or [B, T, {c.state_dim}]"
+            ok = _real_tensor(value) and value.ndim in (2, 3) and value.shape[-1] == c.state_dim
+        elif key.startswith(keys.OBS_IMAGES + "."):
+            expect = "a uint8 or float tensor [B, 3, H, W] or [B, T, 3, H, W]"
+            ok = (_real_tensor(value) and value.ndim in (4, 5) and value.shape[-3] == 3
+                  and value.shape[-1] > 0 and value.shape[-2] > 0)
+        elif key == keys.ACTION:
+            expect = f"a float tensor [B, H, {c.action_dim}]"
+            ok = (isinstance(value, Tensor) and value.is_floating_point() and value.ndim == 3
+                  and value.shape[1] > 0 and value.shape[-1] == c.action_dim)
+        else:
+            if isinstance(value, Tensor) and value.ndim > 0:
+                sizes[key] = int(value.shape[0])
+            return
+        if not ok:
+            raise PolicyInputError(f"{name}: {key!r} must be {expect}, got {_describe(value)}")
+        if value.shape[0] < 1:
+            raise PolicyInputError(f"{name}: {key!r} has batch size 0")
+        sizes[key] = int(value.shape[0])
+        if key in (keys.OBS_STATE, keys.ACTION) and value.is_floating_point():
+            if not bool(torch.isfinite(value).all()):
+                raise PolicyInputError(f"{name}: {key!r} holds NaN or infinite values")
 
     # -- API
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:  # pragma: no cover
@@ -470,14 +551,14 @@ _POLICY_MODULES: dict[str, str] = {
 def register_policy(name: str) -> Callable[[type[Policy]], type[Policy]]:
     """Class decorator: register a :class:`Policy` subclass under ``name``."""
     if not isinstance(name, str) or not name or "/" in name:
-        raise ValueError(f"policy name must be a non-empty string without '/', got {name!r}")
+        raise ConfigError(f"policy name must be a non-empty string without '/', got {name!r}")
 
     def deco(cls: type[Policy]) -> type[Policy]:
         if not (isinstance(cls, type) and issubclass(cls, Policy)):
             raise TypeError(f"register_policy({name!r}) decorates Policy subclasses, got {cls!r}")
         old = _REGISTRY.get(name)
         if old is not None and (old.__module__, old.__qualname__) != (cls.__module__, cls.__qualname__):
-            raise ValueError(
+            raise ConfigError(
                 f"policy name {name!r} is already registered by {old.__module__}.{old.__qualname__}"
             )
         cls.name = name
@@ -507,7 +588,7 @@ def policy_class(name: str) -> type[Policy]:
     """The class registered as ``name`` (its module is imported on first use)."""
     _import_for(name)
     if name not in _REGISTRY:
-        raise ValueError(f"unknown policy {name!r} (have: {', '.join(policy_names()) or 'none'})")
+        raise ConfigError(f"unknown policy {name!r} (have: {', '.join(policy_names()) or 'none'})")
     return _REGISTRY[name]
 
 
@@ -548,6 +629,6 @@ def make_policy(
     else:
         raise TypeError(f"make_policy({name!r}): config must be a {cc.__name__} or dict, got {type(config).__name__}")
     if config.name != name:
-        raise ValueError(f"make_policy({name!r}): config.name is {config.name!r}")
+        raise ConfigError(f"make_policy({name!r}): config.name is {config.name!r}")
     policy = cls(config)
     return policy.to(resolve_device(config.device))

@@ -74,6 +74,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from wamlab.errors import (
+    CheckpointError,
+    CheckpointNotFoundError,
+    ConfigError,
+    CorruptFileError,
+    DatasetError,
+)
 from wamlab.io import atomic_write, load_checkpoint, save_checkpoint
 from wamlab.policy import Policy, make_policy, policy_class, resolve_device
 
@@ -165,8 +172,8 @@ class TrainConfig:
         if isinstance(self.out_dir, os.PathLike):
             self.out_dir = os.fspath(self.out_dir)
 
-        def bad(field: str, why: str) -> ValueError:
-            return ValueError(f"TrainConfig.{field} {why}, got {getattr(self, field)!r}")
+        def bad(field: str, why: str) -> ConfigError:
+            return ConfigError(f"TrainConfig.{field} {why}, got {getattr(self, field)!r}")
 
         def is_int(v: Any) -> bool:
             return isinstance(v, int) and not isinstance(v, bool)
@@ -218,7 +225,7 @@ class TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"TrainConfig has no field(s) {unknown}")
+            raise ConfigError(f"TrainConfig has no field(s) {unknown}")
         return cls(**dict(data))
 
 
@@ -296,7 +303,7 @@ class EpochSampler:
 
     def __init__(self, n: int, seed: int = 0, shuffle: bool = True) -> None:
         if n < 1:
-            raise ValueError(f"EpochSampler: dataset is empty (n={n})")
+            raise ConfigError(f"EpochSampler: dataset is empty (n={n})")
         self.n, self.seed, self.shuffle = int(n), int(seed), bool(shuffle)
         self._epoch: int | None = None
         self._perm: Tensor | None = None
@@ -317,7 +324,7 @@ class EpochSampler:
     def batch_indices(self, step: int, batch_size: int) -> list[int]:
         per_epoch = self.batches_per_epoch(batch_size)
         if per_epoch < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"dataset has {self.n} samples, fewer than one global batch of {batch_size}"
             )
         epoch, i = divmod(step, per_epoch)
@@ -392,7 +399,7 @@ class EMA:
     def load_state_dict(self, state: Mapping[str, Tensor]) -> None:
         missing = sorted(set(self.shadow) - set(state))
         if missing:
-            raise ValueError(f"EMA state lacks keys {missing[:5]}")
+            raise CheckpointError(f"EMA state lacks keys {missing[:5]}")
         for k in self.shadow:
             self.shadow[k].copy_(state[k])
 
@@ -519,7 +526,7 @@ def _policy_record(policy: Policy) -> dict[str, Any]:
 def _check_policy_matches(ckpt: Path, saved: Mapping[str, Any], policy: Policy) -> None:
     name = saved.get("name")
     if name != policy.name:
-        raise ValueError(
+        raise CheckpointError(
             f"cannot resume from {ckpt}: it was written by policy {name!r}, not {policy.name!r} "
             f"(use another out_dir, or resume=False)"
         )
@@ -527,7 +534,7 @@ def _check_policy_matches(ckpt: Path, saved: Mapping[str, Any], policy: Policy) 
     diffs = [f"{k}: checkpoint {old.get(k)!r}, now {new.get(k)!r}"
              for k in sorted(set(old) | set(new)) if k != "device" and old.get(k) != new.get(k)]
     if diffs:
-        raise ValueError(
+        raise CheckpointError(
             f"cannot resume from {ckpt}: the {policy.name!r} config differs: " + "; ".join(diffs)
         )
 
@@ -557,12 +564,14 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
     if not (path / "model.safetensors").is_file():
         latest = latest_checkpoint(path)
         if latest is None:
-            raise FileNotFoundError(f"no wamlab checkpoint in {path}")
+            raise CheckpointNotFoundError(f"no wamlab checkpoint in {path}")
         path = latest
     state, config, extra = load_checkpoint(path)
     if "policy" not in config:
-        raise ValueError(f"{path} is not a wamlab training checkpoint (config has no 'policy')")
+        raise CheckpointError(f"{path} is not a wamlab training checkpoint (config has no 'policy')")
     rec = config["policy"]
+    if not isinstance(rec, Mapping) or not isinstance(rec.get("name"), str) or not isinstance(rec.get("config"), Mapping):
+        raise CorruptFileError(f"{path / 'config.json'}: 'policy' must be {{'name': str, 'config': {{...}}}}")
     cfg = policy_class(rec["name"]).config_class.from_dict(rec["config"])
     changes = dict(config_overrides or {})
     if device is not None:
@@ -574,7 +583,10 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
 
         state = load_file(os.fspath(path / EMA_FILE))
     sd = policy.state_dict()
-    policy.load_state_dict({k: v.to(sd[k].dtype) if k in sd else v for k, v in state.items()})
+    try:
+        policy.load_state_dict({k: v.to(sd[k].dtype) if k in sd else v for k, v in state.items()})
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: the weights do not fit the {rec['name']!r} policy: {exc}") from None
     policy.eval()
     return policy, extra.get("normalization")
 
@@ -726,12 +738,12 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             norm_fn = normalizer if callable(normalizer) else None
     use_amp = device.type == "cuda" if config.amp is None else config.amp
     if use_amp and device.type != "cuda":
-        raise ValueError(f"TrainConfig.amp=True needs a CUDA device, training is on {device}")
+        raise ConfigError(f"TrainConfig.amp=True needs a CUDA device, training is on {device}")
     amp_dtype = torch.bfloat16 if config.amp_dtype == "bfloat16" else torch.float16
     global_batch = config.batch_size * d.world
     n = len(dataset)
     if n < global_batch:
-        raise ValueError(f"dataset has {n} samples, fewer than one global batch of {global_batch} "
+        raise ConfigError(f"dataset has {n} samples, fewer than one global batch of {global_batch} "
                          f"(batch_size {config.batch_size} x {d.world} processes)")
     sampler = sampler if sampler is not None else EpochSampler(n, seed=config.seed)
     if not isinstance(sampler, StepSampler):
@@ -752,7 +764,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     start = 0
     ckpt = latest_checkpoint(out) if out is not None else None
     if ckpt is not None and not resume:
-        raise ValueError(
+        raise CheckpointError(
             f"{out} already holds checkpoints ({ckpt.name}); pass resume=True to continue that run, "
             "or choose another out_dir"
         )
@@ -899,7 +911,7 @@ def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, samp
              device: torch.device, d: _Dist) -> int:
     weights, cfg, extra = load_checkpoint(ckpt)
     if "policy" not in cfg:
-        raise ValueError(f"cannot resume from {ckpt}: not a wamlab training checkpoint (no 'policy' in config.json)")
+        raise CheckpointError(f"cannot resume from {ckpt}: not a wamlab training checkpoint (no 'policy' in config.json)")
     _check_policy_matches(ckpt, cfg["policy"], policy)
     old_train = cfg.get("train", {})
     changed = [k for k, v in config.to_dict().items()
@@ -910,25 +922,39 @@ def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, samp
     try:
         policy.load_state_dict(weights)
     except RuntimeError as exc:
-        raise ValueError(f"cannot resume from {ckpt}: weights do not fit the policy: {exc}") from None
+        raise CheckpointError(f"cannot resume from {ckpt}: weights do not fit the policy: {exc}") from None
     tf = ckpt / TRAINING_STATE
     if not tf.is_file():
-        raise FileNotFoundError(f"cannot resume from {ckpt}: {TRAINING_STATE} is missing")
-    state = torch.load(tf, map_location="cpu", weights_only=True)
-    optimizer.load_state_dict(state["optimizer"])
-    scheduler.load_state_dict(state["scheduler"])
-    if scaler is not None and state.get("scaler") is not None:
-        scaler.load_state_dict(state["scaler"])
+        raise CheckpointNotFoundError(f"cannot resume from {ckpt}: {TRAINING_STATE} is missing")
+    try:  # weights_only: tensors and plain containers only, never arbitrary pickled objects
+        state = torch.load(tf, map_location="cpu", weights_only=True)
+        if not isinstance(state, dict):
+            raise TypeError(f"expected a dict, got {type(state).__name__}")
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if scaler is not None and state.get("scaler") is not None:
+            scaler.load_state_dict(state["scaler"])
+    except Exception as exc:  # truncated / foreign / unsafe pickles, missing entries
+        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} is corrupt or not a wamlab "
+                               f"training state: {type(exc).__name__}: {exc}") from None
     if ema is not None:
         if (ckpt / EMA_FILE).is_file():
             from safetensors.torch import load_file
 
-            ema.load_state_dict(load_file(os.fspath(ckpt / EMA_FILE)))
+            try:
+                ema_state = load_file(os.fspath(ckpt / EMA_FILE))
+            except Exception as exc:  # safetensors raises its own types
+                raise CorruptFileError(f"cannot resume from {ckpt}: {EMA_FILE} is corrupt: {exc}") from None
+            ema.load_state_dict(ema_state)
         else:
             log.warning("%s has no EMA weights: EMA restarts from the current weights", ckpt)
-    sampler.load_state_dict(state["sampler"])
-    step = int(state["step"])
-    rng = state["rng"]
+    try:
+        sampler.load_state_dict(state["sampler"])
+        step = int(state["step"])
+        rng = list(state["rng"])
+    except Exception as exc:
+        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} lacks a valid sampler/step/rng "
+                               f"entry: {type(exc).__name__}: {exc}") from None
     if len(rng) == d.world:
         _set_rng_state(rng[d.rank], device)
     else:
@@ -961,7 +987,7 @@ def _coerce(value: Any, current: Any, field: str) -> Any:
     if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if isinstance(current, bool) and isinstance(value, str):
-        raise ValueError(f"--set {field}: expected true/false, got {value!r}")
+        raise ConfigError(f"--set {field}: expected true/false, got {value!r}")
     return value
 
 
@@ -976,26 +1002,30 @@ def parse_overrides(items: Sequence[str], policy_fields: Mapping[str, Any], trai
     trn: dict[str, Any] = {}
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--set expects key=value, got {item!r}")
+            raise ConfigError(f"--set expects key=value, got {item!r}")
         key, text = item.split("=", 1)
         key = key.strip()
         value = _parse_value(text.strip())
         scope, _, name = key.rpartition(".")
         if scope not in ("", "policy", "train"):
-            raise ValueError(f"--set {key}: prefix must be 'policy.' or 'train.'")
+            raise ConfigError(f"--set {key}: prefix must be 'policy.' or 'train.'")
         targets = []
         if scope in ("", "policy") and name in policy_fields:
             targets.append((pol, policy_fields))
         if (scope == "train" or (scope == "" and (not targets or name == "device"))) and name in train_fields:
             targets.append((trn, train_fields))
         if not targets:
-            raise ValueError(
+            raise ConfigError(
                 f"--set {key}: no such field (policy: {', '.join(sorted(policy_fields))}; "
                 f"train: {', '.join(sorted(train_fields))})"
             )
         for out, fields in targets:
             out[name] = _coerce(value, fields[name], key)
     return pol, trn
+
+
+class _DatasetNotFound(DatasetError, FileNotFoundError):
+    """The ``--data`` folder does not exist (raised before ``wamlab.data`` is imported)."""
 
 
 def _data_module() -> Any:
@@ -1028,7 +1058,7 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
 
     data = Path(data)
     if not data.exists():
-        raise FileNotFoundError(f"dataset folder not found: {data}")
+        raise _DatasetNotFound("dataset folder not found", file=data)
     cls = policy_class(model)
     base = cls.config_class.from_preset(preset)
     pol_over, trn_over = parse_overrides(
@@ -1036,10 +1066,12 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
         {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)},
     )
     reader, windows, normalize = _data_module()
+    from wamlab.data.errors import FeatureError
+
     ds = reader.WamDataset(data)
     feats = ds.features
     if keys.ACTION not in feats:
-        raise KeyError(f"dataset {data} has no {keys.ACTION!r} feature (features: {', '.join(feats)})")
+        raise FeatureError(f"the dataset has no such feature (features: {', '.join(feats)})", file=data, feature=keys.ACTION)
     inferred: dict[str, Any] = {"action_dim": int(np.prod(feats[keys.ACTION].shape))}
     inferred["state_dim"] = int(np.prod(feats[keys.OBS_STATE].shape)) if keys.OBS_STATE in feats else 0
     prefix = keys.OBS_IMAGES + "."
@@ -1048,11 +1080,15 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
         chosen = [c for c in base.cameras if c in data_cams]
         inferred["cameras"] = tuple(chosen or data_cams)
     cfg = cls.config_class.from_preset(preset, **{**inferred, **pol_over})
+    # the initial weights follow the run's seed, so that two runs of the same command (and
+    # a run killed before its first checkpoint, then restarted) are the same run
+    seed = trn_over.get("seed", TrainConfig.seed)
+    _seed_all(mix_seed(seed if isinstance(seed, int) and not isinstance(seed, bool) else 0, 0xC0FFEE))
     policy = make_policy(model, cfg)
     obs_keys = [k for k in policy.input_keys() if k != keys.TASK]
     dataset = windows.WindowDataset(ds, horizon=cfg.chunk_size, keys=obs_keys)
     if len(dataset) == 0:
-        raise ValueError(f"dataset {data} has no training windows")
+        raise DatasetError("the dataset has no training windows", file=data)
     modes = {k: "quantile" for k in (keys.OBS_STATE, keys.ACTION)
              if k in obs_keys + [keys.ACTION] and {"q01", "q99"} <= set(ds.stats.get(k, {}))}
     normalizer = normalize.Normalizer(ds.stats, modes) if modes else None

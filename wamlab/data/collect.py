@@ -108,7 +108,9 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.data.errors import StagingError
 from wamlab.data.features import FeatureSpec, wamlab_features
+from wamlab.errors import ConfigError
 from wamlab.io import CorruptFileError, load_json, save_json
 
 __all__ = [
@@ -161,30 +163,33 @@ class CollectConfig:
         from wamlab.sim.tasks import get_task
         from wamlab.sim.world import ACTION_MODES, RANDOMIZATION_AXES
 
-        spec = get_task(self.task)  # ValueError listing the known tasks
+        try:
+            spec = get_task(self.task)  # ValueError listing the known tasks
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(str(exc)) from None
         if isinstance(self.episodes, bool) or int(self.episodes) != self.episodes or self.episodes < 1:
-            raise ValueError(f"episodes must be a positive int, got {self.episodes!r}")
+            raise ConfigError(f"episodes must be a positive int, got {self.episodes!r}")
         if self.embodiment not in ("robot", "human"):
-            raise ValueError(f"embodiment must be 'robot' or 'human', got {self.embodiment!r}")
+            raise ConfigError(f"embodiment must be 'robot' or 'human', got {self.embodiment!r}")
         if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+            raise ConfigError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if isinstance(self.seed, bool) or int(self.seed) != self.seed or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {self.seed!r}")
+            raise ConfigError(f"seed must be a non-negative int, got {self.seed!r}")
         if self.randomize is not None:
             axes = (self.randomize,) if isinstance(self.randomize, str) else tuple(self.randomize)
             bad = [a for a in axes if a not in RANDOMIZATION_AXES]
             if bad:
-                raise ValueError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
+                raise ConfigError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
             object.__setattr__(self, "randomize", axes)
         if not 8 <= int(self.image_size) <= 1024:
-            raise ValueError(f"image_size must be in [8, 1024], got {self.image_size!r}")
+            raise ConfigError(f"image_size must be in [8, 1024], got {self.image_size!r}")
         if self.tracks and not 1 <= int(self.track_grid) <= int(self.image_size):
-            raise ValueError(f"track_grid must be in [1, image_size={self.image_size}], "
+            raise ConfigError(f"track_grid must be in [1, image_size={self.image_size}], "
                              f"got {self.track_grid!r}")
         if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < 1):
-            raise ValueError(f"max_steps must be a positive int or None, got {self.max_steps!r}")
+            raise ConfigError(f"max_steps must be a positive int or None, got {self.max_steps!r}")
         if self.segmented and spec.segment_of is not None:
-            raise ValueError(f"{self.task!r} is a segment task; record it without --segmented, "
+            raise ConfigError(f"{self.task!r} is a segment task; record it without --segmented, "
                              f"or its parent {spec.segment_of!r} with --segmented")
 
     # ---- derived
@@ -742,19 +747,38 @@ def _cleanup(root: Path, staging: bool = True) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
+def _check_out_folder(root: Path) -> None:
+    """Refuse an output that is a file, or a non-empty folder that is not a collection.
+
+    A collection writes ``meta/``, ``data/``, ``.staging/`` and ``.collect/`` into its folder
+    (and cleans up its own temp folders there): pointing ``--out`` at an unrelated folder
+    must not mix (or later clean up) anything in it.
+    """
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise ConfigError(f"--out {root}: exists and is not a folder")
+    names = {p.name for p in root.iterdir()}
+    if not names or names & {WORK_DIR, STAGING} or (root / COLLECTION_FILE).is_file():
+        return  # empty, a collection in progress, or a finished one
+    what = ("a dataset that wamlab did not collect" if (root / "meta" / "info.json").is_file()
+            else f"files that are not a wamlab collection ({', '.join(sorted(names)[:5])})")
+    raise ConfigError(f"--out {root}: the folder holds {what}; collect into an empty or new folder")
+
+
 def _complete(root: Path, cfg: CollectConfig) -> dict[str, Any] | None:
     """The collection record if ``root`` already holds this collection, complete."""
     done = _load(root / COLLECTION_FILE)
     if done is None or not (root / "meta/info.json").is_file():
         return None
     if done.get("settings") != cfg.identity():
-        raise ValueError(
+        raise StagingError(
             f"{root} holds a collection made with other settings ({done.get('settings')}); "
             "use another --out")
     if int(done["summary"]["episodes"]) != int(cfg.episodes):
         if (root / STAGING).is_dir():
             return None  # extend it (kept staging)
-        raise ValueError(
+        raise StagingError(
             f"{root} already holds {done['summary']['episodes']} episodes of this collection and "
             f"its staging area is gone (collect with keep_staging / --keep-staging to extend); "
             "use another --out")
@@ -775,8 +799,9 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
 
     t0 = time.perf_counter()
     if int(workers) != workers or workers < 1:
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+        raise ConfigError(f"workers must be a positive int, got {workers!r}")
     root = Path(out)
+    _check_out_folder(root)
     root.mkdir(parents=True, exist_ok=True)
     done = _complete(root, cfg)
     if done is not None:
@@ -788,7 +813,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
     old = _load(settings_path)
     if old is not None and old != cfg.identity():
         diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
-        raise ValueError(f"{root} holds an unfinished collection with other settings "
+        raise StagingError(f"{root} holds an unfinished collection with other settings "
                          f"(old, new: {diff}); rerun it with its settings or use another --out")
     fps = int(round(1.0 / CONTROL_DT))
     robot_type = "unitree_g1" if cfg.embodiment == "robot" else "cmu_humanoid"
@@ -798,7 +823,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
     staged = writer.completed_episodes()
     extra = sorted(i for i in staged if i >= cfg.episodes)
     if extra:
-        raise ValueError(f"{root} has {len(staged)} staged episodes, more than episodes="
+        raise StagingError(f"{root} has {len(staged)} staged episodes, more than episodes="
                          f"{cfg.episodes}; rerun with --episodes {max(staged) + 1} or more")
     feats_json = {k: v.to_json() for k, v in features.items()}
     runner = _Runner(workers)
@@ -821,7 +846,7 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
     for i in range(cfg.episodes):
         rec = _load(root / WORK_DIR / "episodes" / _name("episode", i))
         if rec is None or rec["attempt"] != plan[i][0]:
-            raise RuntimeError(f"{root}: episode {i} is staged but its record is missing; "
+            raise StagingError(f"{root}: episode {i} is staged but its record is missing; "
                                f"delete {root} and collect again")
         records.append(rec)
     writer.finalize()

@@ -1,4 +1,5 @@
-"""Errors of ``wamlab.data``: every one is a :class:`DatasetError` (a ``ValueError``).
+"""Errors of ``wamlab.data``: every one is a :class:`DatasetError` (a ``ValueError`` and a
+:class:`wamlab.errors.WamlabError`; ``DatasetError`` *is* ``wamlab.errors.DatasetError``).
 
 Each error names *where* the problem is: the file, the episode, the feature and the
 frame, as far as they are known, at the start of its message, e.g.::
@@ -11,7 +12,7 @@ tools can check them without parsing text.
 
 from __future__ import annotations
 
-import os
+from wamlab import errors as _errors
 
 __all__ = [
     "DatasetError",
@@ -20,57 +21,18 @@ __all__ = [
     "EpisodeIndexError",
     "FeatureError",
     "InfoError",
+    "MissingStatsError",
     "NonFiniteError",
+    "OutOfRangeError",
     "StagingError",
+    "StatsError",
     "TimestampError",
     "UnsafePathError",
     "UnsupportedFeatureError",
 ]
 
 
-class DatasetError(ValueError):
-    """Base class: a dataset (or the input for one) is invalid.
-
-    Args:
-        message: what is wrong.
-        file, episode, feature, frame: where, each optional; they prefix the message.
-    """
-
-    def __init__(
-        self,
-        message: str,
-        *,
-        file: str | os.PathLike | None = None,
-        episode: int | None = None,
-        feature: str | None = None,
-        frame: int | None = None,
-    ):
-        self.file = os.fspath(file) if file is not None else None
-        self.episode = episode
-        self.feature = feature
-        self.frame = frame
-        self.reason = message
-        parts = []
-        if self.file is not None:
-            parts.append(self.file)
-        if episode is not None:
-            parts.append(f"episode {episode}")
-        if feature is not None:
-            parts.append(f"feature {feature!r}")
-        if frame is not None:
-            parts.append(f"frame {frame}")
-        parts.append(message)
-        super().__init__(": ".join(parts))
-
-    def __reduce__(self):  # picklable across DataLoader workers
-        return (
-            _rebuild,
-            (type(self), self.reason, self.file, self.episode, self.feature, self.frame),
-        )
-
-
-def _rebuild(cls, reason, file, episode, feature, frame):
-    return cls(reason, file=file, episode=episode, feature=feature, frame=frame)
+DatasetError = _errors.DatasetError  # one class: wamlab.errors.DatasetError (a WamlabError)
 
 
 class InfoError(DatasetError):
@@ -111,3 +73,15 @@ class UnsupportedFeatureError(DatasetError):
 
 class StagingError(DatasetError):
     """The writer's staging area disagrees with the request (duplicate episode, other config)."""
+
+
+class OutOfRangeError(DatasetError, IndexError):
+    """An episode, frame or sample index outside the dataset (an ``IndexError`` too)."""
+
+
+class StatsError(DatasetError):
+    """Normalisation statistics are missing, incomplete or not finite."""
+
+
+class MissingStatsError(StatsError, KeyError):
+    """No statistics for a key (or a statistic a mode needs) (a ``KeyError`` too)."""

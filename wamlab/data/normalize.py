@@ -32,6 +32,8 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.data.errors import MissingStatsError, StatsError
+from wamlab.errors import ConfigError
 
 __all__ = ["MODES", "Normalizer"]
 
@@ -61,7 +63,7 @@ class Normalizer:
         sources: Mapping[str, str] | None = None,
     ):
         if len(quantiles) != 2:
-            raise ValueError(f"quantiles must name two stats (low, high), got {quantiles!r}")
+            raise ConfigError(f"quantiles must name two stats (low, high), got {quantiles!r}")
         self.modes = dict(modes)
         self.quantiles = (str(quantiles[0]), str(quantiles[1]))
         self.clip = bool(clip)
@@ -73,20 +75,20 @@ class Normalizer:
         self._cache: dict[tuple[str, torch.device, torch.dtype], tuple[torch.Tensor, torch.Tensor]] = {}
         for key, mode in self.modes.items():
             if mode not in MODES:
-                raise ValueError(f"mode of {key!r} must be one of {MODES}, got {mode!r}")
+                raise ConfigError(f"mode of {key!r} must be one of {MODES}, got {mode!r}")
             if mode == "identity":
                 continue
             need = {"quantile": self.quantiles, "minmax": ("min", "max"), "zscore": ("mean", "std")}[mode]
             skey = self._stats_key(key, stats)
             if skey is None:
-                raise KeyError(f"no stats for {key!r} (mode {mode!r}); have: {', '.join(stats)}")
+                raise MissingStatsError(f"no stats for {key!r} (mode {mode!r}); have: {', '.join(stats)}")
             entry = {}
             for s in need:
                 if s not in stats[skey]:
-                    raise KeyError(f"stats of {skey!r} lack {s!r} (needed by mode {mode!r} of {key!r})")
+                    raise MissingStatsError(f"stats of {skey!r} lack {s!r} (needed by mode {mode!r} of {key!r})")
                 entry[s] = np.asarray(stats[skey][s], dtype=np.float64)
             if not np.isfinite(entry[need[0]]).all() or not np.isfinite(entry[need[1]]).all():
-                raise ValueError(f"stats {need} of {skey!r} are not finite")
+                raise StatsError(f"stats {need} of {skey!r} are not finite")
             self.stats[key] = entry
             a, b = entry[need[0]], entry[need[1]]
             if mode == "zscore":

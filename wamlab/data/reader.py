@@ -51,6 +51,7 @@ from wamlab.data.errors import (
     FeatureError,
     InfoError,
     NonFiniteError,
+    OutOfRangeError,
     TimestampError,
     UnsafePathError,
     UnsupportedFeatureError,
@@ -328,7 +329,11 @@ class WamDataset:
         if text_col is None or "task_index" not in names:
             raise DatasetFileError(f"tasks table needs 'task_index' and 'task' columns, has {names}",
                                    file=path)
-        idx = t.column("task_index").to_numpy()
+        tcol = t.column("task_index")
+        if tcol.null_count or not pa.types.is_integer(tcol.type):
+            raise DatasetFileError(f"column 'task_index' must be non-null integers, got {tcol.type}",
+                                   file=path)
+        idx = tcol.to_numpy()
         text = t.column(text_col).to_pylist()
         tasks: list[str | None] = [None] * len(idx)
         for i, s in zip(idx, text):
@@ -369,7 +374,7 @@ class WamDataset:
 
     def _check_episode(self, i: int) -> int:
         if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < self.num_episodes:
-            raise IndexError(f"episode {i!r} out of range 0..{self.num_episodes - 1}")
+            raise OutOfRangeError(f"episode {i!r} out of range 0..{self.num_episodes - 1}")
         return int(i)
 
     def episode_range(self, i: int) -> range:
@@ -391,7 +396,7 @@ class WamDataset:
         """Episode holding global frame ``index`` (vectorised)."""
         idx = np.asarray(index)
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_frames):
-            raise IndexError(f"frame index out of range 0..{self.num_frames - 1}")
+            raise OutOfRangeError(f"frame index out of range 0..{self.num_frames - 1}")
         ep = np.searchsorted(self._ep["dataset_to_index"], idx, side="right")
         return int(ep) if np.ndim(index) == 0 else ep
 
@@ -583,7 +588,7 @@ class WamDataset:
         local = np.asarray(local, dtype=np.int64).reshape(-1)
         length = self.episode_length(i)
         if local.size and (local.min() < 0 or local.max() >= length):
-            raise IndexError(f"frame index out of range 0..{length - 1} of episode {i}")
+            raise OutOfRangeError(f"frame index out of range 0..{length - 1} of episode {i}")
         want = self._resolve_keys(keys_, i)
         stored = [self._to_stored[k] for k in want if k != keys.TASK]
         if keys.TASK in want:

@@ -51,8 +51,9 @@ import torch
 from torch.utils.data import Dataset, WeightedRandomSampler
 
 from wamlab import keys
-from wamlab.data.errors import FeatureError
+from wamlab.data.errors import FeatureError, OutOfRangeError
 from wamlab.data.reader import WamDataset
+from wamlab.errors import ConfigError
 
 __all__ = ["MixedDataset", "WindowDataset", "collate", "future_name", "mixed_sampler"]
 
@@ -66,8 +67,12 @@ def future_name(key: str) -> str:
 
 
 def _pos_int(value: Any, what: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or int(value) != value or value < minimum:
-        raise ValueError(f"{what} must be an int >= {minimum}, got {value!r}")
+    try:
+        ok = not isinstance(value, bool) and int(value) == value and value >= minimum
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ConfigError(f"{what} must be an int >= {minimum}, got {value!r}")
     return int(value)
 
 
@@ -118,7 +123,7 @@ class WindowDataset(Dataset):
         self.decimation = _pos_int(decimation, "decimation")
         self.flow_window = None if flow_window is None else _pos_int(flow_window, "flow_window")
         if image_dtype not in ("float32", "uint8"):
-            raise ValueError(f"image_dtype must be 'float32' or 'uint8', got {image_dtype!r}")
+            raise ConfigError(f"image_dtype must be 'float32' or 'uint8', got {image_dtype!r}")
         self.image_dtype = image_dtype
         self.default_embodiment = default_embodiment
         feats = dataset.features
@@ -142,7 +147,7 @@ class WindowDataset(Dataset):
         for k, offsets in (future or {}).items():
             offs = np.asarray(list(offsets), dtype=np.int64)
             if offs.ndim != 1 or offs.size == 0 or (offs != np.asarray(list(offsets))).any():
-                raise ValueError(f"future offsets of {k!r} must be a non-empty list of ints")
+                raise ConfigError(f"future offsets of {k!r} must be a non-empty list of ints")
             if present(k, "future key"):
                 self.future[k] = offs
         self.tracks_key = tracks_key
@@ -169,7 +174,7 @@ class WindowDataset(Dataset):
         self.episodes = np.asarray([int(e) for e in eps], dtype=np.int64)
         for e in self.episodes:
             if not 0 <= e < dataset.num_episodes:
-                raise IndexError(f"episode {int(e)} out of range 0..{dataset.num_episodes - 1}")
+                raise OutOfRangeError(f"episode {int(e)} out of range 0..{dataset.num_episodes - 1}")
         self._starts = np.concatenate([[0], np.cumsum(lengths[self.episodes])]).astype(np.int64)
 
     def __len__(self) -> int:
@@ -178,7 +183,7 @@ class WindowDataset(Dataset):
     def locate(self, i: int) -> tuple[int, int]:
         """Sample ``i`` -> (episode index, frame within the episode)."""
         if not 0 <= i < len(self):
-            raise IndexError(f"sample {i} out of range 0..{len(self) - 1}")
+            raise OutOfRangeError(f"sample {i} out of range 0..{len(self) - 1}")
         j = int(np.searchsorted(self._starts, i, side="right")) - 1
         return int(self.episodes[j]), int(i - self._starts[j])
 
@@ -280,20 +285,20 @@ class MixedDataset(Dataset):
 
     def __init__(self, sources: Sequence[tuple[Dataset, float, str]]):
         if not sources:
-            raise ValueError("MixedDataset needs at least one source")
+            raise ConfigError("MixedDataset needs at least one source")
         self.datasets: list[Dataset] = []
         self.names: list[str] = []
         weights = []
         for item in sources:
             if len(item) != 3:
-                raise ValueError(f"each source is (dataset, weight, name), got {item!r}")
+                raise ConfigError(f"each source is (dataset, weight, name), got {item!r}")
             ds, w, name = item
             if not isinstance(name, str) or not name or name in self.names:
-                raise ValueError(f"source names must be unique non-empty strings, got {name!r}")
+                raise ConfigError(f"source names must be unique non-empty strings, got {name!r}")
             if isinstance(w, bool) or not isinstance(w, int | float) or not math.isfinite(w) or w <= 0:
-                raise ValueError(f"weight of source {name!r} must be a positive number, got {w!r}")
+                raise ConfigError(f"weight of source {name!r} must be a positive number, got {w!r}")
             if len(ds) == 0:
-                raise ValueError(f"source {name!r} is empty")
+                raise ConfigError(f"source {name!r} is empty")
             self.datasets.append(ds)
             self.names.append(name)
             weights.append(float(w))
@@ -308,7 +313,7 @@ class MixedDataset(Dataset):
     def locate(self, i: int) -> tuple[int, int]:
         """Sample ``i`` -> (source number, index within that source)."""
         if not 0 <= i < len(self):
-            raise IndexError(f"sample {i} out of range 0..{len(self) - 1}")
+            raise OutOfRangeError(f"sample {i} out of range 0..{len(self) - 1}")
         s = bisect.bisect_right(self.offsets, i) - 1
         return s, i - self.offsets[s]
 
@@ -352,7 +357,7 @@ def collate(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     ``mask.action`` / ``mask.video`` / ``mask.motion`` set False.
     """
     if not samples:
-        raise ValueError("collate of an empty list")
+        raise ConfigError("collate of an empty list")
     all_keys: list[str] = []
     seen: set[str] = set()
     for s in samples:

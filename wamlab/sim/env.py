@@ -26,8 +26,9 @@ Action: the robot's flat action (``G1Robot.action_layout``): ``"joint"`` mode 16
 upper-body joint targets [11] (bounds: the joint ranges) | hand closure [2] ([0, 1]) |
 locomotion (vx, vy, yaw_rate) [3] (bounds: ``G1Config.max_command``); ``"ee"`` mode 17 =
 two EE deltas [6] each (bounds ``EE_DELTA_LIMITS`` per control step) | hands | locomotion.
-Actions outside the bounds are clipped to them. An action of the wrong shape or with a
-NaN/inf entry raises ``ValueError`` naming the problem. The human embodiment has an empty
+Actions outside the bounds are clipped to them. An action of the wrong shape, that is not
+real-valued numbers, or with a NaN/inf entry raises ``wamlab.errors.SimError`` (a
+``ValueError``) naming the problem; the world is not stepped then. The human embodiment has an empty
 action (``Box`` of shape (0,)); the body only moves with ``autopilot=True``, where the
 task's scripted expert drives it (for a robot, ``autopilot=True`` likewise ignores the
 given action, steps the expert's and reports it in ``info["action"]``).
@@ -42,8 +43,8 @@ Divergence: after every control step the env checks ``World.diverged()``, MuJoCo
 bad-qpos/qvel/qacc warnings (MuJoCo silently resets ``MjData`` when the acceleration
 blows up) and the finiteness of every float observation. On any of them the episode
 terminates with ``info["error"]`` naming the cause, and the observation is the last
-finite one: a NaN never leaves the env. Stepping again before ``reset`` raises
-``RuntimeError``.
+finite one: a NaN never leaves the env. Stepping before ``reset`` or after a divergence
+raises ``wamlab.errors.SimStateError`` (a ``RuntimeError``).
 
 Every task of the registry is registered as ``wamlab/<Task>-v0`` (``<Task>`` is the
 task name in CamelCase, e.g. ``move_pick`` -> ``wamlab/MovePick-v0``) when this module
@@ -61,6 +62,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from wamlab.errors import ConfigError, SimError, SimStateError
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, EMBODIMENT_ROBOT, Keypoints
 from wamlab.sim.motion import MotionSpec, _rot_z, _wrap, heading_yaw
 
@@ -209,7 +211,7 @@ class WamEnv(gym.Env):
         world=None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
+            raise ConfigError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
         if world is None:
@@ -217,7 +219,7 @@ class WamEnv(gym.Env):
 
             if config is None:
                 if task is None:
-                    raise ValueError("WamEnv: pass a task name (or a WorldConfig as config=)")
+                    raise ConfigError("WamEnv: pass a task name (or a WorldConfig as config=)")
                 fields = {
                     "embodiment": embodiment,
                     "action_mode": action_mode,
@@ -240,7 +242,7 @@ class WamEnv(gym.Env):
         self.embodiment_name = getattr(world.embodiment, "name", self.config.embodiment)
         self.is_human = self.embodiment_name == EMBODIMENT_HUMAN
         if self.embodiment_name not in (EMBODIMENT_ROBOT, EMBODIMENT_HUMAN):
-            raise ValueError(f"unknown embodiment {self.embodiment_name!r}")
+            raise ConfigError(f"unknown embodiment {self.embodiment_name!r}")
         self.control_dt = float(world.control_dt)
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self.control_dt))}
         task_max = getattr(world.task, "max_steps", None)
@@ -279,7 +281,7 @@ class WamEnv(gym.Env):
         else:
             lo, hi = _robot_action_bounds(world)
             if lo.shape[0] != world.action_dim:
-                raise ValueError(
+                raise ConfigError(
                     f"action bounds have {lo.shape[0]} entries but the world's action_dim is {world.action_dim}"
                 )
             self.action_space = spaces.Box(lo, hi, dtype=np.float32)
@@ -302,7 +304,7 @@ class WamEnv(gym.Env):
         options = options or {}
         unknown = set(options) - {"world_seed"}
         if unknown:
-            raise ValueError(f"reset: unknown options {sorted(unknown)}; known: ['world_seed']")
+            raise ConfigError(f"reset: unknown options {sorted(unknown)}; known: ['world_seed']")
         world_seed = options.get("world_seed")
         if world_seed is None:
             world_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
@@ -323,7 +325,7 @@ class WamEnv(gym.Env):
         obs = self._make_obs(raw, start=True)
         error = self._check_obs(obs)
         if error is not None:
-            raise RuntimeError(f"reset produced an invalid observation: {error}")
+            raise SimStateError(f"reset produced an invalid observation: {error}")
         self._last_obs = obs
         info = self._info()
         info["world_seed"] = self._world_seed
@@ -331,9 +333,9 @@ class WamEnv(gym.Env):
 
     def step(self, action):
         if self._needs_reset:
-            raise RuntimeError("step() before reset(): call reset() first")
+            raise SimStateError("step() before reset(): call reset() first")
         if self._done_error is not None:
-            raise RuntimeError(
+            raise SimStateError(
                 f"the simulation diverged ({self._done_error}); call reset() before stepping again"
             )
         applied = self._apply(action)
@@ -399,23 +401,34 @@ class WamEnv(gym.Env):
         return self._expert
 
     def validate_action(self, action) -> np.ndarray:
-        """The action as float64 of the right shape, clipped to the bounds; ValueError if malformed."""
-        a = np.asarray(action)
-        if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
-            raise ValueError(f"action must be numeric, got dtype {a.dtype}")
+        """The action as float64 of the right shape, clipped to the bounds.
+
+        Raises :class:`wamlab.errors.SimError` (a ``ValueError``) naming the problem for
+        an action that is not a real-valued array (None, strings, ragged lists, complex),
+        has the wrong shape, or holds NaN / inf. Finite out-of-range values are clipped
+        (documented behaviour, as in ``gymnasium.wrappers.ClipAction``).
+        """
+        try:
+            a = np.asarray(action)
+        except Exception as exc:  # ragged nested lists, tensors that need grad, ...
+            raise SimError(f"action must be a numeric array of shape {self.action_space.shape}, "
+                           f"got {type(action).__name__} ({exc})") from None
+        if a.dtype == object or not (np.issubdtype(a.dtype, np.integer)
+                                     or np.issubdtype(a.dtype, np.floating) or a.dtype == bool):
+            raise SimError(f"action must be a real-valued numeric array, got dtype {a.dtype}")
         a = a.astype(np.float64)
         shape = self.action_space.shape
         if a.shape != shape:
             if a.size == 0 and shape == (0,):
                 a = a.reshape(0)
             else:
-                raise ValueError(
+                raise SimError(
                     f"action must have shape {shape} ({self.config.action_mode} mode, "
                     f"{self.embodiment_name}), got shape {a.shape}"
                 )
         bad = ~np.isfinite(a)
         if bad.any():
-            raise ValueError(
+            raise SimError(
                 f"action has non-finite entries (NaN/inf) at indices {np.flatnonzero(bad).tolist()}"
             )
         return np.clip(a, self.action_space.low, self.action_space.high)

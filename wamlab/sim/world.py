@@ -39,6 +39,7 @@ from dataclasses import dataclass, replace
 import mujoco
 import numpy as np
 
+from wamlab.errors import ConfigError, SimError
 from wamlab.sim import scene
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, EMBODIMENT_ROBOT, Keypoints
 from wamlab.sim.ik import axis_angle_to_mat, mat_to_quat, quat_to_mat
@@ -69,29 +70,32 @@ class WorldConfig:
 
     def __post_init__(self):
         if not isinstance(self.task, str):
-            raise ValueError(f"task must be a task name (str), got {self.task!r}")
-        get_task(self.task)  # ValueError listing the known names
+            raise ConfigError(f"task must be a task name (str), got {self.task!r}")
+        try:
+            get_task(self.task)  # ValueError listing the known names
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         if self.embodiment not in (EMBODIMENT_ROBOT, EMBODIMENT_HUMAN):
-            raise ValueError(f"embodiment must be 'robot' or 'human', got {self.embodiment!r}")
+            raise ConfigError(f"embodiment must be 'robot' or 'human', got {self.embodiment!r}")
         if self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
+            raise ConfigError(f"action_mode must be one of {ACTION_MODES}, got {self.action_mode!r}")
         if isinstance(self.randomize, str):
             self.randomize = (self.randomize,)
         self.randomize = tuple(self.randomize)
         bad = [a for a in self.randomize if a not in RANDOMIZATION_AXES]
         if bad:
-            raise ValueError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
+            raise ConfigError(f"randomize: unknown axes {bad}; known: {list(RANDOMIZATION_AXES)}")
         if isinstance(self.cameras, str):
             self.cameras = (self.cameras,)
         self.cameras = tuple(self.cameras)
         if len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"cameras: duplicate names in {self.cameras}")
+            raise ConfigError(f"cameras: duplicate names in {self.cameras}")
         if not isinstance(self.image_size, (int, np.integer)) or not 8 <= self.image_size <= 1024:
-            raise ValueError(f"image_size must be an int in [8, 1024], got {self.image_size!r}")
+            raise ConfigError(f"image_size must be an int in [8, 1024], got {self.image_size!r}")
         if self.max_steps is not None and (
             not isinstance(self.max_steps, (int, np.integer)) or self.max_steps <= 0
         ):
-            raise ValueError(f"max_steps must be a positive int or None, got {self.max_steps!r}")
+            raise ConfigError(f"max_steps must be a positive int or None, got {self.max_steps!r}")
 
 
 @dataclass
@@ -167,7 +171,7 @@ class World:
                 cams[c] = c
             else:
                 known = sorted(emb.cameras) + [n[4:] for n in self.handles.cameras]
-                raise ValueError(f"cameras: unknown camera {c!r}; known: {known}")
+                raise ConfigError(f"cameras: unknown camera {c!r}; known: {known}")
         s = int(self.config.image_size)
         self.renderer = Renderer(self.model, cams, width=s, height=s)
         self._cam_ids = [
@@ -209,7 +213,7 @@ class World:
     def reset(self, seed: int | None = None) -> None:
         """Sample the randomisation from ``seed``, (re)build if needed, place everything, settle."""
         if seed is not None and (not isinstance(seed, (int, np.integer)) or seed < 0):
-            raise ValueError(f"seed must be a non-negative int or None, got {seed!r}")
+            raise ConfigError(f"seed must be a non-negative int or None, got {seed!r}")
         self.seed = None if seed is None else int(seed)
         ss = np.random.SeedSequence(self.seed)
         r_param, r_build, r_pos, r_obj, r_bg, r_cam = (
@@ -346,11 +350,11 @@ class World:
         then means "subtask k done" (``segment`` = k) until the next reset.
         """
         if self.task.segment_of is not None:
-            raise ValueError(
+            raise ConfigError(
                 f"{self.task.name!r} is already a segment task; use its parent {self.task.segment_of!r}"
             )
         if not 0 <= int(k) < len(self.task.subtasks):
-            raise ValueError(f"subtask index k must be in [0, {len(self.task.subtasks)}), got {k}")
+            raise ConfigError(f"subtask index k must be in [0, {len(self.task.subtasks)}), got {k}")
         if isinstance(rng, np.random.Generator):
             seed = int(rng.integers(2**31))
         else:
@@ -364,16 +368,16 @@ class World:
     def apply_action(self, action: np.ndarray) -> None:
         """One control step of the robot (layout ``G1Robot.action_layout(config.action_mode)``)."""
         if self.is_human:
-            raise ValueError("apply_action: the human embodiment has no actions; use apply_human")
+            raise SimError("apply_action: the human embodiment has no actions; use apply_human")
         a = np.asarray(action, dtype=np.float64)
         n = self.action_dim
         if a.shape != (n,):
-            raise ValueError(
+            raise SimError(
                 f"action must have shape ({n},) for action_mode {self.config.action_mode!r}, got shape {a.shape}"
             )
         bad = np.flatnonzero(~np.isfinite(a))
         if bad.size:
-            raise ValueError(f"action contains NaN or inf at indices {bad.tolist()}")
+            raise SimError(f"action contains NaN or inf at indices {bad.tolist()}")
         self.embodiment.apply_action(
             self.model, self.data, a, self.control_dt, self.config.action_mode
         )
@@ -384,26 +388,26 @@ class World:
     ) -> None:
         """One control step of the human: palm targets [2, 3] (None / NaN row = rest), closure [2], (vx, vy, yaw_rate)."""
         if not self.is_human:
-            raise ValueError("apply_human: this world's embodiment is the robot; use apply_action")
+            raise SimError("apply_human: this world's embodiment is the robot; use apply_action")
         if hand_targets is not None:
             t = np.asarray(hand_targets, dtype=np.float64)
             if t.shape != (2, 3):
-                raise ValueError(f"hand_targets must have shape (2, 3), got shape {t.shape}")
+                raise SimError(f"hand_targets must have shape (2, 3), got shape {t.shape}")
             if np.isinf(t).any() or any(np.isnan(r).any() and not np.isnan(r).all() for r in t):
-                raise ValueError("hand_targets rows must be finite or all-NaN (rest)")
+                raise SimError("hand_targets rows must be finite or all-NaN (rest)")
             hand_targets = t
         c = np.asarray(closure, dtype=np.float64)
         if c.shape != (2,):
-            raise ValueError(f"closure must have shape (2,), got shape {c.shape}")
+            raise SimError(f"closure must have shape (2,), got shape {c.shape}")
         if not np.isfinite(c).all():
-            raise ValueError("closure contains NaN or inf")
+            raise SimError("closure contains NaN or inf")
         cmd = np.asarray(command, dtype=np.float64)
         if cmd.shape != (3,):
-            raise ValueError(
+            raise SimError(
                 f"command must have shape (3,) (vx, vy, yaw_rate), got shape {cmd.shape}"
             )
         if not np.isfinite(cmd).all():
-            raise ValueError("command contains NaN or inf")
+            raise SimError("command contains NaN or inf")
         m, d, hb = self.model, self.data, self.embodiment
         hb.hand_targets[:] = np.nan if hand_targets is None else hand_targets
         hb.closure[:] = np.clip(c, 0.0, 1.0)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.errors import ConfigError
 from wamlab.viz.rerun_log import stop_viewer
 
 __all__ = [
@@ -132,10 +133,12 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
     from wamlab.viz import rerun_log
 
     ds = WamDataset(root)
-    if not 0 <= int(episode) < ds.num_episodes:
-        raise ValueError(f"--episode {episode}: {root} has episodes 0..{ds.num_episodes - 1}")
+    if isinstance(episode, bool) or not isinstance(episode, int | np.integer) or not 0 <= int(episode) < ds.num_episodes:
+        raise ConfigError(f"--episode {episode}: {root} has episodes 0..{ds.num_episodes - 1}")
     if save is None and not serve:
         save = Path.cwd() / f"{Path(root).resolve().name}_episode{int(episode)}.rrd"
+    if save is not None and Path(save).suffix != ".rrd":
+        raise ConfigError(f"--save {save}: Rerun recordings end in .rrd")
     viewer = rerun_log.serve_viewer() if serve else None
     try:
         app = f"wamlab-{Path(root).resolve().name}-episode{int(episode)}"
@@ -296,7 +299,7 @@ def flow_rgb_window(ds, episode: int, window: int = 0, lo=None, hi=None
         lo, hi = dataset_flow_percentiles(ds)
     windows, starts = _flow_windows(ds, episodes=[episode])
     if not 0 <= window < len(starts):
-        raise ValueError(f"window {window}: episode {episode} has {len(starts)} track windows")
+        raise ConfigError(f"window {window}: episode {episode} has {len(starts)} track windows")
     s = windows[starts[window]]
     f = s[keys.FUTURE_SCENE_FLOW].numpy()
     valid = s[keys.FUTURE_TRACKS_VISIBLE].numpy() & np.isfinite(f).all(-1)

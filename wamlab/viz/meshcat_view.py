@@ -7,16 +7,39 @@ grouped under one node per body), then streams body poses from an ``MjData`` at 
 arrows (:meth:`set_arrows`), point clouds (:meth:`set_points`) and target markers
 (:meth:`set_marker`).
 
-The meshcat server listens on 127.0.0.1 only (meshcat 0.3's server has no bind option;
-another ``host`` is refused rather than silently ignored — use SSH port forwarding). In a notebook, ``view.jupyter_cell()`` embeds the viewer.
+Loopback by default: meshcat 0.3's own server binds its ZeroMQ socket to 127.0.0.1 but
+its web server (tornado's ``listen(port)``) to *every* interface, with no option to
+change it. wamlab therefore never starts meshcat's server: :func:`start_server` runs it
+through this module (``python -m wamlab.viz.meshcat_view --host H``), with both sockets
+bound to ``host`` (default ``127.0.0.1``; pass another address explicitly to expose the
+viewer), and :class:`MeshcatView` connects a ``meshcat.Visualizer`` to it. In a notebook,
+``view.jupyter_cell()`` embeds the viewer.
+
+Viewer faults: with a live server (``guard=None`` picks it automatically), every call to
+meshcat goes through :class:`GuardedVisualizer`: the ZeroMQ socket gets a send/receive
+timeout (``timeout_s``, default 2 s) instead of meshcat's unbounded wait, and the first
+failure (server killed, port closed, timeout) issues one ``ViewerWarning`` and turns the
+view into a no-op, so the rollout it watches continues.
 """
 
 from __future__ import annotations
 
+import atexit
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+import warnings
 from typing import Any
 
 import mujoco
 import numpy as np
+
+from wamlab.errors import ConfigError, ViewerError
+
+_LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 _PLANE_HALF_EXTENT = 10.0  # metres shown for an infinite MuJoCo plane
 
@@ -84,27 +107,193 @@ def geom_primitives(model: mujoco.MjModel, geom_id: int) -> list[tuple[str, Any,
     return []  # heightfields, SDFs: not mirrored
 
 
+class ViewerWarning(RuntimeWarning):
+    """A live viewer failed; the work it was watching goes on without it."""
+
+
+def _stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            proc.wait(timeout=timeout_s)
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
+def start_server(host: str = "127.0.0.1", *, wait_s: float = 30.0) -> tuple[subprocess.Popen, str, str]:
+    """Start a meshcat server bound to ``host`` only; returns ``(process, zmq_url, web_url)``.
+
+    Both the ZeroMQ socket and the web server listen on ``host`` (meshcat's own server
+    exposes the web page on every interface). The process runs in its own session; it is
+    stopped at interpreter exit, or earlier with :meth:`MeshcatView.close`.
+    """
+    if not isinstance(host, str) or not host or any(c.isspace() for c in host):
+        raise ViewerError(f"meshcat host must be an address such as '127.0.0.1', got {host!r}")
+    cmd = [sys.executable, "-u", "-m", "wamlab.viz.meshcat_view", "--host", host]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            stdin=subprocess.DEVNULL, start_new_session=True)
+    urls: dict[str, str] = {}
+    deadline = time.monotonic() + wait_s
+    buf = b""
+    try:
+        while len(urls) < 2:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise ViewerError(f"the meshcat server on {host} did not start within {wait_s} s")
+            ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
+            if not ready:
+                if proc.poll() is not None:
+                    raise ViewerError(f"the meshcat server on {host} exited with code {proc.returncode}")
+                continue
+            chunk = os.read(proc.stdout.fileno(), 4096)
+            if not chunk:
+                raise ViewerError(f"the meshcat server on {host} exited with code {proc.wait()}")
+            buf += chunk
+            *lines, buf = buf.split(b"\n")
+            for line in lines:
+                key, _, value = line.decode("utf-8", "replace").strip().partition("=")
+                if key in ("zmq_url", "web_url") and value:
+                    urls[key] = value
+    except BaseException:
+        _stop_process_group(proc)
+        raise
+    atexit.register(_stop_process_group, proc)
+    return proc, urls["zmq_url"], urls["web_url"]
+
+
+def _connect(zmq_url: str, timeout_s: float):
+    """A ``meshcat.Visualizer`` on an existing server, its socket with timeouts (no hang)."""
+    import meshcat
+    import zmq
+
+    ms = max(1, int(timeout_s * 1000))
+    window = meshcat.visualizer.ViewerWindow.__new__(meshcat.visualizer.ViewerWindow)
+    window.server_proc = None
+    window.zmq_url = zmq_url
+
+    def connect_zmq():
+        window.zmq_socket = window.context.socket(zmq.REQ)
+        for opt, v in ((zmq.RCVTIMEO, ms), (zmq.SNDTIMEO, ms), (zmq.LINGER, 0)):
+            window.zmq_socket.setsockopt(opt, v)
+        window.zmq_socket.connect(zmq_url)
+
+    window.connect_zmq = connect_zmq
+    connect_zmq()
+    try:
+        window.web_url = window.request_web_url()
+    except zmq.ZMQError as exc:
+        window.zmq_socket.close(0)
+        raise ViewerError(f"meshcat server {zmq_url} does not answer: {exc}") from None
+    connect_zmq()  # as meshcat does: a fresh socket after the URL request
+    return meshcat.Visualizer(window=window)
+
+
+class GuardedVisualizer:
+    """A meshcat(-like) visualizer whose failures warn once and then do nothing.
+
+    ``vis[path]`` gives a guarded node; ``set_object`` / ``set_transform`` /
+    ``set_property`` / ``set_animation`` / ``delete`` go to the real node unless the viewer
+    has failed. Any other attribute (``url``, ``open``, ``jupyter_cell``, ...) is the real
+    visualizer's. ``alive`` says whether it still works; ``error`` holds the first failure.
+    """
+
+    _CALLS = ("set_object", "set_transform", "set_property", "set_animation", "delete")
+
+    def __init__(self, vis: Any, what: str = "meshcat", *, path: tuple[str, ...] = (), state=None):
+        self._vis, self._what, self._path = vis, what, path
+        self._state = state if state is not None else {"error": None}
+
+    @property
+    def alive(self) -> bool:
+        return self._state["error"] is None
+
+    @property
+    def error(self) -> BaseException | None:
+        return self._state["error"]
+
+    def fail(self, exc: BaseException) -> None:
+        if self._state["error"] is None:
+            self._state["error"] = exc
+            warnings.warn(f"{self._what} viewer failed ({type(exc).__name__}: {exc}); "
+                          "continuing without it", ViewerWarning, stacklevel=3)
+
+    def __getitem__(self, path: str) -> GuardedVisualizer:
+        try:
+            node = self._vis[path]
+        except Exception as exc:  # noqa: BLE001 - a viewer fault must not stop the caller
+            self.fail(exc)
+            node = None
+        return GuardedVisualizer(node, self._what, path=(*self._path, path), state=self._state)
+
+    def _call(self, name: str, *args, **kwargs):
+        if self._state["error"] is not None or self._vis is None:
+            return None
+        try:
+            return getattr(self._vis, name)(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - zmq errors, timeouts, OSError, ...
+            self.fail(exc)
+            return None
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):  # not set yet (copy / pickle): no recursion through _vis
+            raise AttributeError(name)
+        if name in GuardedVisualizer._CALLS:
+            return lambda *a, **k: self._call(name, *a, **k)
+        return getattr(self._vis, name)
+
+
+def _is_live(vis: Any) -> bool:
+    try:
+        import meshcat
+    except ImportError:  # pragma: no cover - meshcat is a dependency
+        return False
+    return isinstance(vis, meshcat.Visualizer)
+
+
 class MeshcatView:
     """Mirror a MuJoCo model in meshcat and stream poses from ``MjData``.
 
     Args:
         model: the compiled model to mirror.
-        vis: an existing ``meshcat.Visualizer`` (else one is started on ``host``).
-        host: address the meshcat server binds to (default loopback only).
+        vis: an existing ``meshcat.Visualizer`` (else a server is started on ``host``).
+        host: address the meshcat server binds to (default loopback only; another
+            address, e.g. ``"0.0.0.0"``, exposes the viewer and needs ``expose=True``).
         max_group: geoms in groups above this are skipped (MuJoCo shows 0-2 by default).
         prefix: root path of the scene in meshcat.
+        guard: route calls through :class:`GuardedVisualizer` (a viewer failure warns
+            once and the view becomes a no-op); ``None``: for live meshcat visualizers.
+        timeout_s: send/receive timeout of the connection to a server this view starts.
     """
 
     def __init__(self, model: mujoco.MjModel, vis: Any | None = None, *, host: str = "127.0.0.1",
-                 max_group: int = 2, prefix: str = "wamlab") -> None:
+                 max_group: int = 2, prefix: str = "wamlab", guard: bool | None = None,
+                 timeout_s: float = 2.0, expose: bool = False) -> None:
+        self.server = None
         if vis is None:
-            if host not in ("127.0.0.1", "localhost"):
-                raise ValueError(
-                    f"MeshcatView(host={host!r}): meshcat 0.3's server binds 127.0.0.1 only; "
-                    "reach it from another machine with SSH port forwarding")
-            import meshcat
-
-            vis = meshcat.Visualizer()
+            if host not in _LOOPBACK and not expose:
+                raise ConfigError(
+                    f"MeshcatView(host={host!r}) would expose the viewer beyond 127.0.0.1 "
+                    "(loopback): pass expose=True to confirm, or use SSH port forwarding")
+            self.server = start_server(host)
+            try:
+                vis = _connect(self.server[1], timeout_s)
+            except BaseException:
+                _stop_process_group(self.server[0])
+                self.server = None
+                raise
+        if guard is None:
+            guard = _is_live(vis)
+        if guard and not isinstance(vis, GuardedVisualizer):
+            vis = GuardedVisualizer(vis)
         self.vis = vis
         self.model = model
         self.prefix = prefix
@@ -112,6 +301,17 @@ class MeshcatView:
         self._bodies: list[int] = []  # bodies with at least one mirrored geom
         self._sent_static = False
         self._build()
+
+    @property
+    def alive(self) -> bool:
+        """False once a guarded viewer has failed (updates are then skipped)."""
+        return getattr(self.vis, "alive", True)
+
+    def close(self) -> None:
+        """Stop the server this view started (if any)."""
+        if self.server is not None:
+            _stop_process_group(self.server[0])
+            self.server = None
 
     def _body_path(self, body_id: int) -> str:
         name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, body_id) or f"body{body_id}"
@@ -148,6 +348,8 @@ class MeshcatView:
 
     def update(self, data: mujoco.MjData) -> None:
         """Send the current pose of every moving body (static ones once)."""
+        if not self.alive:
+            return
         bodies = self._moving if self._sent_static else self._bodies
         for b in bodies:
             self.vis[self._body_path(b)].set_transform(_pose(data.xpos[b], data.xmat[b]))
@@ -192,3 +394,40 @@ class MeshcatView:
 
     def jupyter_cell(self, height: int = 400):
         return self.vis.jupyter_cell(height=height)
+
+
+# ----------------------------------------------------------------------------------
+# the server process (python -m wamlab.viz.meshcat_view --host H)
+
+
+def _serve(host: str) -> None:
+    """Run meshcat's ZeroMQ/websocket bridge with its web server bound to ``host`` only."""
+    from meshcat.servers import zmqserver
+
+    class LoopbackBridge(zmqserver.ZMQWebSocketBridge):
+        def make_app(self):
+            app = super().make_app()
+            listen = app.listen
+
+            def bound(port, *args, **kwargs):
+                kwargs.setdefault("address", host)
+                return listen(port, *args, **kwargs)
+
+            app.listen = bound
+            return app
+
+    bridge = LoopbackBridge(host=host)
+    print(f"zmq_url={bridge.zmq_url}", flush=True)
+    print(f"web_url={bridge.web_url}", flush=True)
+    try:
+        bridge.run()
+    except KeyboardInterrupt:
+        pass
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised through start_server
+    import argparse
+
+    ap = argparse.ArgumentParser(description="meshcat server bound to one address")
+    ap.add_argument("--host", default="127.0.0.1")
+    _serve(ap.parse_args().host)

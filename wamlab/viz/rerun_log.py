@@ -18,6 +18,12 @@ on the ``frame`` sequence timeline and the ``time`` timeline (seconds = frame / 
 Sinks: :func:`open_recording` writes an ``.rrd`` file (``save=``) and/or streams to a
 viewer served by the ``rerun`` CLI bound to 127.0.0.1 (:func:`serve_viewer`). Rerun's
 Python ``serve_web_viewer`` listens on every interface, so it is never used here.
+
+Viewer faults: a recording streaming to a live viewer can be wrapped in
+:class:`GuardedRecording` (``open_recording(..., guard=True)``): when the viewer dies or
+cannot be reached (Rerun raises from ``flush``), one ``ViewerWarning`` is issued and the
+recording becomes a no-op, so the rollout that logs to it continues. Keep ``.rrd`` files
+in a recording of their own (unguarded): a failure to write the user's file is an error.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -34,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.errors import ConfigError, ViewerError
 
 TRACKS = keys.OBS_TRACKS
 TRACKS_VISIBLE = keys.OBS_TRACKS_VISIBLE
@@ -43,17 +51,76 @@ GATING = "gating"
 SUBTASK = keys.SUBTASK
 
 
-def open_recording(app_id: str = "wamlab", *, save: str | Path | None = None, connect: str | None = None):
-    """A new ``rr.RecordingStream`` writing to ``save`` (.rrd) and/or a gRPC viewer URL."""
+class ViewerWarning(RuntimeWarning):
+    """A live viewer failed; the work it was watching goes on without it."""
+
+
+class GuardedRecording:
+    """A Rerun recording whose failures (viewer dead or unreachable) warn once, then no-op.
+
+    Every method of the wrapped ``rr.RecordingStream`` is forwarded; the first exception
+    one raises issues a ``ViewerWarning`` and makes every later call return None.
+    ``flush()`` waits at most ``flush_timeout_s`` (Rerun's default is unbounded).
+    ``alive`` says whether it still works; ``error`` holds the first failure.
+    """
+
+    def __init__(self, rec: Any, what: str = "rerun", *, flush_timeout_s: float = 10.0) -> None:
+        self._rec, self._what = rec, what
+        self.flush_timeout_s = float(flush_timeout_s)
+        self.error: BaseException | None = None
+
+    @property
+    def alive(self) -> bool:
+        return self.error is None
+
+    def fail(self, exc: BaseException) -> None:
+        if self.error is None:
+            self.error = exc
+            warnings.warn(f"{self._what} viewer failed ({type(exc).__name__}: {exc}); continuing "
+                          "without it", ViewerWarning, stacklevel=3)
+
+    def flush(self, *, timeout_sec: float | None = None) -> None:
+        self._call("flush", timeout_sec=self.flush_timeout_s if timeout_sec is None else timeout_sec)
+
+    def _call(self, name: str, *args, **kwargs):
+        if self.error is not None:
+            return None
+        try:
+            return getattr(self._rec, name)(*args, **kwargs)
+        except Exception as exc:  # noqa: BLE001 - gRPC errors surface as RuntimeError
+            self.fail(exc)
+            return None
+
+    def __getattr__(self, name: str):
+        if name.startswith("_"):  # not set yet (copy / pickle): no recursion through _rec
+            raise AttributeError(name)
+        attr = getattr(self._rec, name)
+        if not callable(attr):
+            return attr
+        return lambda *a, **k: self._call(name, *a, **k)
+
+
+def open_recording(app_id: str = "wamlab", *, save: str | Path | None = None, connect: str | None = None,
+                   guard: bool = False):
+    """A new ``rr.RecordingStream`` writing to ``save`` (.rrd) and/or a gRPC viewer URL.
+
+    ``guard=True`` wraps it in :class:`GuardedRecording` (for a live viewer only: the
+    ``.rrd`` file of a guarded recording would silently stop too, so both together raise).
+    """
     import rerun as rr
 
+    if guard and save is not None:
+        raise ConfigError("open_recording: a guarded recording is for a live viewer; write the "
+                          ".rrd file with a recording of its own")
     rec = rr.RecordingStream(app_id)
     if save is not None:
         path = Path(save)
         if path.suffix != ".rrd":
-            raise ValueError(f"save={str(path)!r}: Rerun recordings end in .rrd")
+            raise ConfigError(f"save={str(path)!r}: Rerun recordings end in .rrd")
         path.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(path))
+    if guard:
+        rec = GuardedRecording(rec)  # a failure to connect warns too
     if connect is not None:
         rec.connect_grpc(connect)
     return rec
@@ -65,16 +132,22 @@ def _free_port(host: str) -> int:
         return int(s.getsockname()[1])
 
 
+class _ViewerMissing(ViewerError, FileNotFoundError):
+    """The ``rerun`` executable is not installed."""
+
+
 def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_port: int | None = None,
                  wait_s: float = 20.0) -> tuple[subprocess.Popen, str, str]:
     """Start ``rerun --serve-web --bind BIND`` and return ``(process, grpc_url, web_url)``.
 
     Loopback by default; pass another ``bind`` explicitly to expose it.
     """
+    if not isinstance(bind, str) or not bind or any(c.isspace() for c in bind):
+        raise ConfigError(f"serve_viewer: bind must be an address such as '127.0.0.1', got {bind!r}")
     beside = Path(sys.executable).parent / "rerun"  # the venv's own, even when not on PATH
     exe = str(beside) if beside.exists() else shutil.which("rerun")
     if exe is None:
-        raise FileNotFoundError("the `rerun` command (from rerun-sdk) is not on PATH")
+        raise _ViewerMissing("the `rerun` command (from rerun-sdk) is not on PATH")
     grpc_port = grpc_port or _free_port(bind)
     web_port = web_port or _free_port(bind)
     proc = subprocess.Popen(
@@ -85,7 +158,7 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"rerun viewer exited with code {proc.returncode}")
+            raise ViewerError(f"rerun viewer exited with code {proc.returncode}")
         try:
             with socket.create_connection((bind, grpc_port), timeout=0.5):
                 break
@@ -93,18 +166,18 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
             time.sleep(0.2)
     else:
         stop_viewer(proc)
-        raise RuntimeError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
+        raise ViewerError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
     return proc, f"rerun+http://{bind}:{grpc_port}/proxy", f"http://{bind}:{web_port}"
 
 
 def _frame_count(episode: Mapping[str, Any]) -> int:
     lengths = {k: len(v) for k, v in episode.items() if hasattr(v, "__len__") and not isinstance(v, str)}
     if not lengths:
-        raise ValueError("log_episode: the episode has no per-frame features")
+        raise ConfigError("log_episode: the episode has no per-frame features")
     n = max(lengths.values())
     short = {k: m for k, m in lengths.items() if m != n}
     if short:
-        raise ValueError(f"log_episode: features have different lengths (expected {n}): {short}")
+        raise ConfigError(f"log_episode: features have different lengths (expected {n}): {short}")
     return n
 
 
@@ -148,7 +221,7 @@ def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = ""
     from wamlab.sim.motion import MotionSpec, decode_motion
 
     if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
+        raise ConfigError(f"fps must be positive, got {fps}")
     n = _frame_count(episode)
     root = f"{prefix.rstrip('/')}/" if prefix else ""
     image_keys = sorted(k for k in episode if k.startswith(keys.OBS_IMAGES + "."))
@@ -159,6 +232,8 @@ def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = ""
     subtask_label = episode.get(SUBTASK)
     last_subtask = None
     for t in range(n):
+        if not getattr(rec, "alive", True):  # a guarded live viewer failed: nothing to send to
+            break
         rec.set_time("frame", sequence=t)
         rec.set_time("time", duration=t / fps)
         for k in image_keys:
