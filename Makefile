@@ -11,7 +11,7 @@ TORCH_PIN := torch==2.13.0
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv figures figures-quick test test-fast lab lint format bench samples clean-venv help
+.PHONY: venv figures figures-quick test test-fast lab lint format bench samples kill-check clean-venv help
 
 help:
 	@echo "make figures   - set up .venv if missing, regenerate every figure (executes notebooks/)"
@@ -20,6 +20,7 @@ help:
 	@echo "make lint      - ruff check"
 	@echo "make bench     - run the benchmarks (JSON under figures/bench/)"
 	@echo "make samples   - regenerate the small shipped datasets in data_samples/"
+	@echo "make kill-check - kill -9 collect/train/sweep/figures at random points, resume, compare"
 
 venv: $(STAMP)
 
@@ -64,6 +65,10 @@ bench: $(STAMP)
 # the shipped sample datasets (deterministic: an unchanged library reproduces the bytes)
 samples: $(STAMP)
 	$(PY) scripts/make_samples.py $(SAMPLES_ARGS)
+
+# kill -9 at random points during collect, train, a cached sweep and figures; rerun; compare
+kill-check: $(STAMP)
+	$(PY) scripts/kill_resume_all.py $(KILL_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -79,7 +79,7 @@ def test_fresh_rebuilds(monkeypatch):
 def test_bad_kind_and_config():
     with pytest.raises(ValueError, match="kind"):
         cache.cached("../evil", {}, lambda w: None)
-    with pytest.raises(TypeError, match="cannot hash"):
+    with pytest.raises(ValueError, match="cannot hash"):
         cache.artifact_key("x", {"f": object()})
     assert json.loads(cache.config_json({"b": 1, "a": (1, 2)})) == {"a": [1, 2], "b": 1}
 

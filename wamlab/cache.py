@@ -93,7 +93,9 @@ def _canonical(obj: Any) -> Any:
         return _canonical(obj.item())
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
-    raise TypeError(f"cache config: cannot hash value of type {type(obj).__name__}: {obj!r}")
+    from wamlab.errors import ConfigError
+
+    raise ConfigError(f"cache config: cannot hash value of type {type(obj).__name__}: {obj!r}")
 
 
 def config_json(config: Any) -> str:
@@ -162,7 +164,9 @@ def _check_kind(kind: str) -> None:
     parts = kind.split("/")
     if not kind or any(p in ("", ".", "..") or not all(c.isalnum() or c in "-_." for c in p)
                        for p in parts):
-        raise ValueError(f"cache kind must be '/'-separated names of [A-Za-z0-9-_.], got {kind!r}")
+        from wamlab.errors import ConfigError
+
+        raise ConfigError(f"cache kind must be '/'-separated names of [A-Za-z0-9-_.], got {kind!r}")
 
 
 def artifact_path(kind: str, config: Any, code: Iterable[str | ModuleType] = ()) -> Path:
@@ -220,6 +224,12 @@ def _locked(path: Path):
 def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, final: Path,
            fresh: bool) -> float:
     work = final.with_name(final.name + ".partial")
+    old = final.with_name(final.name + ".old")
+    if old.exists():  # a kill between the two renames of a fresh rebuild left it
+        if not final.exists():
+            os.replace(old, final)
+        else:
+            shutil.rmtree(old)
     if fresh and work.exists():
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -251,10 +261,14 @@ def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, fin
 
 def manifest(path: str | os.PathLike) -> dict[str, Any]:
     """The manifest of a finished artifact folder (config, code version, build time, result)."""
+    from wamlab.io import load_json
+
     p = Path(path) / MANIFEST
     if not p.is_file():
-        raise FileNotFoundError(f"{path} is not a finished cache artifact (no {MANIFEST})")
-    return json.loads(p.read_text())
+        from wamlab.errors import CheckpointNotFoundError
+
+        raise CheckpointNotFoundError(f"{path} is not a finished cache artifact (no {MANIFEST})")
+    return load_json(p)
 
 
 def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
@@ -266,8 +280,10 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
         with atomic_write(work / "result.json", "w") as f:
             json.dump(value, f)
 
+    from wamlab.io import load_json
+
     path = cached(kind, config, build, code=code, fresh=fresh)
-    return json.loads((path / "result.json").read_text())
+    return load_json(path / "result.json")
 
 
 DATA_CODE = ("wamlab.sim", "wamlab.data")

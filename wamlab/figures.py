@@ -18,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from wamlab.errors import ConfigError
 from wamlab.io import save_json
 
 # Study notebooks the project is committed to (stem prefix -> what it reproduces).
@@ -46,12 +47,12 @@ class NotebookResult:
 def discover(notebooks_dir: Path, only: list[str] | None = None) -> list[Path]:
     """Notebooks to run, in name order; ``only`` filters by stem or stem prefix."""
     if not notebooks_dir.is_dir():
-        raise FileNotFoundError(f"notebook folder {notebooks_dir} does not exist")
+        raise ConfigError(f"notebook folder {notebooks_dir} does not exist")
     found = sorted(p for p in notebooks_dir.glob("*.ipynb") if not p.name.startswith("."))
     if only:
         unknown = [o for o in only if not any(p.stem.startswith(o) for p in found)]
         if unknown:
-            raise ValueError(
+            raise ConfigError(
                 f"--only {' '.join(unknown)}: no notebook in {notebooks_dir} matches "
                 f"(have: {', '.join(p.stem for p in found) or 'none'})"
             )
@@ -148,7 +149,7 @@ def run(
 
 def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh) -> int:
     if jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     nb_dir, fig_dir = Path(notebooks_dir), Path(figures_dir)
     if quick:  # quick runs never overwrite the committed full-budget figures
         fig_dir = fig_dir / "_quick"

@@ -35,6 +35,8 @@ image quantiles are always exact (summed histograms).
 
 from __future__ import annotations
 
+from wamlab.data.errors import StatsError
+
 import math
 import warnings
 from collections.abc import Iterable, Mapping
@@ -142,14 +144,14 @@ def feature_stats(values: np.ndarray, spec: FeatureSpec, *, sampled: bool = Fals
         sampled: images only: ``values`` are already the sampled frames.
     """
     if spec.is_string or spec.is_video:
-        raise ValueError(f"no stats for dtype {spec.dtype}")
+        raise StatsError(f"no stats for dtype {spec.dtype}")
     shape = _out_shape(spec)
     if spec.is_image:
         frames = np.asarray(values)
         if not sampled:
             frames = frames[image_sample_indices(len(frames))]
         if len(frames) == 0:
-            raise ValueError("stats of zero frames")
+            raise StatsError("stats of zero frames")
         st = _hist_stats(image_histograms(frames, spec), spec)
         result = {k: np.asarray(v, np.float64).reshape(shape) for k, v in st.items()}
         result["count"] = np.array([len(frames)], dtype=np.int64)
@@ -157,7 +159,7 @@ def feature_stats(values: np.ndarray, spec: FeatureSpec, *, sampled: bool = Fals
     rows = _rows(values, spec)
     n = rows.shape[0]
     if n == 0:
-        raise ValueError("stats of zero frames")
+        raise StatsError("stats of zero frames")
     nan = spec.allow_nan
     mn, mx, mean, std = (np.nanmin, np.nanmax, np.nanmean, np.nanstd) if nan else (
         np.min, np.max, np.mean, np.std)
@@ -193,7 +195,7 @@ def aggregate_stats(stats_list: Iterable[Mapping[str, Mapping[str, Any]]]) -> di
         counts = np.array([float(np.asarray(p["count"]).reshape(-1)[0]) for p in parts])
         total = counts.sum()
         if total <= 0:
-            raise ValueError(f"feature {key!r}: total count is zero")
+            raise StatsError(f"feature {key!r}: total count is zero")
         means = np.stack([np.asarray(p["mean"], np.float64) for p in parts])
         var = np.stack([np.asarray(p["std"], np.float64) ** 2 for p in parts])
         w = counts.reshape((-1,) + (1,) * (means.ndim - 1))
@@ -283,7 +285,7 @@ def stats_from_json(d: Mapping[str, Mapping[str, Any]]) -> dict[str, Stats]:
     out: dict[str, Stats] = {}
     for key, sd in d.items():
         if not isinstance(sd, Mapping):
-            raise ValueError(f"stats of feature {key!r} must be an object")
+            raise StatsError(f"stats of feature {key!r} must be an object")
         out[key] = {}
         for s, v in sd.items():
             if s == "count":

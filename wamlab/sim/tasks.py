@@ -232,7 +232,9 @@ def register_task(spec: TaskSpec, overwrite: bool = False) -> TaskSpec:
 def get_task(name: str) -> TaskSpec:
     """The registered task ``name``; ValueError listing the known names otherwise."""
     if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; known tasks: {task_names()}")
+        from wamlab.errors import ConfigError
+
+        raise ConfigError(f"unknown task {name!r}; known tasks: {task_names()}")
     return TASKS[name]
 
 
