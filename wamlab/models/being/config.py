@@ -14,7 +14,7 @@ Presets:
         DINOv2 weights). The paper does not say how many DINO tokens per frame enter the
         prior; we pool the patch grid to 4 x 4 (+ CLS = 17 tokens per frame).
     ``"cpu"``: the same structure, small enough to pretrain and post-train in the
-        notebook's budget on two CPU cores: prior 4 x 96 (4 heads), expert 2 x 64
+        notebook's budget on two CPU cores: prior 4 x 64 (4 heads), expert 2 x 64
         (4 heads) connected to prior layers 1 and 4, T = 9 (K = 3 + 6 future) at 5 Hz
         over the 20 Hz sim (``decimation=4``), chunk 16 queried every 8 steps (0.4 s as
         in the paper), prior refreshed every 24 steps (1.2 s, 3 expert queries per
@@ -100,7 +100,7 @@ class BeingConfig(PolicyConfig):
         "cpu": {
             "chunk_size": 16, "n_action_steps": 8, "action_dim": 16, "state_dim": 35,
             "context": 3, "future": 6, "decimation": 4, "latent_dim": 96, "visual_pool": 2,
-            "prior_dim": 96, "prior_layers": 4, "prior_heads": 4,
+            "prior_dim": 64, "prior_layers": 4, "prior_heads": 4,
             "expert_dim": 64, "expert_layers": 2, "expert_heads": 4,
             "num_inference_steps": 10, "refresh_every": 24, "text_encoder": "auto",
         },
@@ -132,7 +132,7 @@ class BeingConfig(PolicyConfig):
     latent_dim: int = 96
     visual_pool: int = 2
     motion_dim: int = 22
-    prior_dim: int = 96
+    prior_dim: int = 64
     prior_layers: int = 4
     prior_heads: int = 4
     video_ffn_ratio: float = 6.0

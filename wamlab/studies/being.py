@@ -1,0 +1,545 @@
+"""Being-M0.7 study (notebook ``06_being_latent_wam``): Table 1 on G1 loco-manipulation.
+
+Pipeline (every artifact through :mod:`wamlab.cache`, so a second run reuses it):
+
+1. **Data** (:func:`collect_data`): scripted-expert robot episodes of the long-horizon
+   loco-manipulation tasks (``MovePick``, ``PickMovePlace``) for post-training, a few more
+   at the evaluation seeds as a held-out test set, and human-embodiment episodes
+   (``CollectConfig(embodiment="human")``: video + motion, no actions) of
+   ``MovePick``, ``PickMovePlace``, ``MovePickMovePlace`` at other seeds.
+2. **Streams** (:func:`corpus`, §3.2 ``D = D_VM u D_V u D_M``): paired video-motion (the
+   robot trajectories' video + motion and the first human episodes), video-only (human
+   episodes with their motion hidden, as egocentric video without body capture) and
+   motion-only (human episodes with their video hidden, as mocap). The visual latents are
+   the frozen ``semantic`` encoder's tokens (weak at cpu scale, used anyway as the paper's
+   frozen DINO stand-in), computed once per dataset and cached.
+3. **Pretraining** (§3.4) of the prior on the mixture (``full``) and, for the ablation, on
+   the robot trajectories' video-motion only (``robot_only``: no human, no motion-only data).
+4. **Post-training** (§3.4) of prior + action expert on the robot episodes:
+   ``being`` (from ``full``), ``being_no_human`` (from ``robot_only``),
+   ``being_no_pretrain`` (from scratch); and the single-expert flow DiT of the harness
+   (``flow_dit``, GR00T-like) on the same episodes for the same number of steps.
+   Independent trainings run in two processes (one torch thread each).
+5. **Closed loop** (:func:`evaluate_all`): ``wamlab.evaluate.evaluate`` on held-out seeds,
+   SR and task progress per (method, task), resumable per cell (:func:`wamlab.cache.cached_json`).
+6. **Predicted future motion vs ground truth** (:func:`motion_prediction`) on held-out
+   windows, and **cached-prior timing** (:func:`query_latency`).
+
+Paper's Table 1 (real G1, 5 trials per cell): GR00T-N1.6 2/15, Psi0 3/15, Being-M0.7 7/15.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from wamlab import keys
+from wamlab.cache import STATS, cached, cached_dataset, cached_json
+from wamlab.models.being import data as bd
+
+__all__ = [
+    "PAPER_TABLE1",
+    "BeingStudyConfig",
+    "collect_data",
+    "corpus",
+    "evaluate_all",
+    "load_episodes",
+    "motion_prediction",
+    "query_latency",
+    "rollout_with_rerun",
+    "table1",
+    "train_all",
+]
+
+CODE = ("wamlab.models.being", "wamlab.models.baselines", "wamlab.nn", "wamlab.policy", "wamlab.train",
+        "wamlab.studies.being")
+EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
+
+PAPER_TABLE1 = {  # Being-M0.7 Table 1 (real Unitree G1; successes / trials)
+    "GR00T-N1.6": {"Mirror (Near)": "1/5", "Mirror (Far)": "0/5", "Fish": "1/5", "Overall": "2/15"},
+    "Psi0": {"Mirror (Near)": "0/5", "Mirror (Far)": "1/5", "Fish": "2/5", "Overall": "3/15"},
+    "Being-M0.7": {"Mirror (Near)": "3/5", "Mirror (Far)": "1/5", "Fish": "3/5", "Overall": "7/15"},
+}
+
+METHODS = ("flow_dit", "being_no_pretrain", "being_no_human", "being")
+METHOD_LABELS = {
+    "flow_dit": "flow DiT (GR00T-like, harness)",
+    "being_no_pretrain": "Being w/o pretraining",
+    "being_no_human": "Being w/o human & motion-only data",
+    "being": "Being-M0.7 (ours, cpu)",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class BeingStudyConfig:
+    """Budgets of the study (``make(quick)`` gives the CI / full settings)."""
+
+    quick: bool = False
+    seed: int = 0
+    preset: str = "cpu"
+    tasks: tuple[str, ...] = ("MovePick", "PickMovePlace")
+    human_tasks: tuple[str, ...] = ("MovePick", "PickMovePlace", "MovePickMovePlace")
+    robot_episodes: int = 10
+    test_episodes: int = 2
+    human_paired: int = 6
+    human_video: int = 3
+    human_motion: int = 3
+    human_seed: int = 500
+    eval_seed: int = 1000
+    pretrain_steps: int = 400
+    posttrain_steps: int = 300
+    batch_size: int = 16
+    pretrain_lr: float = 5e-4
+    posttrain_lr: float = 3e-4
+    warmup_steps: int = 30
+    weight_decay: float = 0.05
+    eval_episodes: int = 5
+    eval_max_steps: tuple[int, ...] = (160, 240)
+    workers: int = 2
+    window_stride: int = 1
+
+    @classmethod
+    def make(cls, quick: bool = False, seed: int = 0, **overrides: Any) -> BeingStudyConfig:
+        if quick:
+            base = dict(robot_episodes=1, test_episodes=1, human_paired=1, human_video=1, human_motion=1,
+                        pretrain_steps=3, posttrain_steps=3, batch_size=4, eval_episodes=1,
+                        eval_max_steps=(12, 12), tasks=("MovePick", "PickMovePlace"),
+                        human_tasks=("MovePick",), window_stride=4, warmup_steps=1, workers=1)
+        else:
+            base = {}
+        base.update(overrides)
+        return cls(quick=quick, seed=seed, **base)
+
+    def policy_overrides(self) -> dict[str, Any]:
+        """Being config overrides: CPU, and the token width of the frozen encoder actually
+        used (``wamlab figures --quick`` swaps in the tiny ``test`` encoder preset)."""
+        from wamlab.policy import make_config
+
+        pc = make_config("being", self.preset)
+        return {"device": "cpu", "latent_dim": encoder_dim(pc.encoder, pc.encoder_preset)}
+
+
+_ENCODER_DIM: dict[tuple[str, str], int] = {}
+
+
+def encoder_dim(encoder: str, preset: str) -> int:
+    """Token width of the frozen encoder ``get_encoder(encoder, preset)`` returns here."""
+    from wamlab.encoders.registry import effective_preset, get_encoder
+
+    key = (encoder, effective_preset(preset))
+    if key not in _ENCODER_DIM:
+        enc = get_encoder(encoder, preset)  # may train a missing stand-in: not under no_grad
+        with torch.no_grad():
+            _ENCODER_DIM[key] = int(enc(torch.zeros(1, 3, 64, 64)).shape[-1])
+    return _ENCODER_DIM[key]
+
+
+# ----------------------------------------------------------------------------------
+# data
+
+
+def _collect_cfgs(cfg: BeingStudyConfig) -> dict[str, Any]:
+    from wamlab.data.collect import CollectConfig
+
+    out = {}
+    for t in cfg.tasks:
+        out[f"robot/{t}"] = CollectConfig(task=t, episodes=cfg.robot_episodes, seed=cfg.seed)
+        out[f"test/{t}"] = CollectConfig(task=t, episodes=cfg.test_episodes, seed=cfg.eval_seed)
+    n_h = cfg.human_paired + cfg.human_video + cfg.human_motion
+    for t in cfg.human_tasks:
+        out[f"human/{t}"] = CollectConfig(task=t, episodes=n_h, embodiment="human",
+                                          seed=cfg.human_seed + cfg.seed)
+    return out
+
+
+def _collect_one(cc) -> tuple[str, list[str], list[str]]:
+    torch.set_num_threads(1)
+    STATS.reset()
+    path = str(cached_dataset(cc, progress=False))
+    return path, list(STATS.hits), list(STATS.misses)
+
+
+def collect_data(cfg: BeingStudyConfig) -> dict[str, Path]:
+    """Dataset folders: ``robot/<task>``, ``test/<task>``, ``human/<task>`` (cached)."""
+    cfgs = _collect_cfgs(cfg)
+    items = list(cfgs.items())
+    if cfg.workers > 1:
+        with ProcessPoolExecutor(cfg.workers, mp_context=_spawn()) as ex:
+            results = list(ex.map(_collect_one, [c for _, c in items]))
+        paths = []
+        for p, hits, misses in results:  # the workers' cache records, into this process's
+            STATS.hits.extend(hits)
+            STATS.misses.extend(misses)
+            paths.append(p)
+    else:
+        paths = [str(cached_dataset(c, progress=False)) for _, c in items]
+    return {name: Path(p) for (name, _), p in zip(items, paths)}
+
+
+def _spawn():
+    import multiprocessing as mp
+
+    return mp.get_context("spawn")
+
+
+def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder_preset: str = "cpu",
+                  pool: int = 2, source: str = "") -> list[bd.Episode]:
+    """A dataset's episodes with cached frozen latents (``being/latents`` artifact)."""
+    from wamlab.data import WamDataset
+    from wamlab.encoders.registry import effective_preset
+
+    ds = WamDataset(path)
+    conf = {"dataset": str(Path(path).resolve()), "encoder": encoder,
+            "preset": effective_preset(encoder_preset), "pool": pool}
+
+    def build(work: Path) -> dict[str, Any]:
+        from wamlab.encoders.registry import get_encoder
+
+        torch.set_num_threads(1)
+        enc = get_encoder(encoder, encoder_preset)
+        for i in range(ds.num_episodes):
+            imgs = ds.episode(i, keys=[keys.image_key("head")])[keys.image_key("head")]
+            np.save(work / f"latents_{i:04d}.npy", bd.encode_frames(enc, imgs, pool).numpy())
+        return {"episodes": ds.num_episodes}
+
+    lat_dir = cached("being/latents", conf, build, code=("wamlab.models.being.data", "wamlab.encoders"))
+    out = []
+    for i in range(ds.num_episodes):
+        want = [keys.OBS_MOTION, keys.TASK, keys.ACTION, keys.ACTION_AVAILABLE]
+        if keys.OBS_STATE in ds.features:
+            want.append(keys.OBS_STATE)
+        e = ds.episode(i, keys=want)
+        robot = bool(np.asarray(e[keys.ACTION_AVAILABLE]).all())
+        out.append(bd.Episode(
+            latents=np.load(lat_dir / f"latents_{i:04d}.npy"),
+            keypoints=bd.episode_keypoints(e[keys.OBS_MOTION]),
+            state=np.asarray(e[keys.OBS_STATE], np.float32) if robot else None,
+            action=np.asarray(e[keys.ACTION], np.float32) if robot else None,
+            task=str(e[keys.TASK][0]), length=int(len(e[keys.TASK])), source=source))
+    return out
+
+
+_CORPUS: dict[Any, dict[str, list[bd.Episode]]] = {}
+
+
+def corpus(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, list[bd.Episode]]:
+    """Streams: ``robot`` (with actions), ``human_vm``, ``human_v``, ``human_m``, ``test``.
+
+    Memoised per process (the episodes are read-only)."""
+    key = (cfg, tuple(sorted((k, str(v)) for k, v in paths.items())))
+    if key not in _CORPUS:
+        _CORPUS[key] = _corpus(cfg, paths)
+    return _CORPUS[key]
+
+
+def _corpus(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, list[bd.Episode]]:
+    from wamlab.policy import make_config
+
+    pc = make_config("being", cfg.preset, **cfg.policy_overrides())
+    kw = dict(encoder=pc.encoder, encoder_preset=pc.encoder_preset, pool=pc.visual_pool)
+    out: dict[str, list[bd.Episode]] = {"robot": [], "test": [], "human_vm": [], "human_v": [], "human_m": []}
+    for name, p in sorted(paths.items()):
+        kind = name.split("/")[0]
+        eps = load_episodes(p, source=name, **kw)
+        if kind in ("robot", "test"):
+            out[kind] += eps
+        else:
+            a, b = cfg.human_paired, cfg.human_paired + cfg.human_video
+            out["human_vm"] += eps[:a]
+            out["human_v"] += [e.without(motion=True) for e in eps[a:b]]
+            out["human_m"] += [e.without(video=True) for e in eps[b:]]
+    return out
+
+
+def windows(episodes: Sequence[bd.Episode], pc, *, with_query: bool, stride: int = 1) -> bd.BeingWindows:
+    """:class:`~wamlab.models.being.data.BeingWindows` for a Being config."""
+    offsets = tuple(range(0, pc.refresh_every, pc.n_action_steps)) if with_query else (0,)
+    eps = list(episodes) if with_query else [dataclasses.replace(e, action=None) for e in episodes]
+    return bd.BeingWindows(eps, context=pc.context, future=pc.future, decimation=pc.decimation,
+                           horizon=pc.chunk_size, query_offsets=offsets, progress_horizon=pc.progress_horizon,
+                           latent_shape=(pc.tokens_per_frame, pc.latent_dim), state_dim=pc.state_dim,
+                           action_dim=pc.action_dim, stride=stride)
+
+
+def compute_stats(streams: dict[str, list[bd.Episode]], pc, max_windows: int = 3000) -> dict[str, Any]:
+    """Standardisation stats: latents (per channel), window motion, state and action."""
+    lat = np.concatenate([e.latents.reshape(-1, e.latents.shape[-1]) for s in ("robot", "human_vm", "human_v")
+                          for e in streams[s] if e.latents is not None])
+    mo_eps = [e for s in ("robot", "human_vm", "human_m") for e in streams[s] if e.keypoints is not None]
+    w = windows(mo_eps, pc, with_query=False)
+    idx = np.linspace(0, len(w) - 1, min(len(w), max_windows)).astype(int)
+    mot = np.concatenate([w[int(i)][bd.WINDOW_MOTION].numpy() for i in idx])
+    state = np.concatenate([e.state for e in streams["robot"]])
+    action = np.concatenate([e.action for e in streams["robot"]])
+    return {"latent_mean": lat.mean(0).tolist(), "latent_std": lat.std(0).tolist(),
+            "motion_mean": mot.mean(0).tolist(), "motion_std": mot.std(0).tolist(),
+            "state": {"mean": state.mean(0).tolist(), "std": state.std(0).tolist()},
+            "action": {"q01": np.quantile(action, 0.01, axis=0).tolist(),
+                       "q99": np.quantile(action, 0.99, axis=0).tolist()}}
+
+
+def normalizer(stats: dict[str, Any]):
+    """State z-score and action quantile normalisation, outside the model (DESIGN.md)."""
+    from wamlab.data.normalize import Normalizer
+
+    return Normalizer({keys.OBS_STATE: stats["state"], keys.ACTION: stats["action"]},
+                      {keys.OBS_STATE: "zscore", keys.ACTION: "quantile"})
+
+
+# ----------------------------------------------------------------------------------
+# training jobs (each a cached artifact; run in worker processes)
+
+
+def _train_cfg(cfg: BeingStudyConfig, steps: int, lr: float, work: Path):
+    from wamlab.train import TrainConfig
+
+    return TrainConfig(steps=steps, batch_size=cfg.batch_size, lr=lr, weight_decay=cfg.weight_decay,
+                       warmup_steps=min(cfg.warmup_steps, max(0, steps - 1)), grad_clip=1.0,
+                       seed=cfg.seed, out_dir=str(work), progress=False, log_every=max(1, min(25, steps)))
+
+
+def _job_key(cfg: BeingStudyConfig, job: str) -> dict[str, Any]:
+    d = dataclasses.asdict(cfg)
+    for k in ("quick", "workers", "eval_episodes", "eval_max_steps"):
+        d.pop(k)
+    return {"job": job, "study": d, "policy": cfg.policy_overrides()}
+
+
+def _run_job(cfg: BeingStudyConfig, job: str, paths: dict[str, str]) -> tuple[str, list[str], list[str]]:
+    """Build one training artifact (in a worker process); returns its path and cache stats."""
+    torch.set_num_threads(1)
+    STATS.reset()
+    path = _train_job(cfg, job, {k: Path(v) for k, v in paths.items()})
+    return str(path), list(STATS.hits), list(STATS.misses)
+
+
+def _train_job(cfg: BeingStudyConfig, job: str, paths: dict[str, Path]) -> Path:
+    from torch.utils.data import ConcatDataset
+
+    from wamlab.policy import make_policy
+    from wamlab.train import load_policy, train
+
+    torch.manual_seed(cfg.seed)
+
+    def build(work: Path) -> dict[str, Any]:
+        streams = corpus(cfg, paths)
+        pc0 = make_policy("being", preset=cfg.preset, **cfg.policy_overrides()).config
+        stats = compute_stats(streams, pc0)
+        norm = normalizer(stats)
+        if job == "flow_dit":
+            return _train_flow_dit(cfg, paths, norm, work)
+        stage = "pretrain" if job.startswith("pretrain") else "posttrain"
+        pol = make_policy("being", preset=cfg.preset, stage=stage, **cfg.policy_overrides())
+        pol.set_stats(stats["latent_mean"], stats["latent_std"], stats["motion_mean"], stats["motion_std"])
+        c = pol.config
+        if stage == "pretrain":
+            names = ("robot", "human_vm", "human_v", "human_m") if job == "pretrain_full" else ("robot",)
+            data = ConcatDataset([windows(streams[n], c, with_query=False, stride=cfg.window_stride)
+                                  for n in names if streams[n]])
+            steps, lr = cfg.pretrain_steps, cfg.pretrain_lr
+        else:
+            init = {"being": "pretrain_full", "being_no_human": "pretrain_robot_only"}.get(job)
+            if init is not None:
+                prior_path = _train_job(cfg, init, paths)
+                pre, _ = load_policy(prior_path, device="cpu")
+                pol.load_state_dict(pre.state_dict())
+            data = windows(streams["robot"], c, with_query=True, stride=cfg.window_stride)
+            steps, lr = cfg.posttrain_steps, cfg.posttrain_lr
+        res = train(pol, data, _train_cfg(cfg, steps, lr, work), normalizer=norm)
+        return {"metrics": res.metrics, "steps": res.step, "wall_s": res.wall_s, "samples": len(data)}
+
+    return cached(f"being/train/{job}", _job_key(cfg, job), build, code=CODE)
+
+
+def _train_flow_dit(cfg: BeingStudyConfig, paths: dict[str, Path], norm, work: Path) -> dict[str, Any]:
+    from torch.utils.data import ConcatDataset
+
+    from wamlab.data import WamDataset
+    from wamlab.data.windows import WindowDataset
+    from wamlab.policy import make_policy
+    from wamlab.train import train
+
+    ref = make_policy("being", preset=cfg.preset, **cfg.policy_overrides()).config
+    pol = make_policy("flow_dit", preset="cpu", text_encoder="auto", device="cpu", state_dim=ref.state_dim,
+                      action_dim=ref.action_dim, chunk_size=ref.chunk_size, n_action_steps=ref.n_action_steps)
+    c = pol.config
+    sets = [WindowDataset(WamDataset(paths[f"robot/{t}"]), context=1, horizon=c.chunk_size,
+                          keys=[keys.OBS_STATE, keys.image_key("head")]) for t in cfg.tasks]
+    data = ConcatDataset(sets)
+    res = train(pol, data, _train_cfg(cfg, cfg.posttrain_steps, cfg.posttrain_lr, work), normalizer=norm)
+    return {"metrics": res.metrics, "steps": res.step, "wall_s": res.wall_s, "samples": len(data)}
+
+
+def train_all(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, Path]:
+    """Every checkpoint of the study (two rounds of parallel jobs; cached)."""
+    rounds = [("pretrain_full", "pretrain_robot_only"), ("being", "being_no_human", "being_no_pretrain", "flow_dit")]
+    sp = {k: str(v) for k, v in paths.items()}
+    out: dict[str, Path] = {}
+    for jobs in rounds:
+        if cfg.workers > 1:
+            with ProcessPoolExecutor(cfg.workers, mp_context=_spawn()) as ex:
+                futs = {j: ex.submit(_run_job, cfg, j, sp) for j in jobs}
+                for j, f in futs.items():
+                    p, hits, misses = f.result()
+                    STATS.misses.extend(misses)
+                    STATS.hits.extend(h for h in hits if h not in STATS.hits)
+                    out[j] = Path(p)
+        else:
+            for j in jobs:
+                out[j] = _train_job(cfg, j, paths)
+    return out
+
+
+def train_metrics(ckpts: dict[str, Path]) -> dict[str, Any]:
+    """The training summary stored with each artifact (final window means, wall time)."""
+    from wamlab.cache import manifest
+
+    return {k: manifest(p).get("result") for k, p in ckpts.items()}
+
+
+# ----------------------------------------------------------------------------------
+# closed loop
+
+
+def evaluate_all(cfg: BeingStudyConfig, ckpts: dict[str, Path], methods: Sequence[str] = METHODS,
+                 log=print) -> list[dict[str, Any]]:
+    """SR / TP per (method, task) on ``eval_episodes`` held-out seeds (cached per cell)."""
+    from wamlab.evaluate import evaluate
+
+    rows = []
+    for m in methods:
+        for t, max_steps in zip(cfg.tasks, cfg.eval_max_steps):
+            conf = {"ckpt": str(ckpts[m]), "task": t, "episodes": cfg.eval_episodes, "seed": cfg.eval_seed,
+                    "max_steps": max_steps}
+
+            def compute(m=m, t=t, max_steps=max_steps) -> dict[str, Any]:
+                t0 = time.perf_counter()
+                r = evaluate(str(ckpts[m]), t, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
+                             workers=min(cfg.workers, cfg.eval_episodes), max_steps=max_steps, progress=False,
+                             device="cpu")
+                return {"method": m, "task": t, "trials": r.n, "successes": int(sum(e.success for e in r.episodes)),
+                        "sr": r.success_rate, "tp": r.task_progress, "subtask_success": r.subtask_success,
+                        "mean_steps": r.mean_steps, "latency_ms": r.latency_ms, "max_steps": max_steps,
+                        "wall_s": time.perf_counter() - t0}
+
+            row = cached_json("being/eval", conf, compute, code=EVAL_CODE)
+            log(f"{m:>18} {t:>14}: {row['successes']}/{row['trials']} success, TP {row['tp']:.2f} "
+                f"({row['wall_s']:.0f} s)")
+            rows.append(row)
+    return rows
+
+
+def table1(rows: Sequence[dict[str, Any]], tasks: Sequence[str]) -> list[dict[str, Any]]:
+    """Table-1-style rows: successes/trials per task and overall, mean TP."""
+    out = []
+    for m in dict.fromkeys(r["method"] for r in rows):
+        rs = {r["task"]: r for r in rows if r["method"] == m}
+        s = sum(rs[t]["successes"] for t in tasks)
+        n = sum(rs[t]["trials"] for t in tasks)
+        row = {"method": METHOD_LABELS.get(m, m)}
+        for t in tasks:
+            row[t] = f"{rs[t]['successes']}/{rs[t]['trials']}"
+            row[f"{t} TP"] = round(rs[t]["tp"], 3)
+        row["Overall"] = f"{s}/{n}"
+        row["Overall SR"] = s / n if n else float("nan")
+        row["mean TP"] = float(np.mean([rs[t]["tp"] for t in tasks]))
+        out.append(row)
+    return out
+
+
+# ----------------------------------------------------------------------------------
+# predicted future vs ground truth
+
+
+@torch.no_grad()
+def motion_prediction(cfg: BeingStudyConfig, ckpts: dict[str, Path], test: Sequence[bd.Episode],
+                      methods: Sequence[str] = ("being_no_pretrain", "being_no_human", "being"),
+                      n_windows: int = 48, examples: int = 3) -> dict[str, Any]:
+    """Prior rollouts from held-out context windows vs the true future.
+
+    Errors over the future frames (metres): head position ``g`` (ADE and final), local
+    hands (mean over frames and both hands) and the cosine similarity of the predicted
+    future visual latents to the true ones; the reference ``constant`` repeats the last
+    context frame (no motion, same view). Returns the numbers and a few example windows.
+    """
+    from wamlab.sim.motion import decode_head_position, decode_local_ee
+    from wamlab.train import load_policy
+
+    out: dict[str, Any] = {"metrics": {}, "examples": []}
+    first = load_policy(ckpts[methods[0]], device="cpu")[0]
+    c = first.config
+    w = windows(test, c, with_query=False)
+    idx = np.linspace(0, len(w) - 1, min(n_windows, len(w))).astype(int)
+    samples = [w[int(i)] for i in idx]
+    keep = [s for s in samples if not bool(s[bd.WINDOW_PAD].any())] or samples
+    K = c.context
+    z = torch.stack([s[bd.WINDOW_LATENTS] for s in keep])
+    m = torch.stack([s[bd.WINDOW_MOTION] for s in keep]).double().numpy()
+    tasks = [s[keys.TASK] for s in keep]
+    g_true, ee_true = decode_head_position(m), decode_local_ee(m)
+
+    def metrics(m_pred: np.ndarray, z_pred: torch.Tensor) -> dict[str, float]:
+        g, ee = decode_head_position(m_pred), decode_local_ee(m_pred)
+        dg = np.linalg.norm(g[:, K:] - g_true[:, K:], axis=-1)
+        dh = np.linalg.norm(ee[:, K:, :2] - ee_true[:, K:, :2], axis=-1)
+        cos = torch.nn.functional.cosine_similarity(z_pred[:, K:].float(), z[:, K:].float(), dim=-1)
+        return {"head_ade_m": float(dg.mean()), "head_fde_m": float(dg[:, -1].mean()),
+                "hands_err_m": float(dh.mean()), "latent_cos": float(cos.mean())}
+
+    const = np.concatenate([m[:, :K], np.repeat(m[:, K - 1:K], m.shape[1] - K, axis=1)], axis=1)
+    const[:, K:, 0:2] = 0.0  # no planar motion, no turning
+    const[:, K:, 3] = 0.0
+    z_const = torch.cat([z[:, :K], z[:, K - 1:K].expand(-1, z.shape[1] - K, -1, -1)], dim=1)
+    out["metrics"]["constant"] = metrics(const, z_const)
+    preds = {}
+    for meth in methods:
+        pol = load_policy(ckpts[meth], device="cpu")[0]
+        g = torch.Generator().manual_seed(cfg.seed)
+        cache = pol.prior_rollout(z[:, :K], torch.from_numpy(m[:, :K]).float(), tasks, generator=g)
+        mp = cache.motion.double().numpy()
+        zp = cache.latents * pol.latent_std + pol.latent_mean
+        out["metrics"][meth] = metrics(mp, zp)
+        preds[meth] = mp
+    order = np.argsort(-np.linalg.norm(g_true[:, -1] - g_true[:, K - 1], axis=-1))[:examples]
+    for i in order:
+        ex = {"task": tasks[i], "true_g": g_true[i].tolist(), "true_hands": ee_true[i, :, :2].tolist()}
+        for meth, mp in preds.items():
+            ex[f"{meth}_g"] = decode_head_position(mp[i]).tolist()
+            ex[f"{meth}_hands"] = decode_local_ee(mp[i])[:, :2].tolist()
+        out["examples"].append(ex)
+    out["windows"] = len(keep)
+    out["context"] = K
+    return out
+
+
+def query_latency(ckpt: str | os.PathLike, reps: int = 20) -> dict[str, float]:
+    """Cached-prior query vs recompute on a trained checkpoint (same process, 1 thread)."""
+    from wamlab.models.being.inference import measure_latency
+    from wamlab.train import load_policy
+
+    torch.set_num_threads(1)
+    return measure_latency(load_policy(ckpt, device="cpu")[0], reps=reps)
+
+
+def rollout_with_rerun(cfg: BeingStudyConfig, ckpt: str | os.PathLike, task: str, rrd: str | os.PathLike,
+                       max_steps: int | None = None) -> dict[str, Any]:
+    """One closed-loop episode logged to a Rerun ``.rrd``; refresh / query timings of the runtime."""
+    from wamlab.evaluate import evaluate, load_for_eval
+
+    pol, norm, _ = load_for_eval(ckpt, device="cpu")
+    r = evaluate(pol, task, episodes=1, seed=cfg.eval_seed, normalizer=norm, workers=1, progress=False,
+                 rerun_save=rrd, max_steps=max_steps)
+    rt = pol.runtime
+    return {"task": task, "success": bool(r.episodes[0].success), "progress": r.episodes[0].progress,
+            "steps": r.episodes[0].steps, "refreshes": len(rt.refresh_ms), "queries": len(rt.query_ms),
+            "refresh_ms_mean": float(np.mean(rt.refresh_ms)) if rt.refresh_ms else None,
+            "query_ms_mean": float(np.mean(rt.query_ms)) if rt.query_ms else None,
+            "refresh_steps": list(rt.refresh_steps), "rrd": str(rrd)}
