@@ -241,3 +241,11 @@ def test_cli_info_and_train(cache, capsys, monkeypatch):
     assert registry.main(["train", "all", "--preset", "test", "--steps", "2", "--no-resume"]) == 0
     assert [c[:2] for c in calls] == [(n, "test") for n in registry.ENCODERS]
     assert calls[0][2]["steps"] == 2 and calls[0][2]["resume"] is False
+
+
+def test_first_request_inside_inference_mode_still_trains(cache):
+    import torch
+
+    with torch.inference_mode():
+        enc = registry.get_encoder("geometry", "test", corpus=_corpus(), progress=False)
+    assert not any(p.requires_grad for p in enc.parameters())

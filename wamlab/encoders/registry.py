@@ -562,8 +562,9 @@ def get_encoder(
 
     trained = (path / "model.safetensors").is_file()
     if trained and is_stale(path / "model.safetensors"):  # `wamlab figures --fresh`
-        train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress,
-                      resume=False, force=True)
+        with torch.inference_mode(False), torch.enable_grad():
+            train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress,
+                          resume=False, force=True)
     elif not trained:
         if not train_if_missing:
             raise EncoderNotTrainedError(
@@ -571,7 +572,10 @@ def get_encoder(
                 f"`python -m wamlab.encoders.registry train {name} --preset {preset}` or call "
                 f"get_encoder(..., train_if_missing=True)"
             )
-        train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
+        # a first request may come from inside inference code (torch.inference_mode /
+        # no_grad): training needs autograd whatever the caller's mode
+        with torch.inference_mode(False), torch.enable_grad():
+            train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
     return load_encoder_checkpoint(path, device)
 
 
