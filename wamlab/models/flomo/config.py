@@ -11,7 +11,11 @@ predicted is a config choice (§3.4 "any subset of output modalities"; §4.1 abl
 ``"flomo"``                scene flow + action               FLOMO (ours)
 ``"flomo_video"``          scene flow + future video + action FLOMO w/ Video
 ``"joint_video_action"``   future video + action             Joint Video-Action
+``"action_only"``          action                            BC (same trunk, no future)
 =========================  ================================  =========================
+
+The paper's BC is "our backbone architecture ... trained from scratch on robot data only"
+(§4.1): here ``"action_only"`` trained on the robot windows without the human ones.
 
 ``id_probe`` (§4.4, Fig. 4) repurposes the same network as an inverse-dynamics probe:
 the *ground-truth* future (``"flow"`` or ``"video"`` latents) enters clean, like the
@@ -29,7 +33,7 @@ Inference (App. A.3): ``num_inference_steps = 10`` Euler steps on a grid shifted
 
 Presets:
     ``"test"``:  tiny (width 32, 2 layers), for unit tests.
-    ``"cpu"``:   the head camera only, width 128, 4 layers, 4 heads, three latent flow
+    ``"cpu"``:   the head camera only, width 64, 4 layers, 4 heads, three latent flow
                  frames (window offsets 5, 10, 15: the offsets the frozen reconstruction
                  encoder saw flow at), 2x2 latent patches (16 tokens per frame).
     ``"paper"``: App. A.1: width 3072, 30 layers, 24 heads (head dim 128), feed-forward
@@ -60,6 +64,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "flomo": ("flow",),
     "flomo_video": ("flow", "video"),
     "joint_video_action": ("video",),
+    "action_only": (),
 }
 """variant -> its future targets besides the action chunk (the sequence order)."""
 
@@ -108,7 +113,7 @@ class FlomoConfig(PolicyConfig):
         },
         "cpu": {
             "chunk_size": 16, "n_action_steps": 16, "action_dim": 17, "state_dim": 0,
-            "cameras": ("head",), "dim": 128, "n_layers": 4, "n_heads": 4, "ffn_ratio": 4.0,
+            "cameras": ("head",), "dim": 64, "n_layers": 4, "n_heads": 4, "ffn_ratio": 4.0,
             "latent_channels": 16, "latent_size": 8, "patch": 2, "flow_frames": (5, 10, 15),
             "encoder_preset": "cpu", "text_encoder": "auto",
         },
@@ -129,7 +134,7 @@ class FlomoConfig(PolicyConfig):
     variant: str = "flomo"
     id_probe: str | None = None
     id_use_observation: bool = True
-    dim: int = 128
+    dim: int = 64
     n_layers: int = 4
     n_heads: int = 4
     ffn_ratio: float = 4.0

@@ -42,7 +42,7 @@ from wamlab.models.flomo.config import (
 )
 from wamlab.models.flomo.tokenize import FlowTokenizer, flow_grid
 
-__all__ = ["LatentWindows", "WeightedStepSampler", "build_latent_windows", "raw_flow_windows"]
+__all__ = ["LatentWindows", "Repeat", "WeightedStepSampler", "build_latent_windows", "raw_flow_windows"]
 
 _STRINGS = (keys.TASK, keys.EMBODIMENT, keys.SOURCE)
 
@@ -166,6 +166,21 @@ class LatentWindows(Dataset):
         folder = Path(folder)
         return cls(load_file(str(folder / "windows.safetensors")),
                    json.loads((folder / "strings.json").read_text()))
+
+
+class Repeat(Dataset):
+    """A dataset repeated to at least ``n`` samples (index ``i`` -> ``i mod len``), so that a
+    subset smaller than one batch can still be trained on (``wamlab.train`` needs a batch)."""
+
+    def __init__(self, base: Dataset, n: int) -> None:
+        self.base, self.m = base, len(base)
+        self.n = max(int(n), self.m)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        return self.base[int(i) % self.m]
 
 
 class WeightedStepSampler:
