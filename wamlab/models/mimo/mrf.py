@@ -38,7 +38,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from wamlab.nn.attention import CapturableAttention, attention
+from wamlab.nn.attention import CapturableAttention
 from wamlab.nn.transformer import FeedForward
 
 __all__ = ["MRFAttention", "MRFBlock", "TokenMap", "pool_matrix", "window_ids"]
@@ -48,8 +48,8 @@ def window_ids(height: int, width: int, k: int) -> Tensor:
     """Window index ``[height * width]`` of each cell of a row-major map (``k x k`` windows)."""
     if k < 1:
         raise ValueError(f"window size must be >= 1, got {k}")
-    r = torch.arange(height).repeat_interleave(width)
-    c = torch.arange(width).repeat(height)
+    r = torch.arange(height, device="cpu").repeat_interleave(width)
+    c = torch.arange(width, device="cpu").repeat(height)
     return (r // k) * math.ceil(width / k) + (c // k)
 
 
@@ -57,7 +57,7 @@ def pool_matrix(ids: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
     """Average pooling as a matrix: ``(P [W, N], nonempty [W])`` with ``P @ x`` = the mean of
     the valid tokens of each window (rows of empty windows are zero)."""
     n_win = int(ids.max()) + 1 if ids.numel() else 0
-    onehot = (ids.unsqueeze(0) == torch.arange(n_win).unsqueeze(1)) & valid.unsqueeze(0)
+    onehot = (ids.unsqueeze(0) == torch.arange(n_win, device=ids.device).unsqueeze(1)) & valid.unsqueeze(0)
     counts = onehot.sum(1)
     p = onehot.float() / counts.clamp(min=1).unsqueeze(1).float()
     return p, counts > 0
@@ -83,7 +83,7 @@ class TokenMap(nn.Module):
         self.n_tokens, self.width = n, width
         self.height = math.ceil(n / width)
         self.size = self.height * width
-        valid = torch.arange(self.size) < n
+        valid = torch.arange(self.size, device="cpu") < n  # layout tables are built on the CPU
         self.window, self.p = window, grf_pool
         lrf = window_ids(self.height, width, window)
         lp, lne = pool_matrix(lrf, valid)
@@ -94,7 +94,7 @@ class TokenMap(nn.Module):
         self.register_buffer("grf_pool", gp[gne], persistent=False)
         # LRF: token i may attend token j (same window, j real) and pooled token w (= its window)
         same = (lrf.unsqueeze(1) == lrf.unsqueeze(0)) & valid.unsqueeze(0)
-        to_pool = (lrf.unsqueeze(1) == torch.arange(lp.shape[0]).unsqueeze(0)) & lne.unsqueeze(0)
+        to_pool = (lrf.unsqueeze(1) == torch.arange(lp.shape[0], device="cpu").unsqueeze(0)) & lne.unsqueeze(0)
         self.register_buffer("lrf_mask", torch.cat([same, to_pool], dim=1), persistent=False)
 
     def to_map(self, x: Tensor) -> Tensor:
