@@ -11,9 +11,10 @@ Presets:
         experts; K = 4 Euler steps, 16-step chunks (8 executed).
     ``"paper"``: RISE's sizes where the paper states them (Sec. IV-A, V-A): GR00T N1.5's
         action head replicated M = 2 times (16 DiT blocks of width 1536 = 32 heads x 48,
-        cross-attention to 2048-d backbone tokens in every other block), chunk 16, K = 4,
-        Beta(1.5, 1) times with s = 0.999; the VLM is replaced by the frozen ``paper``
-        semantic encoder (224 px) + MiniLM tokens through 4 backbone layers.
+        cross-attention in every other block), chunk 16, K = 4, Beta(1.5, 1) times with
+        s = 0.999; the Eagle VLM is replaced by the frozen ``paper`` semantic encoder
+        (224 px) + MiniLM tokens through 4 backbone layers of the DiT width (GR00T's
+        backbone tokens are 2048-d; here they are 1536-d).
     ``"test"``: tiny and self-contained (trainable conv tokens, hashing text encoder) for
         unit tests: no cached encoder needed.
 
@@ -65,6 +66,9 @@ class RISEConfig(PolicyConfig):
         energy_lower_center: centre of the lower-body energy (Eq. 17's ``mu^lower``):
             ``"zero"`` (the standing command; see :mod:`wamlab.models.rise.losses`) or
             ``"mean"`` (the dataset mean, the paper's literal choice).
+        energy_upper_center: centre of the upper-body energy: ``"chunk_start"`` (arm
+            motion within the chunk; see :mod:`wamlab.models.rise.losses`) or ``"mean"``
+            (the dataset mean, the paper's literal choice).
         upper_dims, lower_dims: ``[start, stop)`` of the upper-body (joints + hands) and
             lower-body (locomotion command) parts of the action (Eq. 5; the sim's
             ``"joint"`` layout: 0..13 and 13..16).
@@ -113,6 +117,7 @@ class RISEConfig(PolicyConfig):
             "n_heads": 32,
             "n_backbone_layers": 4,
             "n_expert_layers": 16,
+            "interleave": True,
             "meta_hidden": 1024,
         },
         "test": {
@@ -151,8 +156,9 @@ class RISEConfig(PolicyConfig):
     interleave: bool = False
     meta_hidden: int = 64
     beta: float = 0.05
-    alpha: float = 1.0
+    alpha: float = 2.0
     energy_lower_center: str = "zero"
+    energy_upper_center: str = "chunk_start"
     upper_dims: tuple[int, int] = (0, 13)
     lower_dims: tuple[int, int] = (13, 16)
     warmup_steps: int = 300
@@ -193,6 +199,7 @@ class RISEConfig(PolicyConfig):
         self._check_float("beta", minimum=1e-12)
         self._check_float("alpha", minimum=1e-12)
         self._check_choice("energy_lower_center", ("zero", "mean"))
+        self._check_choice("energy_upper_center", ("chunk_start", "mean"))
         for f in ("upper_dims", "lower_dims"):
             v = getattr(self, f)
             if (not isinstance(v, tuple) or len(v) != 2 or not all(isinstance(i, int) for i in v)

@@ -17,16 +17,22 @@ Shapes: ``B`` samples, ``M`` experts. Per-expert losses ``L [B, M]`` come from
   ``r~`` in place of ``r``.
 * Eq. 16 :func:`meta_loss`: ``CE(r, g) = -sum_i r^(i) log g^(i)``; also Eq. 19.
 * Eq. 17 :func:`energy_pseudo_responsibility`: ``r~ = softmax(alpha [e_lower, e_upper])``
-  with ``e_part = ||a_part - mu_part||_2 / sigma_part``. The action here is the VLA
-  action of Eq. 5: upper-body joint targets + hand closures (``a^upper``) and the
-  locomotion command (vx, vy, yaw rate), which the sim's whole-body controller turns
-  into the lower-body targets (Eq. 6). The command stands in for ``a^lower``: leg targets
-  are not recorded. Their dataset mean is the standing pose, which the controller holds
-  at zero command, so ``mu^lower`` defaults to the zero command
-  (``energy_lower_center="zero"``); the dataset mean of the *command* would sit between
-  walking and standing and make both look equally energetic. ``sigma_part`` is the RMS
-  of ``||a_part - mu_part||`` over the dataset, so each energy has RMS 1. A chunk's
-  energy is the mean over its valid steps.
+  with ``e_part = ||a_part - mu_part||_2 / sigma_part``, averaged over the chunk's valid
+  steps. The action is the VLA action of Eq. 5: upper-body joint targets + hand closures
+  (``a^upper``) and the locomotion command (vx, vy, yaw rate), which the sim's whole-body
+  controller turns into the lower-body targets (Eq. 6). Leg targets are not recorded, so
+  the command stands in for ``a^lower``. The paper's ``||a^lower - mu^lower||`` on leg
+  targets measures gait activity (walking legs swing about the standing pose, their
+  dataset mean); the command's analogue is its distance from the standing (zero)
+  command, ``mu^lower = 0`` (``"zero"``; the command's own dataset mean would sit between
+  walking and standing and make both look equally energetic). For the upper body the
+  paper's intent is upper-body *activity* ("increases r~(1) when upper-body activity
+  dominates, e.g. grasping"); wamlab's expert holds distinct static arm poses for long
+  stretches (ready posture while walking, the carry posture), so the distance from the
+  dataset-mean pose says little about activity, and the default centre is the chunk's
+  first action (``"chunk_start"``: arm motion within the chunk). ``"mean"`` for either
+  part is the paper's literal dataset mean. ``sigma_part`` is the RMS of the distance
+  over the dataset's chunks, so each energy has RMS 1.
 * Eq. 20 :func:`align_loss`: ``KL(r~ || r)``, here with the gradient *through* ``r`` (it
   is the only term that lets the warm-up shape the error-derived responsibilities);
   ``r`` is floored at ``eps`` (sparsemax gives exact zeros) and renormalised. Where
@@ -48,6 +54,7 @@ from wamlab.nn.sparsemax import sparsemax_with_temperature
 
 __all__ = [
     "EnergyStats",
+    "fit_energy_stats",
     "align_loss",
     "chunk_energy",
     "energy_pseudo_responsibility",
@@ -95,19 +102,23 @@ def align_loss(pseudo: Tensor, resp: Tensor, eps: float = 1e-4) -> Tensor:
 
 @dataclass
 class EnergyStats:
-    """Dataset-level centres and scales of Eq. 17 (in the space the model sees)."""
+    """Dataset-level centres and scales of Eq. 17 (in the space the model sees).
+
+    ``upper_from_chunk_start``: the upper-body centre is each chunk's first action
+    (``mu_upper`` unused) instead of ``mu_upper``."""
 
     mu_upper: Tensor  # [A_upper]
     mu_lower: Tensor  # [A_lower]
-    sigma_upper: float
-    sigma_lower: float
+    sigma_upper: float | Tensor
+    sigma_lower: float | Tensor
+    upper_from_chunk_start: bool = False
 
 
 def chunk_energy(actions: Tensor, valid: Tensor | None, center: Tensor, sigma: float | Tensor) -> Tensor:
     """``[B]``: mean over the valid chunk steps of ``||a_t - center||_2 / sigma``.
 
-    ``actions [B, H, D]`` (one body part), ``valid [B, H]``; a chunk with no valid step
-    scores 0.
+    ``actions [B, H, D]`` (one body part), ``center`` ``[D]`` or ``[B, 1, D]``,
+    ``valid [B, H]``; a chunk with no valid step scores 0.
     """
     e = (actions - center).norm(dim=-1) / sigma  # [B, H]
     if valid is None:
@@ -116,11 +127,49 @@ def chunk_energy(actions: Tensor, valid: Tensor | None, center: Tensor, sigma: f
     return (e * w).sum(-1) / w.sum(-1).clamp_min(1.0)
 
 
+def fit_energy_stats(chunks: Tensor, valid: Tensor | None, upper: slice, lower: slice, *,
+                     upper_center: str = "chunk_start", lower_center: str = "zero",
+                     rest: Tensor | None = None) -> EnergyStats:
+    """Eq. 17's centres and RMS scales from the dataset's action chunks ``[N, H, A]``.
+
+    ``upper_center`` / ``lower_center``: ``"mean"`` (dataset mean of the frames' actions,
+    ``chunks[:, 0]``), ``"chunk_start"`` (upper only: each chunk's first action) or
+    ``"zero"`` (lower only: ``rest``, the standing action in model space; default zeros).
+    """
+    a = chunks.float()
+    w = torch.ones(a.shape[:2], dtype=a.dtype, device=a.device) if valid is None else valid.to(a.dtype)
+    if float(w.sum()) == 0:
+        raise ValueError("fit_energy_stats: no valid action")
+    up, lo = a[..., upper], a[..., lower]
+    if upper_center == "mean":
+        mu_up = up[:, 0].mean(0)
+        c_up = mu_up
+    elif upper_center == "chunk_start":
+        mu_up = torch.zeros(up.shape[-1], dtype=a.dtype, device=a.device)
+        c_up = up[:, :1]
+    else:
+        raise ValueError(f"upper_center must be 'mean' or 'chunk_start', got {upper_center!r}")
+    if lower_center == "mean":
+        mu_lo = lo[:, 0].mean(0)
+    elif lower_center == "zero":
+        mu_lo = (torch.zeros(lo.shape[-1]) if rest is None else torch.as_tensor(rest).float().reshape(-1)[lower])
+        mu_lo = mu_lo.to(a.device, a.dtype)
+    else:
+        raise ValueError(f"lower_center must be 'mean' or 'zero', got {lower_center!r}")
+
+    def rms(x: Tensor, c: Tensor) -> Tensor:
+        return (((x - c).norm(dim=-1).square() * w).sum() / w.sum()).sqrt().clamp_min(1e-6)
+
+    return EnergyStats(mu_up, mu_lo, rms(up, c_up), rms(lo, mu_lo), upper_center == "chunk_start")
+
+
 def energy_pseudo_responsibility(actions: Tensor, valid: Tensor | None, stats: EnergyStats, alpha: float,
                                  upper: slice, lower: slice) -> Tensor:
     """Eq. 17: ``r~ = softmax(alpha * [e_lower, e_upper])`` -> ``[B, 2]`` (column 0: locomotion)."""
     e_lower = chunk_energy(actions[..., lower], valid, stats.mu_lower, stats.sigma_lower)
-    e_upper = chunk_energy(actions[..., upper], valid, stats.mu_upper, stats.sigma_upper)
+    up = actions[..., upper]
+    center = up[:, :1] if stats.upper_from_chunk_start else stats.mu_upper
+    e_upper = chunk_energy(up, valid, center, stats.sigma_upper)
     return torch.softmax(alpha * torch.stack([e_lower, e_upper], dim=-1), dim=-1)
 
 

@@ -43,7 +43,7 @@ The energy statistics of Eq. 17 (dataset-level centres and scales) are fitted by
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -62,6 +62,7 @@ from wamlab.models.rise.config import RISEConfig
 from wamlab.models.rise.losses import (
     EnergyStats,
     energy_pseudo_responsibility,
+    fit_energy_stats,
     per_expert_losses,
     rise_objective,
 )
@@ -190,10 +191,6 @@ def rise_euler_reference(expert_velocities_pi0, gate: Tensor, noise: Tensor, num
 # the policy
 
 
-def _tasks(task: Any, batch: int) -> list[str]:
-    return [task] * batch if isinstance(task, str) else list(task)
-
-
 @register_policy("rise")
 class RISEPolicy(Policy):
     """Multi-expert flow-matching VLA head with a meta-controller (see the module docstring)."""
@@ -232,42 +229,59 @@ class RISEPolicy(Policy):
 
     # -- energy statistics (Eq. 17)
     def energy_stats(self) -> EnergyStats:
-        return EnergyStats(self.energy_mu_upper, self.energy_mu_lower,
-                           self.energy_sigma[1], self.energy_sigma[0])
+        return EnergyStats(self.energy_mu_upper, self.energy_mu_lower, self.energy_sigma[1], self.energy_sigma[0],
+                           self.config.energy_upper_center == "chunk_start")
 
     @torch.no_grad()
-    def fit_energy_stats(self, actions: Tensor) -> EnergyStats:
-        """Set Eq. 17's centres and scales from actions ``[N, A]`` (model space)."""
-        a = actions.to(self.energy_mu_upper.device, torch.float32).reshape(-1, self.config.action_dim)
-        if a.shape[0] == 0:
-            raise ValueError("rise.prepare: no actions to fit the energy statistics on")
-        up, lo = a[:, self.upper], a[:, self.lower]
-        mu_up = up.mean(0)
-        mu_lo = lo.mean(0) if self.config.energy_lower_center == "mean" else torch.zeros(lo.shape[1])
-        sig_up = (up - mu_up).norm(dim=-1).square().mean().sqrt().clamp_min(1e-6)
-        sig_lo = (lo - mu_lo).norm(dim=-1).square().mean().sqrt().clamp_min(1e-6)
-        self.energy_mu_upper.copy_(mu_up)
-        self.energy_mu_lower.copy_(mu_lo)
-        self.energy_sigma.copy_(torch.stack([sig_lo, sig_up]))
+    def fit_energy_stats(self, chunks: Tensor, valid: Tensor | None = None, rest: Tensor | None = None
+                         ) -> EnergyStats:
+        """Set Eq. 17's centres and scales from action chunks ``[N, H, A]`` (or frames
+        ``[N, A]``) in model space; ``valid [N, H]``; ``rest [A]``: the standing action in
+        model space (the zero command, normalized like the data; default zeros)."""
+        a = chunks.to(self.energy_mu_upper.device, torch.float32)
+        if a.ndim == 2:
+            a = a.unsqueeze(1)
+        if a.ndim != 3 or a.shape[-1] != self.config.action_dim or a.shape[0] == 0:
+            raise ValueError(f"rise: energy statistics need action chunks [N, H, {self.config.action_dim}], "
+                             f"got {tuple(chunks.shape)}")
+        st = fit_energy_stats(a, valid, self.upper, self.lower, upper_center=self.config.energy_upper_center,
+                              lower_center=self.config.energy_lower_center, rest=rest)
+        self.energy_mu_upper.copy_(st.mu_upper)
+        self.energy_mu_lower.copy_(st.mu_lower)
+        self.energy_sigma.copy_(torch.stack([torch.as_tensor(st.sigma_lower), torch.as_tensor(st.sigma_upper)]))
         self.energy_ready.fill_(True)
         return self.energy_stats()
 
     def prepare(self, data: Any, *, normalizer: Any = None) -> EnergyStats:
-        """Fit the energy statistics on every frame's action of ``data`` (a
-        :class:`~wamlab.data.windows.WindowDataset`, a dataset of samples with ``action``, or
-        a tensor ``[N, A]``), normalized by ``normalizer`` as training batches are."""
+        """Fit the energy statistics on ``data``'s action chunks, normalized by ``normalizer``
+        as training batches are: a :class:`~wamlab.data.windows.WindowDataset` (every
+        frame's chunk of ``chunk_size`` actions, cut at the episode end), a dataset of
+        samples with ``action [H, A]`` (and ``action_is_pad``), or a tensor."""
+        h = self.config.chunk_size
+        valid = None
         if isinstance(data, Tensor):
-            actions = data
+            chunks = data
         elif hasattr(data, "dataset") and hasattr(data, "episodes") and hasattr(data.dataset, "episode"):
             key = getattr(data, "action_key", None) or keys.ACTION
-            actions = torch.cat([torch.as_tensor(data.dataset.episode(int(e), [key])[key], dtype=torch.float32)
-                                 for e in data.episodes])
+            parts, masks = [], []
+            for e in data.episodes:
+                a = torch.as_tensor(data.dataset.episode(int(e), [key])[key], dtype=torch.float32)
+                idx = torch.arange(len(a)).unsqueeze(1) + torch.arange(h)
+                masks.append(idx < len(a))
+                parts.append(a[idx.clamp(max=len(a) - 1)])
+            chunks, valid = torch.cat(parts), torch.cat(masks)
         else:
-            actions = torch.stack([torch.as_tensor(data[i][keys.ACTION], dtype=torch.float32).reshape(
-                -1, self.config.action_dim)[0] for i in range(len(data))])
+            samples = [data[i] for i in range(len(data))]
+            chunks = torch.stack([torch.as_tensor(s[keys.ACTION], dtype=torch.float32) for s in samples])
+            pk = keys.pad_key(keys.ACTION)
+            if all(pk in s for s in samples):
+                valid = ~torch.stack([torch.as_tensor(s[pk], dtype=torch.bool) for s in samples])
+        rest = None
         if normalizer is not None:
-            actions = normalizer.normalize({keys.ACTION: actions})[keys.ACTION]
-        return self.fit_energy_stats(actions)
+            shape = chunks.shape
+            chunks = normalizer.normalize({keys.ACTION: chunks.reshape(-1, shape[-1])})[keys.ACTION].reshape(shape)
+            rest = normalizer.normalize({keys.ACTION: torch.zeros(1, self.config.action_dim)})[keys.ACTION][0]
+        return self.fit_energy_stats(chunks, valid, rest)
 
     # -- the model
     def encode(self, obs: Mapping[str, Any]) -> tuple[dict[str, Tensor | None], Tensor]:
@@ -364,11 +378,3 @@ class RISEPolicy(Policy):
     def pi0_velocities(self, obs_ctx: Mapping[str, Tensor | None]):
         """The experts as RISE writes them: ``(u, tau') -> [M, B, H, A]`` velocities ``u - eps``."""
         return lambda u, tau_pi0: to_pi0_velocity(self.expert_velocities(u, from_pi0_time(tau_pi0), obs_ctx))
-
-
-def instruction_batch(obs: Mapping[str, Any], instruction: str | Sequence[str]) -> dict[str, Any]:
-    """A copy of ``obs`` with its ``task`` replaced (the subtask-advancing runtime's hook)."""
-    out = dict(obs)
-    b = len(out[keys.TASK]) if isinstance(out.get(keys.TASK), list | tuple) else 1
-    out[keys.TASK] = _tasks(instruction, b) if isinstance(instruction, str) else list(instruction)
-    return out
