@@ -21,7 +21,7 @@ Every switch of the paper's ablations (§IV-B, Fig. 3, Table IV) is a field:
 
 Presets:
     ``"cpu"``: 64 px head + both wrist views cut into 4 x 4 patches of 16 px by the
-        two-layer conv embedder (16 tokens per view), width 128, 4 layers, 4 heads
+        two-layer conv embedder (16 tokens per view), width 96, 3 layers, 3 heads
         (head dim 32 -> 4D-RoPE subspaces of 8 channels), H = 8, F = 4, the 16 registers
         of each future wrist frame grouped into ``latent_group`` = 8 consecutive tokens
         per latent token (2 tokens of 8 x 96 numbers per frame and arm: 16 latent tokens
@@ -84,9 +84,9 @@ class LaSTConfig(PolicyConfig):
             "image_size": 64,
             "patch_size": 16,
             "patch_hidden": 64,
-            "dim": 128,
-            "n_layers": 4,
-            "n_heads": 4,
+            "dim": 96,
+            "n_layers": 3,
+            "n_heads": 3,
             "ffn_ratio": 2.0,
             "qk_norm": True,
             "vocab_size": 1024,
@@ -145,9 +145,9 @@ class LaSTConfig(PolicyConfig):
     image_size: int = 64
     patch_size: int = 16
     patch_hidden: int = 64
-    dim: int = 128
-    n_layers: int = 4
-    n_heads: int = 4
+    dim: int = 96
+    n_layers: int = 3
+    n_heads: int = 3
     ffn_ratio: float = 2.0
     qk_norm: bool = True
     vocab_size: int = 1024

@@ -58,7 +58,12 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.flow_dit import action_target, batch_size, fill_padded_actions, obs_history
+from wamlab.models.baselines.flow_dit import (
+    action_target,
+    batch_size,
+    fill_padded_actions,
+    obs_history,
+)
 from wamlab.models.last.config import LaSTConfig
 from wamlab.nn.attention import Attention, branch_decoupled_mask, group_mask
 from wamlab.nn.embed import TimestepEmbedder
@@ -192,7 +197,7 @@ def token_layout(config: LaSTConfig, *, include_latent: bool = True) -> TokenLay
     c = config
     rows: list[tuple[int, int, int, int, int, str]] = []  # group, n, y, x, tau, kind
     n = 0
-    for i in range(c.max_text_len):
+    for _ in range(c.max_text_len):
         rows.append((CONTEXT, n, 0, 0, 0, "text"))
         n += 1
     if c.use_state:
@@ -234,7 +239,7 @@ def _flat_index(config: LaSTConfig, layout: TokenLayout, kinds: set[str]) -> Ten
     """
     full = token_layout(config, include_latent=True)
     out, n, last_key = [], -1, None
-    for kind, (seq, y, x, tau) in zip(full.kinds, full.coords.tolist()):
+    for kind, (seq, _y, _x, _tau) in zip(full.kinds, full.coords.tolist(), strict=True):
         key = ("u", len(out)) if kind in kinds else ("s", seq)
         if key != last_key:
             n += 1
@@ -482,6 +487,10 @@ class LaSTPolicy(Policy):
                 self._warned = True
         z_u = None
         if z0 is not None:
+            # frames past the episode end carry no target: zero them so that what a dataset
+            # repeats there reaches neither the loss (masked below) nor the network input
+            z_valid = self._latent_valid(batch, b, dev)
+            z0 = torch.where(z_valid[..., None], z0, torch.zeros_like(z0))
             eps_z = torch.randn_like(z0)
             z_u = interpolate(z0, eps_z, tau)
         v_a, v_z, _ = self.backbone(ctx, tau, interpolate(a0, eps_a, tau), z_u)
@@ -489,7 +498,7 @@ class LaSTPolicy(Policy):
         metrics = {"action": float(loss_a.detach())}
         loss = loss_a
         if z0 is not None:
-            loss_z = flow_loss(v_z, velocity_target(z0, eps_z), self._latent_valid(batch, b, dev))
+            loss_z = flow_loss(v_z, velocity_target(z0, eps_z), z_valid)
             loss = loss_a + c.lambda_lat * loss_z
             metrics["latent"] = float(loss_z.detach())
         metrics["loss"] = float(loss.detach())
