@@ -83,3 +83,14 @@ def test_compare_numbers_ignores_timings_and_finds_changes(tmp_path):
     (b / "extra.json").write_text("{\"n\": 1}")
     diffs = figures.compare_numbers(a, b)
     assert any("only in" in d and "extra.json.n" in d for d in diffs)
+
+
+def test_save_numbers_writes_non_finite_as_null(tmp_path):
+    import numpy as np
+
+    from wamlab.viz.save import save_numbers
+
+    save_numbers({"a": float("nan"), "b": [1.5, np.float32("inf")], "c": np.int64(3)}, "n", tmp_path)
+    assert json.loads((tmp_path / "n.json").read_text()) == {"a": None, "b": [1.5, None], "c": 3}
+    save_numbers([{"a": float("nan"), "b": 2}], "r", tmp_path)
+    assert (tmp_path / "r.csv").read_text().splitlines() == ["a,b", ",2"]

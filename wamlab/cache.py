@@ -286,15 +286,24 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
     return load_json(path / "result.json")
 
 
-DATA_CODE = ("wamlab.sim", "wamlab.data")
+DATA_CODE = (
+    "wamlab.keys",
+    "wamlab.sim.assets", "wamlab.sim.camera", "wamlab.sim.embodiment", "wamlab.sim.env",
+    "wamlab.sim.experts", "wamlab.sim.human", "wamlab.sim.ik", "wamlab.sim.motion",
+    "wamlab.sim.render", "wamlab.sim.robot", "wamlab.sim.scene", "wamlab.sim.sceneflow",
+    "wamlab.sim.tasks", "wamlab.sim.wbc", "wamlab.sim.world",
+    "wamlab.data.collect", "wamlab.data.features", "wamlab.data.stats", "wamlab.data.writer",
+)
+"""The modules whose source keys a collected dataset: what produces the recorded frames
+(physics, tasks, experts, rendering, motion, scene flow) and writes them. Viewers, benches,
+the reader, windows and normalisation do not change a dataset's bytes and are left out."""
 
 
 def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
                    fresh: bool | None = None) -> Path:
     """A collected dataset for ``cfg`` (a :class:`wamlab.data.collect.CollectConfig`).
 
-    Keyed by all of ``cfg`` (episodes included) and the source of ``wamlab.sim`` and
-    ``wamlab.data``; built with ``wamlab.data.collect.collect`` into the artifact folder
+    Keyed by all of ``cfg`` (episodes included) and the source of :data:`DATA_CODE`; built with ``wamlab.data.collect.collect`` into the artifact folder
     (``<artifact>/data``), which resumes an interrupted collection.
     """
     from wamlab.data.collect import collect

@@ -105,13 +105,31 @@ def _ensure_plotly_js(folder: Path) -> Path:
     return path
 
 
+def _finite_or_null(v: Any) -> Any:
+    """NaN / inf floats become None (JSON null; an empty CSV cell): strict JSON has no NaN."""
+    import math
+
+    if isinstance(v, float) or (getattr(getattr(v, "dtype", None), "kind", "") == "f"
+                                and getattr(v, "ndim", 1) == 0):
+        f = float(v)
+        return f if math.isfinite(f) else None
+    if isinstance(v, Mapping):
+        return {k: _finite_or_null(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite_or_null(x) for x in v]
+    return v
+
+
 def save_numbers(
     data: Mapping[str, Any] | Sequence[Mapping[str, Any]], name: str, figure_dir: str | os.PathLike
 ) -> Path:
-    """Save the numbers behind a figure: a mapping as JSON, a list of rows as CSV (and JSON)."""
+    """Save the numbers behind a figure: a mapping as JSON, a list of rows as CSV (and JSON).
+
+    Non-finite floats are written as null (JSON) / an empty cell (CSV)."""
     _check_name(name)
     out = Path(figure_dir)
     out.mkdir(parents=True, exist_ok=True)
+    data = _finite_or_null(data)
     if isinstance(data, Mapping):
         path = out / f"{name}.json"
         save_json(path, dict(data))

@@ -103,7 +103,7 @@ def _finished_dataset(ccfg) -> Path | None:
 
 
 def collect_sources(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
-                    reuse: bool = True) -> dict[Source, Path]:
+                    reuse: bool = False) -> dict[Source, Path]:
     """Collected dataset folder of every source (``cached_dataset``; with ``reuse``, a
     finished dataset of identical settings from an older sim/data code version is reused)."""
     from wamlab.cache import DATA_CODE, STATS, cached_dataset, fresh_mode, is_cached
