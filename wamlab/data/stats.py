@@ -35,8 +35,6 @@ image quantiles are always exact (summed histograms).
 
 from __future__ import annotations
 
-from wamlab.data.errors import StatsError
-
 import math
 import warnings
 from collections.abc import Iterable, Mapping
@@ -44,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from wamlab.data.errors import StatsError
 from wamlab.data.features import FeatureSpec
 
 __all__ = [

@@ -27,7 +27,6 @@ from __future__ import annotations
 import atexit
 import os
 import select
-import signal
 import subprocess
 import sys
 import time
@@ -112,19 +111,9 @@ class ViewerWarning(RuntimeWarning):
 
 
 def _stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            proc.wait(timeout=timeout_s)
+    from wamlab.viz.process import stop_process_group
+
+    stop_process_group(proc, timeout_s)
     if proc.stdout is not None:
         proc.stdout.close()
 

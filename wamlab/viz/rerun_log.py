@@ -187,31 +187,9 @@ def stop_viewer(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
     The ``rerun`` entry point is a Python wrapper that runs the real viewer binary as a
     child; terminating the wrapper alone would leave the binary listening.
     """
-    import os
-    import signal
+    from wamlab.viz.process import stop_process_group
 
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-    try:
-        proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=timeout_s)
-    # the wrapper is gone; wait for the rest of its group (the viewer binary) to exit too
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            return
-        time.sleep(0.05)
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+    stop_process_group(proc, timeout_s)
 
 
 def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = "") -> int:
