@@ -33,6 +33,9 @@ def test_every_notebook_runs_quick_and_is_deterministic(tmp_path):
     assert cheap, "no notebook is cheap enough for the determinism re-run"
     assert figures.run(quick=True, notebooks_dir=nb_dir, figures_dir=second, seed=0,
                        only=cheap, fresh=True) == 0
+    problems = []
     for name in cheap:
         diffs = figures.compare_numbers(first / "_quick" / name, second / "_quick" / name)
-        assert not diffs, f"{name}: quick run not deterministic:\n" + "\n".join(diffs[:20])
+        if diffs:
+            problems.append(f"{name}: quick run not deterministic:\n  " + "\n  ".join(diffs[:10]))
+    assert not problems, "\n".join(problems)

@@ -282,9 +282,11 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
 
 # ----------------------------------------------------------------------------- determinism
 
-TIMING_KEY = re.compile(r"(wall|time|latency|elapsed|duration|created|_ms$|_s$|per_s|fps|hz$|"
-                        r"^ms$|^s$|speed|throughput|samples_per|steps_per)", re.IGNORECASE)
-"""Names of fields that hold timings; :func:`compare_numbers` ignores them."""
+TIMING_KEY = re.compile(
+    r"(wall|time|timing|latency|elapsed|duration|created|_ms(_|$)|(^|_)ms(_|$)|_s$|^s$|per_s|fps|"
+    r"hz$|speed|throughput|samples_per|steps_per|exponent|efficiency|cache)", re.IGNORECASE)
+"""Names of fields (and files) that hold timings, numbers fitted to timings (scaling
+exponents, efficiency tables) or cache reports; :func:`compare_numbers` ignores them."""
 
 
 def _numbers(folder: Path) -> dict[str, object]:
@@ -301,6 +303,8 @@ def _numbers(folder: Path) -> dict[str, object]:
         elif isinstance(v, list):
             for i, x in enumerate(v):
                 walk(f"{prefix}[{i}]", x)
+        elif isinstance(v, str):  # paths into the run's own folder differ between two runs
+            out[prefix] = v.replace(str(folder.resolve()), "<run>").replace(str(folder), "<run>")
         else:
             out[prefix] = v
 

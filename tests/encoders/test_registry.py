@@ -249,3 +249,22 @@ def test_first_request_inside_inference_mode_still_trains(cache):
     with torch.inference_mode():
         enc = registry.get_encoder("geometry", "test", corpus=_corpus(), progress=False)
     assert not any(p.requires_grad for p in enc.parameters())
+
+
+def test_training_on_a_cache_miss_leaves_the_callers_rng_alone(cache):
+    import random
+
+    import numpy as np
+    import torch
+
+    corpus = _corpus()
+    torch.manual_seed(123)
+    np.random.seed(5)  # noqa: NPY002 - the legacy global stream is the one under test
+    random.seed(7)
+    registry.get_encoder("reconstruction", "test", corpus=corpus, progress=False)  # trains
+    after_miss = (torch.rand(3), np.random.rand(), random.random())  # noqa: NPY002
+    torch.manual_seed(123)
+    np.random.seed(5)  # noqa: NPY002 - the legacy global stream is the one under test
+    random.seed(7)
+    expected = (torch.rand(3), np.random.rand(), random.random())  # noqa: NPY002
+    assert torch.equal(after_miss[0], expected[0]) and after_miss[1:] == expected[1:]

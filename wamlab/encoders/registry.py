@@ -81,6 +81,7 @@ Command line (no ``wamlab`` sub-command needed)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import hashlib
 import io
@@ -519,6 +520,24 @@ def train_encoder(
 # ----------------------------------------------------------------------------- get
 
 
+@contextlib.contextmanager
+def _caller_rng_kept():
+    """Keep the caller's global RNG streams (torch, numpy, random) as they were: training an
+    encoder on a cache miss must not change what the caller draws next (e.g. the initial
+    weights of the model being built), so a run is the same with or without a warm cache."""
+    import random
+
+    import numpy as np
+
+    py_state, np_state = random.getstate(), np.random.get_state()  # noqa: NPY002 - the legacy global stream is what callers use
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            random.setstate(py_state)
+            np.random.set_state(np_state)  # noqa: NPY002
+
+
 ENV_PRESET = "WAMLAB_ENCODER_PRESET"
 """If set (``wamlab figures --quick`` sets it to ``"test"``), requests for the ``"cpu"``
 preset get this preset instead: quick runs and CI then never train the cpu encoders."""
@@ -562,7 +581,7 @@ def get_encoder(
 
     trained = (path / "model.safetensors").is_file()
     if trained and is_stale(path / "model.safetensors"):  # `wamlab figures --fresh`
-        with torch.inference_mode(False), torch.enable_grad():
+        with torch.inference_mode(False), torch.enable_grad(), _caller_rng_kept():
             train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress,
                           resume=False, force=True)
     elif not trained:
@@ -574,9 +593,10 @@ def get_encoder(
             )
         # a first request may come from inside inference code (torch.inference_mode /
         # no_grad): training needs autograd whatever the caller's mode
-        with torch.inference_mode(False), torch.enable_grad():
+        with torch.inference_mode(False), torch.enable_grad(), _caller_rng_kept():
             train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
-    return load_encoder_checkpoint(path, device)
+    with _caller_rng_kept():  # building the module draws initial weights: not from the caller's
+        return load_encoder_checkpoint(path, device)
 
 
 def encoder_info(

@@ -33,7 +33,7 @@ def test_finished_dataset_of_same_settings_is_reused(tmp_path, monkeypatch):
     bad = json.loads(config_json(ccfg))
     bad["episodes"] = 4
     (other / "_artifact.json").write_text(json.dumps({"config": bad}))
-    roots = collect_sources(cfg)
+    roots = collect_sources(cfg, reuse=True)
     assert roots[cfg.sources[0]] == old / "data"
 
 
