@@ -109,3 +109,25 @@ def test_concurrent_requests_build_once(tmp_path):
     assert paths[0] == paths[1]
     from pathlib import Path
     assert len(Path(paths[0], "log").read_text().split()) == 1
+
+
+def test_build_is_independent_of_the_callers_rng_and_leaves_it_alone():
+    import numpy as np
+    import torch
+
+    draws = []
+
+    def build(work):
+        draws.append((torch.rand(2).tolist(), float(np.random.rand())))  # noqa: NPY002
+
+    torch.manual_seed(1)
+    cache.cached("unit/seeded", {"k": 1}, build)
+    after = torch.rand(1)
+    torch.manual_seed(1)
+    assert torch.equal(after, torch.rand(1))  # the caller's stream did not move
+    torch.manual_seed(999)
+    np.random.seed(3)  # noqa: NPY002
+    cache.cached("unit/seeded", {"k": 1}, build, fresh=True)
+    assert draws[0] == draws[1]  # same key -> same draws, whatever the process drew before
+    cache.cached("unit/seeded", {"k": 2}, build)
+    assert draws[2] != draws[0]

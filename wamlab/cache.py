@@ -12,7 +12,9 @@ One home for "build it once, reuse it on the next ``make figures``":
   the persistent folder ``<key>.partial/`` -- a builder that checkpoints into it (e.g.
   ``wamlab.train.train`` with ``out_dir=work_dir``, or ``collect``) resumes after an
   interruption -- then the manifest is written and the folder renamed atomically to
-  ``<key>/`` (a *miss*). Nothing half-built is ever returned. An exclusive file lock
+  ``<key>/`` (a *miss*). Nothing half-built is ever returned. The build runs with the
+  global RNGs seeded from the key (the caller's streams are restored afterwards), so what
+  it produces does not depend on what the process did before. An exclusive file lock
   (``<key>.lock``) makes concurrent processes asking for the same artifact wait for one
   build instead of writing into the same folder.
 * :func:`cached_dataset` -- a collected dataset (``wamlab.data.collect``) for a
@@ -212,6 +214,35 @@ def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
 
 
 @contextlib.contextmanager
+def _seeded_from(key: str):
+    """Run a build with the global RNGs (torch, numpy, random) seeded from the artifact key,
+    and give the caller its own streams back afterwards. A build is then a function of its
+    config and code only -- not of what the process drew before (e.g. which other artifacts a
+    pool worker built first) -- and building on a cache miss does not shift the caller."""
+    import random
+
+    import numpy as np
+
+    seed = int(key, 16) % (2**32)
+    py_state, np_state = random.getstate(), np.random.get_state()  # noqa: NPY002
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is a dependency
+        torch = None
+    ctx = torch.random.fork_rng(devices=[]) if torch is not None else contextlib.nullcontext()
+    with ctx:
+        random.seed(seed)
+        np.random.seed(seed)  # noqa: NPY002 - the legacy global stream is what code draws from
+        if torch is not None:
+            torch.manual_seed(seed)
+        try:
+            yield
+        finally:
+            random.setstate(py_state)
+            np.random.set_state(np_state)  # noqa: NPY002
+
+
+@contextlib.contextmanager
 def _locked(path: Path):
     with open(path, "a") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
@@ -234,7 +265,8 @@ def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, fin
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    result = build(work)
+    with _seeded_from(final.name):
+        result = build(work)
     dt = time.perf_counter() - t0
     meta = {"kind": kind, "key": final.name, "config": json.loads(config_json(config)),
             "code_version": code_version(code), "code": sorted(
