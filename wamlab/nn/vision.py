@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ConvEncoder", "SpatialSoftmax"]
+__all__ = ["ConvEncoder", "SpatialSoftmax", "camera_encoders", "grid_encoder"]
 
 
 def _groups(channels: int) -> int:
@@ -168,6 +168,15 @@ class ConvEncoder(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.head(self.pool(self.feature_map(images)))
+
+
+def grid_encoder(width: int, image_size: int) -> ConvEncoder:
+    """A 3-channel ConvEncoder used only for its feature grid (``tokens()`` / ``feature_map()``):
+    the pooling head is dropped so no parameter sits unused (DDP) or inflates the count."""
+    enc = ConvEncoder(3, width, 1, image_size, pooling="avg")
+    enc.pool = nn.Identity()
+    enc.head = nn.Identity()
+    return enc
 
 
 def camera_encoders(

@@ -56,7 +56,7 @@ from wamlab.nn.attention import key_padding_mask
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_2d
 from wamlab.nn.flow import FlowMatching, flow_loss
 from wamlab.nn.transformer import TransformerBlock
-from wamlab.nn.vision import ConvEncoder
+from wamlab.nn.vision import grid_encoder
 from wamlab.policy import Policy, PolicyConfig, register_policy
 
 __all__ = [
@@ -137,15 +137,6 @@ def _tasks(task: Any, batch: int) -> list[str]:
     return [task] * batch if isinstance(task, str) else list(task)
 
 
-def _token_conv_encoder(width: int, image_size: int) -> ConvEncoder:
-    """A ConvEncoder used only through ``tokens()``: its pooling head is dropped so that
-    no parameter sits unused (DDP) or inflates the parameter count."""
-    enc = ConvEncoder(3, width, 1, image_size, pooling="avg")
-    enc.pool = nn.Identity()
-    enc.head = nn.Identity()
-    return enc
-
-
 class ObservationTokenizer(nn.Module):
     """Observation -> tokens ``[B, N, dim]`` and a key-padding mask ``[B, N]`` (or None).
 
@@ -170,9 +161,9 @@ class ObservationTokenizer(nn.Module):
         self.text_kind = text_encoder
         self.state_proj = nn.Linear(state_dim, dim) if state_dim > 0 else None
         if self.cameras:
-            shared = _token_conv_encoder(vision_width, image_size) if share_vision else None
+            shared = grid_encoder(vision_width, image_size) if share_vision else None
             self.vision = nn.ModuleDict(
-                {c: shared if shared is not None else _token_conv_encoder(vision_width, image_size)
+                {c: shared if shared is not None else grid_encoder(vision_width, image_size)
                  for c in self.cameras})
             first = self.vision[self.cameras[0]]
             proj = nn.Linear(first.feature_dim, dim) if share_vision else None

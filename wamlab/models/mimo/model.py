@@ -48,18 +48,10 @@ from wamlab.models.mimo.ecm import ECMEncoder
 from wamlab.models.mimo.mrf import MRFBlock, TokenMap
 from wamlab.nn.embed import sinusoidal_positions_1d, sinusoidal_positions_2d
 from wamlab.nn.transformer import TransformerBlock
-from wamlab.nn.vision import ConvEncoder, camera_encoders
+from wamlab.nn.vision import camera_encoders, grid_encoder
 from wamlab.policy import Policy, register_policy
 
 __all__ = ["MIMOConfig", "MIMOPolicy"]
-
-
-def _grid_encoder(width: int, image_size: int) -> ConvEncoder:
-    """A ConvEncoder used through ``feature_map()`` only (its pooling head removed)."""
-    enc = ConvEncoder(3, width, 1, image_size, pooling="avg")
-    enc.pool = nn.Identity()
-    enc.head = nn.Identity()
-    return enc
 
 
 @register_policy("mimo")
@@ -81,7 +73,7 @@ class MIMOPolicy(Policy):
         self.split = c.state_split or (c.state_dim,)
         self.state_proj = nn.ModuleList(nn.Linear(s, d) for s in self.split)
         self.latent_proj = nn.Linear(c.latent_dim, d)
-        self.vision = camera_encoders(c.cameras, lambda: _grid_encoder(c.vision_width, c.image_size),
+        self.vision = camera_encoders(c.cameras, lambda: grid_encoder(c.vision_width, c.image_size),
                                       share=c.share_vision)
         grid, feat = 0, 0
         if c.cameras:
