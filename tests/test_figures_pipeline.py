@@ -94,3 +94,38 @@ def test_save_numbers_writes_non_finite_as_null(tmp_path):
     assert json.loads((tmp_path / "n.json").read_text()) == {"a": None, "b": [1.5, None], "c": 3}
     save_numbers([{"a": float("nan"), "b": 2}], "r", tmp_path)
     assert (tmp_path / "r.csv").read_text().splitlines() == ["a,b", ",2"]
+
+
+CACHE_CELL = """import subprocess, sys
+from wamlab import cache
+from wamlab.studies.findings import Claim, holds, report
+# one artifact built in a child process (like a study's pool worker), one in the kernel itself
+child = "from wamlab.cache import cached; cached('test/child', {'a': 1}, lambda w: None)"
+subprocess.run([sys.executable, "-c", child], check=True)
+cache.cached("test/kernel", {"b": 2}, lambda w: None)
+print(cache.report())
+report([Claim("value", 0.25, 0.5, holds(0.25 < 0.5), "Table 9")], FIGURE_DIR)
+"""
+
+
+def test_cache_hits_of_worker_processes_are_counted_and_finding_table_reaches_gallery(tmp_path, monkeypatch):
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("WAMLAB_FRESH_SINCE", raising=False)
+    nb_dir, out = tmp_path / "nb", tmp_path / "fig"
+    nb_dir.mkdir()
+    nbformat.write(_notebook([CACHE_CELL]), nb_dir / "01_c.ipynb")
+
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out) == 0
+    row = json.loads((out / "index.json").read_text())["notebooks"][0]
+    assert row["cache"]["hits"] == 0 and row["cache"]["built"] == 2  # the child's build counted too
+    nb = nbformat.read(out / "01_c" / "01_c.ipynb", as_version=4)
+    printed = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "cache: 0 hit(s), 2 miss(es)" in printed and "test/child/" in printed
+    gallery = (out / "README.md").read_text()
+    assert "| value | 0.25 | 0.5 | Table 9 | agrees |" in gallery
+    assert "| 0 / 2 |" in gallery  # reused / built column of the overview table
+
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out) == 0  # second run: both reused
+    row = json.loads((out / "index.json").read_text())["notebooks"][0]
+    assert row["cache"]["hits"] == 2 and row["cache"]["built"] == 0
+    assert "WAMLAB_CACHE_EVENTS" not in os.environ

@@ -153,13 +153,48 @@ class CacheStats:
 
 STATS = CacheStats()
 
+EVENTS_ENV = "WAMLAB_CACHE_EVENTS"
+"""If set, a file every process (pool workers included) appends its hits and misses to, one
+JSON line each; ``wamlab figures`` sets it per notebook so the notebook's report and the run's
+index count the artifacts its worker processes used too."""
+
+
+def _record(label: str, hit: bool, build_s: float = 0.0) -> None:
+    (STATS.hits if hit else STATS.misses).append(label)
+    STATS.build_s += build_s
+    path = os.environ.get(EVENTS_ENV, "").strip()
+    if path:  # one short O_APPEND write per event: lines from several processes never interleave
+        line = json.dumps({"label": label, "hit": hit, "build_s": round(build_s, 3), "pid": os.getpid()})
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(line + "\n")
+
+
+def collected_stats(path: str | os.PathLike | None = None) -> CacheStats:
+    """The hits and misses recorded in the events file (``$WAMLAB_CACHE_EVENTS`` by default)
+    by every process; this process's :data:`STATS` when no events file is set."""
+    path = path or os.environ.get(EVENTS_ENV, "").strip()
+    if not path:
+        return STATS
+    out = CacheStats()
+    p = Path(path)
+    for line in (p.read_text(encoding="utf-8").splitlines() if p.is_file() else []):
+        try:
+            ev = json.loads(line)
+        except ValueError:  # a line cut by a killed process
+            continue
+        (out.hits if ev.get("hit") else out.misses).append(str(ev.get("label")))
+        out.build_s += float(ev.get("build_s", 0.0))
+    return out
+
 
 def report() -> str:
-    """One line: cache hits and misses of this process, and the time spent building."""
-    return (f"cache: {len(STATS.hits)} hit(s), {len(STATS.misses)} miss(es) "
-            f"(built in {STATS.build_s:.1f} s)"
-            + (f"; hits: {', '.join(STATS.hits)}" if STATS.hits else "")
-            + (f"; built: {', '.join(STATS.misses)}" if STATS.misses else ""))
+    """One line: cache hits and misses (of every process of this notebook when ``wamlab
+    figures`` runs it, else of this process) and the time spent building."""
+    st = collected_stats()
+    return (f"cache: {len(st.hits)} hit(s), {len(st.misses)} miss(es) "
+            f"(built in {st.build_s:.1f} s)"
+            + (f"; hits: {', '.join(st.hits)}" if st.hits else "")
+            + (f"; built: {', '.join(st.misses)}" if st.misses else ""))
 
 
 def _check_kind(kind: str) -> None:
@@ -200,16 +235,15 @@ def cached(kind: str, config: Any, build: Callable[[Path], Any], *,
         return not fresh and m.is_file() and not is_stale(m)
 
     if usable():
-        STATS.hits.append(label)
+        _record(label, True)
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
     with _locked(final.with_name(final.name + ".lock")):
         if usable():  # built by another process meanwhile
-            STATS.hits.append(label)
+            _record(label, True)
             return final
         dt = _build(kind, config, build, code, final, fresh or final.exists())
-    STATS.misses.append(label)
-    STATS.build_s += dt
+    _record(label, False, dt)
     return final
 
 
@@ -350,4 +384,4 @@ def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
 
 __all__ = ["cache_root", "fresh_mode", "fresh_since", "is_stale", "config_json", "code_version", "artifact_key",
            "artifact_path", "is_cached", "cached", "manifest", "cached_json", "cached_dataset",
-           "STATS", "CacheStats", "report", "DATA_CODE", "MANIFEST"]
+           "STATS", "CacheStats", "report", "collected_stats", "EVENTS_ENV", "DATA_CODE", "MANIFEST"]

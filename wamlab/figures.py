@@ -11,8 +11,10 @@ notebook yet — those are reported as missing, never faked.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -42,6 +44,13 @@ class NotebookResult:
     output: str
     error: str | None = None
     files: list[str] = field(default_factory=list)
+    cache: dict[str, float] = field(default_factory=dict)  # hits / built / build_s, all processes
+
+    def cache_line(self) -> str:
+        if not self.cache:
+            return ""
+        return (f"cache {int(self.cache['hits'])} hit(s), {int(self.cache['built'])} built"
+                f" ({self.cache['build_s']:.0f} s building)")
 
 
 def discover(notebooks_dir: Path, only: list[str] | None = None) -> list[Path]:
@@ -77,6 +86,41 @@ def execute_notebook(
     partial = out_dir / f".{path.stem}.partial.ipynb"
     start = time.perf_counter()
     params = {"QUICK": bool(quick), "SEED": int(seed), "FIGURE_DIR": str(out_dir)}
+    with _cache_events() as stats:
+        res = _execute(papermill, path, partial, params, timeout_s, start)
+    res.cache = stats
+    if res.status != "ok":
+        return res
+    os.replace(partial, output)
+    res.output = str(output)
+    res.files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
+    return res
+
+
+@contextlib.contextmanager
+def _cache_events():
+    """Point ``$WAMLAB_CACHE_EVENTS`` at a fresh file while a notebook runs (its kernel and the
+    kernel's worker processes inherit it); yields a dict filled with the totals afterwards."""
+    from wamlab.cache import EVENTS_ENV, collected_stats
+
+    totals: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="wamlab-cache-events-") as tmp:
+        events = Path(tmp) / "events.jsonl"
+        old = os.environ.get(EVENTS_ENV)
+        os.environ[EVENTS_ENV] = str(events)
+        try:
+            yield totals
+        finally:
+            if old is None:
+                os.environ.pop(EVENTS_ENV, None)
+            else:
+                os.environ[EVENTS_ENV] = old
+            st = collected_stats(events)
+            totals.update(hits=len(st.hits), built=len(st.misses), build_s=round(st.build_s, 1))
+
+
+def _execute(papermill, path: Path, partial: Path, params: dict, timeout_s: int | None,
+             start: float) -> NotebookResult:
     try:
         papermill.execute_notebook(
             str(path),
@@ -96,9 +140,7 @@ def execute_notebook(
             path.stem, "failed", time.perf_counter() - start, str(partial),
             error=f"{path}: {where}: {ename}: {str(evalue)[:500]}",
         )
-    os.replace(partial, output)
-    files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
-    return NotebookResult(path.stem, "ok", time.perf_counter() - start, str(output), files=files)
+    return NotebookResult(path.stem, "ok", time.perf_counter() - start, str(partial))
 
 
 def _set_environment(quick: bool, fresh: bool) -> dict[str, str | None]:
@@ -165,7 +207,8 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
         for nb in notebooks:
             print(f"--> {nb.name}")
             res = execute_notebook(nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s)
-            print(f"    {res.status} in {res.wall_s:.1f} s" + (f": {res.error}" if res.error else ""))
+            print(f"    {res.status} in {res.wall_s:.1f} s; {res.cache_line()}"
+                  + (f": {res.error}" if res.error else ""))
             results.append(res)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
@@ -175,7 +218,7 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
             ]
             for fut in futures:
                 res = fut.result()
-                print(f"--> {res.name}: {res.status} in {res.wall_s:.1f} s"
+                print(f"--> {res.name}: {res.status} in {res.wall_s:.1f} s; {res.cache_line()}"
                       + (f": {res.error}" if res.error else ""))
                 results.append(res)
     summary = {
@@ -197,9 +240,9 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
     save_json(index_path, summary)
     if not quick:
         write_gallery(fig_dir)
-    print("\n  notebook                          status   wall")
+    print("\n  notebook                          status   wall       cache")
     for r in results:
-        print(f"  {r.name:<32}  {r.status:<7} {r.wall_s:7.1f} s")
+        print(f"  {r.name:<32}  {r.status:<7} {r.wall_s:7.1f} s  {r.cache_line()}")
     print(f"  {'total':<32}  {'':<7} {time.perf_counter() - t_run:7.1f} s")
     if missing:
         print(f"\nNot yet produced ({len(missing)} expected studies have no notebook yet):")
@@ -230,10 +273,12 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
     ``figures.json``), its closing finding cell (which states the paper's number beside
     ours), its wall time and the command that regenerates it. Built only from files on disk."""
     from wamlab.io import load_json
+    from wamlab.studies.findings import FINDING_MD
 
     fig_dir = Path(fig_dir)
     index = load_json(fig_dir / "index.json") if (fig_dir / "index.json").is_file() else {}
     walls = {r["name"]: r.get("wall_s") for r in index.get("notebooks", [])}
+    caches = {r["name"]: r.get("cache") or {} for r in index.get("notebooks", [])}
     lines = ["# Figures", "",
              "Every file here is written by `wamlab figures` (`make figures`) from data and "
              "models the repository generates; the numbers behind each figure sit beside it as "
@@ -241,11 +286,14 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
              "regenerated by every full run.", ""]
     stems = sorted(p.name for p in fig_dir.iterdir() if p.is_dir() and (p / f"{p.name}.ipynb").is_file())
     missing = [k for k in EXPECTED_STUDIES if k not in stems]
-    lines += ["| notebook | study | wall time of the last run (cached artifacts reused) |", "|---|---|---|"]
+    lines += ["| notebook | study | wall time of the last run | cached artifacts reused / built |",
+              "|---|---|---|---|"]
     for stem in stems:
-        wall = walls.get(stem)
+        wall, c = walls.get(stem), caches.get(stem, {})
+        wall_text = "" if wall is None else f"{wall / 60:.1f} min"
+        cache_text = f"{int(c['hits'])} / {int(c['built'])}" if c else ""
         lines.append(f"| [`{stem}`](#{stem.replace('_', '-')}) | {EXPECTED_STUDIES.get(stem, '')} | "
-                     f"{'' if wall is None else f'{wall / 60:.1f} min'} |")
+                     f"{wall_text} | {cache_text} |")
     lines.append("")
     for stem in stems:
         folder = fig_dir / stem
@@ -267,6 +315,8 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
                 lines += [f"![{cap}]({stem}/{f})", ""]
             links = ", ".join(f"[interactive]({stem}/{f})" for f in htmls)
             lines += [f"*{cap}*" + (f" ({links})" if links else ""), ""]
+        if (folder / FINDING_MD).is_file():  # computed by the notebook from this run's numbers
+            lines += [(folder / FINDING_MD).read_text().strip(), ""]
         if len(cells) > 1:
             finding = "\n".join("> " + ln if ln.strip() else ">" for ln in cells[-1].splitlines())
             lines += ["Finding (the notebook's closing cell):", "", finding, ""]

@@ -1,0 +1,73 @@
+"""wamlab.studies.findings: verdict helpers, table rendering, files written for the gallery."""
+
+import json
+
+import pytest
+
+from wamlab.studies import findings as F
+
+
+def test_ordering_verdicts():
+    paper = ["registers", "pooled", "recon", "semantic"]  # best (lowest error) first
+    assert F.ordering({"registers": 0.2, "pooled": 0.3, "recon": 1.9, "semantic": 2.7}, paper) == F.AGREES
+    assert F.ordering({"registers": 0.2, "pooled": 3.0, "recon": 1.9, "semantic": 2.7}, paper) == F.PARTLY
+    assert F.ordering({"registers": 4.2, "pooled": 4.0, "recon": 4.2, "semantic": 3.8}, paper) == F.DISAGREES
+    # higher is better: success rates
+    assert F.ordering({"a": 0.9, "b": 0.5}, ["a", "b"], lower_is_better=False) == F.AGREES
+    assert F.ordering({"a": 0.1, "b": 0.5}, ["a", "b"], lower_is_better=False) == F.DISAGREES
+    # ties keep the paper's order (all-zero success rates do not "disagree" by accident of sorting)
+    assert F.ordering({"a": 0.0, "b": 0.0}, ["a", "b"], lower_is_better=False) == F.AGREES
+    with pytest.raises(KeyError, match="semantic"):
+        F.ordering({"registers": 1.0}, ["registers", "semantic"])
+
+
+def test_holds_and_reproduced():
+    assert F.holds(True) == F.AGREES and F.holds(False) == F.DISAGREES
+    assert F.holds(True, partly=True) == F.PARTLY
+    assert F.reproduced(0.0, 0.87) == F.DISAGREES
+    assert F.reproduced(0.1, 0.87) == F.PARTLY
+    assert F.reproduced(0.5, 0.87) == F.AGREES  # 0.5 >= half of 0.87
+    assert F.reproduced(0.3, 0.6, floor=0.2) == F.PARTLY  # above the floor, less than half the gain
+    assert F.reproduced(0.19, 0.6, floor=0.2) == F.DISAGREES
+    assert F.reproduced(0.0, 0.0) == F.NOT_COMPARABLE
+
+
+def test_claim_validation_names_the_claim():
+    with pytest.raises(ValueError, match="verdict"):
+        F.Claim("x", 1.0, verdict="maybe")
+    with pytest.raises(ValueError, match="'probe error'.*not finite"):
+        F.Claim("probe error", float("nan"))
+    with pytest.raises(TypeError, match="'sr'"):
+        F.Claim("sr", [0.1])
+    with pytest.raises(ValueError, match="measured value"):
+        F.Claim("sr", None)
+
+
+def test_format_value():
+    assert F.format_value(0.41234, ".2f") == "0.41"
+    assert F.format_value(41.0, ".1f", "%") == "41.0%"
+    assert F.format_value(4.18, ".2f", "cm") == "4.18 cm"
+    assert F.format_value(7) == "7"
+    assert F.format_value("7/15") == "7/15"
+    assert F.format_value(None) == "-"
+
+
+def test_report_writes_table_and_json(tmp_path):
+    claims = [
+        F.Claim("motion / video share | late layers", 0.96, 3.0, F.holds(0.96 > 1.0), "Fig. 5", "x", ".2f"),
+        F.Claim("success", "0/10", "7/15", F.NOT_COMPARABLE, "Table 1"),
+    ]
+    out = F.report(claims, tmp_path / "fig", context={"seeds": 3})
+    md = (tmp_path / "fig" / F.FINDING_MD).read_text()
+    assert getattr(out, "data", out) == md
+    rows = [ln for ln in md.splitlines() if ln.startswith("| ")]
+    assert rows[0] == "| measured | ours | paper | paper source | verdict |"
+    assert rows[1] == "| motion / video share \\| late layers | 0.96 x | 3.00 x | Fig. 5 | disagrees |"
+    assert rows[2] == "| success | 0/10 | 7/15 | Table 1 | not comparable |"
+    assert "seeds: 3" in md
+    data = json.loads((tmp_path / "fig" / F.FINDING_JSON).read_text())
+    assert [F.Claim(**c) for c in data["claims"]] == claims  # exact round trip
+    assert data["context"] == {"seeds": 3}
+    assert not list((tmp_path / "fig").glob("*.tmp*"))  # nothing half-written left behind
+    with pytest.raises(ValueError, match="no claims"):
+        F.report([], tmp_path)

@@ -1,0 +1,154 @@
+"""Measured-versus-paper tables that a study notebook computes from its own numbers.
+
+A study closes with claims: what was measured, our value (computed from the numbers the
+notebook has just produced, never typed in), the paper's value (typed from the paper, with
+the table or figure it comes from) and a verdict on whether the two agree *in the sense the
+paper makes its claim* — a direction, an ordering or a ratio, rarely an absolute value at
+CPU scale. :func:`report` renders the claims as a Markdown table, writes ``finding.md`` and
+``finding.json`` beside the notebook's figures and returns the table for display. The
+gallery (:func:`wamlab.figures.write_gallery`) shows that table above the notebook's written
+finding, so the numbers it prints are always those of the run that produced the figures.
+
+Verdicts are computed too, with the helpers below:
+
+* :func:`holds` — a claim that is a condition on our numbers ("flow error < video error").
+* :func:`ordering` — the paper ranks several items; do ours rank the same way?
+* :func:`reproduced` — a success rate / score the paper reports as clearly above a floor.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from wamlab.io import atomic_write, save_json
+
+AGREES, PARTLY, DISAGREES, NOT_COMPARABLE = "agrees", "partly", "disagrees", "not comparable"
+VERDICTS = (AGREES, PARTLY, DISAGREES, NOT_COMPARABLE)
+FINDING_MD, FINDING_JSON = "finding.md", "finding.json"
+
+Value = float | int | str | None
+
+
+def _check_value(v: Value, what: str, field: str) -> None:
+    if v is None or isinstance(v, str):
+        return
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise TypeError(f"claim {what!r}: {field} must be a number, a string or None, got {type(v).__name__}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"claim {what!r}: {field} is {v} (not finite); report it as a string if it is expected")
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One row of a study's measured-vs-paper table.
+
+    ``ours`` and ``paper`` are numbers (formatted with ``fmt`` and ``unit``) or text
+    (``"0/10"``, ``"lowest at depth"``); ``paper=None`` means the paper gives no number.
+    ``source`` names where the paper's value comes from ("Table III", "Fig. 5").
+    """
+
+    what: str
+    ours: Value
+    paper: Value = None
+    verdict: str = NOT_COMPARABLE
+    source: str = ""
+    unit: str = ""
+    fmt: str = ".3g"
+
+    def __post_init__(self) -> None:
+        if not self.what.strip():
+            raise ValueError("claim needs a description (what)")
+        if self.verdict not in VERDICTS:
+            raise ValueError(f"claim {self.what!r}: verdict must be one of {VERDICTS}, got {self.verdict!r}")
+        _check_value(self.ours, self.what, "ours")
+        _check_value(self.paper, self.what, "paper")
+        if self.ours is None:
+            raise ValueError(f"claim {self.what!r}: ours is None; every claim reports a measured value")
+
+
+def format_value(v: Value, fmt: str = ".3g", unit: str = "") -> str:
+    """``v`` as table text: numbers through ``fmt`` (then ``unit``), text as is, None as '-'."""
+    if v is None:
+        return "-"
+    if isinstance(v, str):
+        return v
+    text = format(v, fmt) if isinstance(v, float) else str(v)
+    if not unit:
+        return text
+    return f"{text}{unit}" if unit == "%" else f"{text} {unit}"
+
+
+def holds(condition: bool, *, partly: bool = False) -> str:
+    """Verdict of a claim that is a condition on our numbers (``partly`` for a mixed result)."""
+    if partly:
+        return PARTLY
+    return AGREES if bool(condition) else DISAGREES
+
+
+def ordering(ours: Mapping[str, float], paper_order: Sequence[str], *, lower_is_better: bool = True) -> str:
+    """Does ranking ``ours`` give ``paper_order`` (best first)? ``agrees`` for the same order,
+    ``partly`` when only the best item matches, else ``disagrees``. Ties rank in paper order."""
+    missing = [k for k in paper_order if k not in ours]
+    if missing:
+        raise KeyError(f"ordering: no measured value for {missing} (have {sorted(ours)})")
+    pos = {k: i for i, k in enumerate(paper_order)}
+    sign = 1.0 if lower_is_better else -1.0
+    ranked = sorted(paper_order, key=lambda k: (sign * float(ours[k]), pos[k]))
+    if ranked == list(paper_order):
+        return AGREES
+    return PARTLY if ranked[0] == paper_order[0] else DISAGREES
+
+
+def reproduced(ours: float, paper: float, *, floor: float = 0.0, fraction: float = 0.5) -> str:
+    """Verdict for a score the paper reports: ``agrees`` when ours reaches ``fraction`` of the
+    paper's gain over ``floor``, ``partly`` when ours is above the floor, else ``disagrees``."""
+    if paper <= floor:
+        return NOT_COMPARABLE
+    if ours - floor >= fraction * (paper - floor):
+        return AGREES
+    return PARTLY if ours > floor else DISAGREES
+
+
+def to_markdown(claims: Sequence[Claim], title: str | None = None) -> str:
+    """The claims as a Markdown table (ours beside the paper's, with the verdict)."""
+    if not claims:
+        raise ValueError("no claims to report")
+    lines = [f"**{title}**", ""] if title else []
+    lines += ["| measured | ours | paper | paper source | verdict |", "|---|---|---|---|---|"]
+    for c in claims:
+        cells = [c.what, format_value(c.ours, c.fmt, c.unit), format_value(c.paper, c.fmt, c.unit),
+                 c.source or "-", c.verdict]
+        lines.append("| " + " | ".join(s.replace("|", "\\|").replace("\n", " ") for s in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def report(claims: Sequence[Claim], figure_dir: str | os.PathLike | None = None, *,
+           title: str = "Measured in this run vs the paper", context: Mapping[str, Any] | None = None) -> Any:
+    """Render ``claims``; with ``figure_dir``, also write ``finding.md`` / ``finding.json`` there
+    (atomically). Returns an IPython Markdown object when IPython is present (so a notebook cell
+    ending in ``report(...)`` shows the table), else the Markdown text. ``context`` (the run's
+    budgets, trial counts) is stored in the JSON and printed under the table."""
+    md = to_markdown(claims, title)
+    if context:
+        md += "\n" + "; ".join(f"{k}: {v}" for k, v in context.items()) + "\n"
+    if figure_dir is not None:
+        out = Path(figure_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        with atomic_write(out / FINDING_MD, "w") as f:
+            f.write(md)
+        save_json(out / FINDING_JSON, {"title": title, "claims": [asdict(c) for c in claims],
+                                       "context": dict(context or {})})
+    try:
+        from IPython.display import Markdown
+    except ImportError:  # pragma: no cover - IPython ships with the dev extras
+        return md
+    return Markdown(md)
+
+
+__all__ = ["Claim", "VERDICTS", "AGREES", "PARTLY", "DISAGREES", "NOT_COMPARABLE", "FINDING_MD",
+           "FINDING_JSON", "format_value", "holds", "ordering", "reproduced", "to_markdown", "report"]
