@@ -129,3 +129,23 @@ def test_cache_hits_of_worker_processes_are_counted_and_finding_table_reaches_ga
     row = json.loads((out / "index.json").read_text())["notebooks"][0]
     assert row["cache"]["hits"] == 2 and row["cache"]["built"] == 0
     assert "WAMLAB_CACHE_EVENTS" not in os.environ
+
+
+def test_compare_figures_cli(tmp_path, capsys):
+    from wamlab.cli import main
+
+    a, b = tmp_path / "a" / "01_x", tmp_path / "b" / "01_x"
+    for d in (a, b):
+        d.mkdir(parents=True)
+        (d / "plot.png").write_bytes(b"same")
+        (d / "latency_ms.png").write_bytes(os.urandom(8))  # a timing plot: ignored
+        (d / "numbers.json").write_text(json.dumps({"sr": 0.5, "wall_s": float(len(str(d)))}))
+    assert main(["compare-figures", str(a.parent), str(b.parent)]) == 0
+    assert "0 number(s) and 0 figure file(s) differ" in capsys.readouterr().out
+    (b / "plot.png").write_bytes(b"other")
+    (b / "numbers.json").write_text(json.dumps({"sr": 0.25, "wall_s": 1.0}))
+    assert main(["compare-figures", str(a.parent), str(b.parent)]) == 1
+    out = capsys.readouterr().out
+    assert "01_x/numbers.json.sr: 0.5 != 0.25" in out and "01_x/plot.png: bytes differ" in out
+    assert main(["compare-figures", str(a.parent), str(tmp_path / "missing")]) == 2
+    assert "is not a folder" in capsys.readouterr().err

@@ -51,6 +51,26 @@ def _cmd_figures(args: argparse.Namespace) -> int:
     )
 
 
+def _cmd_compare_figures(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from wamlab import figures
+    from wamlab.errors import ConfigError
+
+    for d in (args.a, args.b):
+        if not Path(d).is_dir():
+            raise ConfigError(f"compare-figures: {d} is not a folder")
+    numbers = figures.compare_numbers(args.a, args.b, rtol=args.rtol)
+    files = [] if args.numbers_only else figures.compare_files(args.a, args.b)
+    for line in numbers:
+        print(f"number  {line}")
+    for line in files:
+        print(f"file    {line}")
+    print(f"{len(numbers)} number(s) and {len(files)} figure file(s) differ "
+          f"(timing fields and timing plots ignored)")
+    return 1 if numbers or files else 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from wamlab import bench
 
@@ -183,6 +203,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fresh", action="store_true",
                    help="rebuild cached datasets, encoders and checkpoints instead of reusing them")
     p.set_defaults(func=_cmd_figures)
+
+    p = sub.add_parser(
+        "compare-figures",
+        help="compare two figure folders: numbers (timings ignored) and figure bytes",
+        description="Exit 0 when two runs of `wamlab figures` (e.g. figures/ and a copy made "
+        "before a re-run) agree on every number in their JSON/CSV files, timing fields "
+        "ignored, and on the bytes of every PNG/HTML figure that is not a timing plot.",
+    )
+    p.add_argument("a", help="first figures folder")
+    p.add_argument("b", help="second figures folder")
+    p.add_argument("--rtol", type=float, default=0.0, help="relative tolerance for numbers (default exact)")
+    p.add_argument("--numbers-only", action="store_true", help="compare only the JSON/CSV numbers")
+    p.set_defaults(func=_cmd_compare_figures)
 
     from wamlab import bench
 

@@ -390,8 +390,31 @@ def compare_numbers(a: str | os.PathLike, b: str | os.PathLike, *, rtol: float =
     return diffs
 
 
+def compare_files(a: str | os.PathLike, b: str | os.PathLike) -> list[str]:
+    """Figure files (PNG, HTML, Markdown; executed notebooks and numbers files excluded) whose
+    bytes differ between two figure folders, or that only one has. Files whose names mark them
+    as timing plots (:data:`TIMING_KEY`) are left out: they differ on every run."""
+    import hashlib
+
+    def digests(root: Path) -> dict[str, str]:
+        out = {}
+        for p in sorted(root.rglob("*")):
+            rel = p.relative_to(root).as_posix()
+            if (not p.is_file() or p.suffix in (".ipynb", ".json", ".csv") or p.name == "README.md"
+                    or rel.startswith("_quick/") or p.name.startswith(".") or TIMING_KEY.search(p.stem)):
+                continue
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+        return out
+
+    da, db = digests(Path(a)), digests(Path(b))
+    diffs = [f"only in {a}: {k}" for k in sorted(set(da) - set(db))]
+    diffs += [f"only in {b}: {k}" for k in sorted(set(db) - set(da))]
+    diffs += [f"{k}: bytes differ" for k in sorted(set(da) & set(db)) if da[k] != db[k]]
+    return diffs
+
+
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(run())
 
 __all__ = ["EXPECTED_STUDIES", "run", "discover", "missing_studies", "execute_notebook",
-           "write_gallery", "compare_numbers", "TIMING_KEY"]
+           "write_gallery", "compare_numbers", "compare_files", "TIMING_KEY"]
