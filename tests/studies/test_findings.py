@@ -15,8 +15,10 @@ def test_ordering_verdicts():
     # higher is better: success rates
     assert F.ordering({"a": 0.9, "b": 0.5}, ["a", "b"], lower_is_better=False) == F.AGREES
     assert F.ordering({"a": 0.1, "b": 0.5}, ["a", "b"], lower_is_better=False) == F.DISAGREES
-    # ties keep the paper's order (all-zero success rates do not "disagree" by accident of sorting)
-    assert F.ordering({"a": 0.0, "b": 0.0}, ["a", "b"], lower_is_better=False) == F.AGREES
+    # a tie is never agreement; all-equal values (every success rate 0) cannot be ranked at all
+    assert F.ordering({"a": 0.0, "b": 0.0}, ["a", "b"], lower_is_better=False) == F.NOT_COMPARABLE
+    assert F.ordering({"a": 0.5, "b": 0.1, "c": 0.1}, ["a", "b", "c"], lower_is_better=False) == F.PARTLY
+    assert F.ordering({"a": 0.5, "b": 0.5, "c": 0.1}, ["a", "b", "c"], lower_is_better=False) == F.DISAGREES
     with pytest.raises(KeyError, match="semantic"):
         F.ordering({"registers": 1.0}, ["registers", "semantic"])
 

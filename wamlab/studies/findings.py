@@ -91,17 +91,19 @@ def holds(condition: bool, *, partly: bool = False) -> str:
 
 
 def ordering(ours: Mapping[str, float], paper_order: Sequence[str], *, lower_is_better: bool = True) -> str:
-    """Does ranking ``ours`` give ``paper_order`` (best first)? ``agrees`` for the same order,
-    ``partly`` when only the best item matches, else ``disagrees``. Ties rank in paper order."""
+    """Do ``ours`` rank as ``paper_order`` (best first)? ``agrees`` when every item is strictly
+    better than the next, ``partly`` when only the paper's best item is strictly our best,
+    ``not comparable`` when all our values are equal (e.g. every success rate 0), else
+    ``disagrees``. A tie never counts as agreement."""
     missing = [k for k in paper_order if k not in ours]
     if missing:
         raise KeyError(f"ordering: no measured value for {missing} (have {sorted(ours)})")
-    pos = {k: i for i, k in enumerate(paper_order)}
-    sign = 1.0 if lower_is_better else -1.0
-    ranked = sorted(paper_order, key=lambda k: (sign * float(ours[k]), pos[k]))
-    if ranked == list(paper_order):
+    score = [float(ours[k]) * (1.0 if lower_is_better else -1.0) for k in paper_order]
+    if len(set(score)) == 1:
+        return NOT_COMPARABLE
+    if all(a < b for a, b in zip(score, score[1:])):
         return AGREES
-    return PARTLY if ranked[0] == paper_order[0] else DISAGREES
+    return PARTLY if all(score[0] < b for b in score[1:]) else DISAGREES
 
 
 def reproduced(ours: float, paper: float, *, floor: float = 0.0, fraction: float = 0.5) -> str:
