@@ -85,3 +85,13 @@ def test_variants_resolve_to_one_change_each():
     with pytest.raises(ValueError, match="unknown variant"):
         probes._variant("lambda_7")
     assert set(probes.PAPER["table_iii_error_cm"]) >= {"geometry_registers", "semantic"}
+
+
+def test_table_vi_paper_values_land_on_the_matching_condition():
+    from wamlab.studies.probes import OOD_AXES, PAPER, PAPER_OOD_NAME
+
+    assert set(PAPER_OOD_NAME) <= set(OOD_AXES)
+    assert set(PAPER_OOD_NAME.values()) <= set(PAPER["table_vi_sr"])
+    # the paper's "background" OOD scatters distractors; our texture axis has no paper number
+    assert PAPER["table_vi_sr"][PAPER_OOD_NAME["distractors"]] == 70.0
+    assert "background" not in PAPER_OOD_NAME

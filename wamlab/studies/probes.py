@@ -55,6 +55,7 @@ __all__ = [
     "CORE",
     "OOD_AXES",
     "PAPER",
+    "PAPER_OOD_NAME",
     "ProbeStudy",
     "ablation_rows",
     "core_rows",
@@ -105,6 +106,10 @@ OOD_AXES: dict[str, tuple[str, ...]] = {
 "background" OOD scatters distractors (``distractors`` here); wamlab's ``background`` axis
 changes textures and lighting. Position OOD needs placements outside the training range,
 which the sim's ``position`` axis (already on in training) cannot give."""
+
+PAPER_OOD_NAME = {"original": "original", "object": "object", "distractors": "background"}
+"""Our Table VI condition -> the paper's name for it (its "background" OOD is our
+``distractors``; our texture/lighting ``background`` axis has no paper counterpart)."""
 
 PAPER: dict[str, Any] = {
     "table_iii_error_cm": {"geometry_registers": 0.23, "geometry_pooled": 0.29,
@@ -566,7 +571,8 @@ def generalization_rows(study: ProbeStudy, name: str = "geometry_registers",
     for cond, axes in (conditions or OOD_AXES).items():
         s = success(study, name, axes)
         rows.append({"variant": name, "condition": cond, "randomize": "+".join(s["randomize"]),
-                     "sr": s["sr"], "tp": s["tp"], "paper_sr_pct": PAPER["table_vi_sr"].get(cond)})
+                     "sr": s["sr"], "tp": s["tp"],
+                     "paper_sr_pct": PAPER["table_vi_sr"].get(PAPER_OOD_NAME.get(cond, ""))})
     base = next((r["sr"] for r in rows if r["condition"] == "original"), None)
     for r in rows:
         r["drop_pct"] = (100.0 * (base - r["sr"]) / base) if base else float("nan")
