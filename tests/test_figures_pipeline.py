@@ -149,3 +149,26 @@ def test_compare_figures_cli(tmp_path, capsys):
     assert "01_x/numbers.json.sr: 0.5 != 0.25" in out and "01_x/plot.png: bytes differ" in out
     assert main(["compare-figures", str(a.parent), str(tmp_path / "missing")]) == 2
     assert "is not a folder" in capsys.readouterr().err
+
+
+def test_compare_files_skips_timing_plots_and_recordings(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from wamlab.viz.save import save_figure
+
+    for run, t in (("a", [1.0, 2.0]), ("b", [1.5, 2.5])):  # two runs measured different timings
+        d = tmp_path / run / "04_x"
+        fig, ax = plt.subplots()
+        ax.plot(t)
+        save_figure(fig, "encoder_scaling", d, timing=True)
+        fig, ax = plt.subplots()
+        ax.plot([0.0, 1.0])
+        save_figure(fig, "heatmap", d)
+        plt.close("all")
+        (d / "rollout.rrd").write_bytes(os.urandom(16))
+    assert json.loads((tmp_path / "a" / "04_x" / "figures.json").read_text())["encoder_scaling"]["timing"]
+    assert figures.compare_files(tmp_path / "a", tmp_path / "b") == []
+    fig, ax = plt.subplots()
+    ax.plot([1.0, 0.0])
+    save_figure(fig, "heatmap", tmp_path / "b" / "04_x")
+    assert figures.compare_files(tmp_path / "a", tmp_path / "b") == ["04_x/heatmap.png: bytes differ"]

@@ -390,18 +390,40 @@ def compare_numbers(a: str | os.PathLike, b: str | os.PathLike, *, rtol: float =
     return diffs
 
 
+UNCOMPARED_SUFFIXES = (".ipynb", ".json", ".csv", ".rrd")
+"""Files :func:`compare_files` does not compare byte for byte: executed notebooks (outputs
+carry timings), numbers (:func:`compare_numbers` compares them field by field) and Rerun
+recordings (they embed a recording id and wall-clock timestamps)."""
+
+
+def _timing_figures(folder: Path) -> set[str]:
+    """Files of the figures a notebook saved with ``save_figure(..., timing=True)``."""
+    import json
+
+    index = folder / "figures.json"
+    if not index.is_file():
+        return set()
+    entries = json.loads(index.read_text())
+    return {f for e in entries.values() if e.get("timing") for f in e.get("files", [])}
+
+
 def compare_files(a: str | os.PathLike, b: str | os.PathLike) -> list[str]:
-    """Figure files (PNG, HTML, Markdown; executed notebooks and numbers files excluded) whose
-    bytes differ between two figure folders, or that only one has. Files whose names mark them
-    as timing plots (:data:`TIMING_KEY`) are left out: they differ on every run."""
+    """Figure files (PNG, HTML, Markdown) whose bytes differ between two figure folders, or
+    that only one has. Timing plots — saved with ``timing=True`` or named as such
+    (:data:`TIMING_KEY`) — and :data:`UNCOMPARED_SUFFIXES` are left out."""
     import hashlib
 
     def digests(root: Path) -> dict[str, str]:
         out = {}
+        timing: dict[Path, set[str]] = {}
         for p in sorted(root.rglob("*")):
             rel = p.relative_to(root).as_posix()
-            if (not p.is_file() or p.suffix in (".ipynb", ".json", ".csv") or p.name == "README.md"
+            if (not p.is_file() or p.suffix in UNCOMPARED_SUFFIXES or p.name == "README.md"
                     or rel.startswith("_quick/") or p.name.startswith(".") or TIMING_KEY.search(p.stem)):
+                continue
+            if p.parent not in timing:
+                timing[p.parent] = _timing_figures(p.parent)
+            if p.name in timing[p.parent]:
                 continue
             out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
         return out

@@ -40,8 +40,9 @@ def figure_title(fig: Any) -> str:
 FIGURE_INDEX = "figures.json"
 
 
-def _record(out: Path, name: str, files: list[Path], caption: str) -> None:
-    """Add ``name`` to ``<figure_dir>/figures.json`` (files and caption; the gallery reads it)."""
+def _record(out: Path, name: str, files: list[Path], caption: str, timing: bool = False) -> None:
+    """Add ``name`` to ``<figure_dir>/figures.json`` (files, caption and whether it plots timings;
+    the gallery and ``wamlab compare-figures`` read it)."""
     import json
 
     index_path = out / FIGURE_INDEX
@@ -52,16 +53,22 @@ def _record(out: Path, name: str, files: list[Path], caption: str) -> None:
     entry = index.get(name, {"files": []})
     entry["files"] = sorted(set(entry["files"]) | {p.name for p in files})
     entry["caption"] = caption or entry.get("caption", "")
+    if timing:
+        entry["timing"] = True
+    else:
+        entry.pop("timing", None)
     index[name] = entry
     save_json(index_path, dict(sorted(index.items())))
 
 
 def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int = 150,
-                caption: str | None = None) -> list[Path]:
+                caption: str | None = None, timing: bool = False) -> list[Path]:
     """Save a matplotlib figure as PNG, or a plotly figure as HTML (plotly.js shared, offline).
 
     ``caption`` (default: the figure's title) is recorded with the file names in
     ``<figure_dir>/figures.json``, which the README gallery of ``wamlab figures`` reads.
+    ``timing=True`` marks a figure that plots measured wall times: its bytes change on every
+    run, so ``wamlab compare-figures`` does not compare them.
     Plotly HTML gets the div id ``name`` so re-saving the same figure gives the same bytes.
     """
     _check_name(name)
@@ -86,7 +93,7 @@ def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int 
         written.append(path)
     else:
         raise TypeError(f"save_figure({name!r}): expected a matplotlib or plotly figure, got {type(fig)}")
-    _record(out, name, written, figure_title(fig) if caption is None else caption)
+    _record(out, name, written, figure_title(fig) if caption is None else caption, timing)
     return written
 
 
