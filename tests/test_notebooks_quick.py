@@ -1,5 +1,6 @@
 """Every study notebook runs end to end in quick mode (what CI executes), and quick runs are
-deterministic: the same seed gives the same numbers after rebuilding every artifact.
+deterministic: the same seed gives the same numbers, and the same figure bytes, after
+rebuilding every artifact.
 
 This is the CI form of ``wamlab figures --quick`` (issue 11): a failing notebook fails here
 with the notebook and cell named. The determinism re-run (``fresh=True``: datasets, encoders
@@ -28,6 +29,10 @@ def test_every_notebook_runs_quick_and_is_deterministic(tmp_path):
     failed = [r["error"] for r in index["notebooks"] if r["status"] != "ok"]
     assert rc == 0 and not failed, "\n".join(failed)
     assert {r["name"] for r in index["notebooks"]} == {p.stem for p in nb_dir.glob("*.ipynb")}
+    # every study closes with a measured-vs-paper table computed from its own numbers
+    no_table = [r["name"] for r in index["notebooks"]
+                if not (first / "_quick" / r["name"] / "finding.json").is_file()]
+    assert not no_table, f"notebooks without a computed finding table (wamlab.studies.findings): {no_table}"
 
     cheap = [r["name"] for r in index["notebooks"] if r["wall_s"] < DETERMINISM_BUDGET_S]
     assert cheap, "no notebook is cheap enough for the determinism re-run"
@@ -36,6 +41,7 @@ def test_every_notebook_runs_quick_and_is_deterministic(tmp_path):
     problems = []
     for name in cheap:
         diffs = figures.compare_numbers(first / "_quick" / name, second / "_quick" / name)
+        diffs += figures.compare_files(first / "_quick" / name, second / "_quick" / name)
         if diffs:
             problems.append(f"{name}: quick run not deterministic:\n  " + "\n  ".join(diffs[:10]))
     assert not problems, "\n".join(problems)
