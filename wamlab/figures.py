@@ -221,6 +221,9 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
                 print(f"--> {res.name}: {res.status} in {res.wall_s:.1f} s; {res.cache_line()}"
                       + (f": {res.error}" if res.error else ""))
                 results.append(res)
+    for r in results:  # index paths relative to the figures folder: the same on every machine
+        with contextlib.suppress(ValueError):
+            r.output = str(Path(r.output).resolve().relative_to(fig_dir.resolve()))
     summary = {
         "quick": quick,
         "seed": seed,
