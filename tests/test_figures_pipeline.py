@@ -85,6 +85,18 @@ def test_compare_numbers_ignores_timings_and_finds_changes(tmp_path):
     assert any("only in" in d and "extra.json.n" in d for d in diffs)
 
 
+def test_compare_numbers_maps_only_absolute_run_paths(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for run in ("figures", "copy"):
+        d = tmp_path / run / "01_x"
+        d.mkdir(parents=True)
+        (d / "n.json").write_text(json.dumps({"rrd": str(d.resolve() / "x.rrd"),
+                                              "command": "make --out figures/baselines"}))
+    # the run folders' absolute paths are equal up to the folder; a relative "figures/..." in a
+    # string is data, not a path into the run, and must not be rewritten in one run only
+    assert figures.compare_numbers("figures", "copy") == []
+
+
 def test_save_numbers_writes_non_finite_as_null(tmp_path):
     import numpy as np
 

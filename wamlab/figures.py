@@ -356,8 +356,8 @@ def _numbers(folder: Path) -> dict[str, object]:
         elif isinstance(v, list):
             for i, x in enumerate(v):
                 walk(f"{prefix}[{i}]", x)
-        elif isinstance(v, str):  # paths into the run's own folder differ between two runs
-            out[prefix] = v.replace(str(folder.resolve()), "<run>").replace(str(folder), "<run>")
+        elif isinstance(v, str):  # absolute paths into the run's own folder differ between two runs
+            out[prefix] = v.replace(str(folder.resolve()), "<run>")
         else:
             out[prefix] = v
 

@@ -229,6 +229,13 @@ def test_notebook_helpers(robot_ds, tmp_path):
     assert frames.shape == (16, 32, 32, 3) and rgb.shape == (16, 8, 8, 3) and valid.any()
     html = ev.meshcat_html(ds, 0, tmp_path / "m.html", window=0).read_text()
     assert "MeshCat.Viewer" in html and len(html) > 100_000
+    again = ev.meshcat_html(ds, 0, tmp_path / "m2.html", window=0).read_text()
+    assert again == html  # geometry ids are numbered, not clock-based uuid1: same scene, same bytes
+    import uuid
+
+    import meshcat.geometry as mg
+
+    assert mg.uuid is uuid  # the patch is undone
 
 
 def test_served_view_binds_loopback_and_stops_with_its_children(robot_ds):

@@ -19,6 +19,7 @@ the window's first head-camera frame).
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -360,6 +361,26 @@ class _Stop(Exception):
     pass
 
 
+@contextlib.contextmanager
+def deterministic_meshcat_uuids():
+    """meshcat names every geometry and material by ``uuid.uuid1()`` (clock and MAC address),
+    so two exports of the same scene differ byte for byte. Inside this block the ids are
+    version-1-shaped UUIDs numbered from 1 in creation order instead."""
+    import itertools
+    import types
+    import uuid
+
+    import meshcat.geometry as mg
+
+    counter = itertools.count(1)
+    original = mg.uuid
+    mg.uuid = types.SimpleNamespace(uuid1=lambda: uuid.UUID(int=next(counter), version=1))
+    try:
+        yield
+    finally:
+        mg.uuid = original
+
+
 def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None = None) -> Path:
     """A static meshcat page (:class:`wamlab.sim.view.RecordingVisualizer`) of ``episode``
     at the first frame of track window ``window`` (default: the one with the largest flow),
@@ -413,12 +434,13 @@ def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None =
                           f"by {err:.3g} (were the experts changed since it was collected?); the "
                           "scene is the replay's, the tracks are the recording's", stacklevel=2)
         vis_html = RecordingVisualizer()
-        view = MeshcatView(world.model, vis_html)
-        view.update(world.data)
-        ok = vis[t0] & np.isfinite(p[t0]).all(-1) & np.isfinite(p[t1]).all(-1)
-        if ok.any():
-            view.set_points("tracks", p[t0][ok], color=0x2266FF, size=0.012)
-            view.set_arrows("scene_flow", p[t0][ok], p[t1][ok] - p[t0][ok])
+        with deterministic_meshcat_uuids():  # the same episode gives the same page bytes
+            view = MeshcatView(world.model, vis_html)
+            view.update(world.data)
+            ok = vis[t0] & np.isfinite(p[t0]).all(-1) & np.isfinite(p[t1]).all(-1)
+            if ok.any():
+                view.set_points("tracks", p[t0][ok], color=0x2266FF, size=0.012)
+                view.set_arrows("scene_flow", p[t0][ok], p[t1][ok] - p[t0][ok])
     finally:
         world.close()
     out = Path(path)
