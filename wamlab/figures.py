@@ -22,6 +22,7 @@ from pathlib import Path
 
 from wamlab.errors import ConfigError
 from wamlab.io import save_json
+from wamlab.studies.findings import FINDING_MD
 
 # Study notebooks the project is committed to (stem prefix -> what it reproduces).
 EXPECTED_STUDIES: dict[str, str] = {
@@ -276,7 +277,6 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
     ``figures.json``), its closing finding cell (which states the paper's number beside
     ours), its wall time and the command that regenerates it. Built only from files on disk."""
     from wamlab.io import load_json
-    from wamlab.studies.findings import FINDING_MD
 
     fig_dir = Path(fig_dir)
     index = load_json(fig_dir / "index.json") if (fig_dir / "index.json").is_file() else {}
@@ -349,6 +349,8 @@ def _numbers(folder: Path) -> dict[str, object]:
     out: dict[str, object] = {}
 
     def walk(prefix: str, v: object) -> None:
+        if isinstance(v, dict) and v.get("timing") is True:  # e.g. a findings.Claim about wall time
+            return
         if isinstance(v, dict):
             for k, x in v.items():
                 if not TIMING_KEY.search(str(k)):
@@ -395,8 +397,9 @@ def compare_numbers(a: str | os.PathLike, b: str | os.PathLike, *, rtol: float =
 
 UNCOMPARED_SUFFIXES = (".ipynb", ".json", ".csv", ".rrd")
 """Files :func:`compare_files` does not compare byte for byte: executed notebooks (outputs
-carry timings), numbers (:func:`compare_numbers` compares them field by field) and Rerun
-recordings (they embed a recording id and wall-clock timestamps)."""
+carry timings), numbers (:func:`compare_numbers` compares them field by field; a study's
+``finding.md`` is rendered from its ``finding.json``) and Rerun recordings (they embed a
+recording id and wall-clock timestamps)."""
 
 
 def _timing_figures(folder: Path) -> set[str]:
@@ -421,7 +424,7 @@ def compare_files(a: str | os.PathLike, b: str | os.PathLike) -> list[str]:
         timing: dict[Path, set[str]] = {}
         for p in sorted(root.rglob("*")):
             rel = p.relative_to(root).as_posix()
-            if (not p.is_file() or p.suffix in UNCOMPARED_SUFFIXES or p.name == "README.md"
+            if (not p.is_file() or p.suffix in UNCOMPARED_SUFFIXES or p.name in ("README.md", FINDING_MD)
                     or rel.startswith("_quick/") or p.name.startswith(".") or TIMING_KEY.search(p.stem)):
                 continue
             if p.parent not in timing:

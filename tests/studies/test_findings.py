@@ -73,3 +73,18 @@ def test_report_writes_table_and_json(tmp_path):
     assert not list((tmp_path / "fig").glob("*.tmp*"))  # nothing half-written left behind
     with pytest.raises(ValueError, match="no claims"):
         F.report([], tmp_path)
+
+
+def test_timing_claims_are_marked_and_left_out_of_run_comparisons(tmp_path):
+    from wamlab import figures
+
+    for run, ms in (("a", 24.2), ("b", 31.0)):
+        F.report([F.Claim("success", "1/10", "7/15", F.PARTLY),
+                  F.Claim("cached query", ms, "< 10 ms", F.holds(ms < 10), unit="ms", timing=True)],
+                 tmp_path / run / "06_x")
+    md = (tmp_path / "a" / "06_x" / F.FINDING_MD).read_text()
+    assert "| cached query (wall-clock timing; varies from run to run) | 24.2 ms |" in md
+    assert figures.compare_numbers(tmp_path / "a", tmp_path / "b") == []
+    assert figures.compare_files(tmp_path / "a", tmp_path / "b") == []  # finding.md: via its json
+    F.report([F.Claim("success", "2/10", "7/15", F.PARTLY)], tmp_path / "b" / "06_x")
+    assert any("claims[0].ours" in d for d in figures.compare_numbers(tmp_path / "a", tmp_path / "b"))

@@ -50,6 +50,8 @@ class Claim:
     ``ours`` and ``paper`` are numbers (formatted with ``fmt`` and ``unit``) or text
     (``"0/10"``, ``"lowest at depth"``); ``paper=None`` means the paper gives no number.
     ``source`` names where the paper's value comes from ("Table III", "Fig. 5").
+    ``timing=True`` marks a claim about measured wall time: it changes from run to run (and
+    with the machine's load), so ``wamlab compare-figures`` leaves it out and the table says so.
     """
 
     what: str
@@ -59,6 +61,7 @@ class Claim:
     source: str = ""
     unit: str = ""
     fmt: str = ".3g"
+    timing: bool = False
 
     def __post_init__(self) -> None:
         if not self.what.strip():
@@ -123,7 +126,8 @@ def to_markdown(claims: Sequence[Claim], title: str | None = None) -> str:
     lines = [f"**{title}**", ""] if title else []
     lines += ["| measured | ours | paper | paper source | verdict |", "|---|---|---|---|---|"]
     for c in claims:
-        cells = [c.what, format_value(c.ours, c.fmt, c.unit), format_value(c.paper, c.fmt, c.unit),
+        what = c.what + (" (wall-clock timing; varies from run to run)" if c.timing else "")
+        cells = [what, format_value(c.ours, c.fmt, c.unit), format_value(c.paper, c.fmt, c.unit),
                  c.source or "-", c.verdict]
         lines.append("| " + " | ".join(s.replace("|", "\\|").replace("\n", " ") for s in cells) + " |")
     return "\n".join(lines) + "\n"
