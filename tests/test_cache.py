@@ -131,3 +131,30 @@ def test_build_is_independent_of_the_callers_rng_and_leaves_it_alone():
     assert draws[0] == draws[1]  # same key -> same draws, whatever the process drew before
     cache.cached("unit/seeded", {"k": 2}, build)
     assert draws[2] != draws[0]
+
+
+def test_keys_survive_moving_the_cache_root(tmp_path, monkeypatch):
+    from wamlab import cache
+
+    keys = []
+    for root in (tmp_path / "a", tmp_path / "b"):
+        monkeypatch.setenv("WAMLAB_CACHE", str(root))
+        run = root / "artifacts" / "x" / "0123"
+        keys.append(cache.artifact_key("t/eval", {"run": str(run), "dataset": run / "data", "n": 1}))
+        assert cache.CACHE_PLACEHOLDER + "/artifacts/x/0123" in cache.config_json({"run": str(run)})
+    assert keys[0] == keys[1]
+    outside = cache.artifact_key("t/eval", {"run": str(tmp_path / "elsewhere")})
+    assert outside != cache.artifact_key("t/eval", {"run": str(tmp_path / "elsewhere2")})
+
+
+def test_every_study_keys_its_checkpoints_and_rollouts_by_the_shared_code():
+    from wamlab import cache
+    from wamlab.models.flomo import pipeline
+    from wamlab.studies import being, gating, probes, sensitivity
+
+    for name, code in {"flomo": pipeline.CODE, "being": being.CODE, "rise": gating.TRAIN_CODE,
+                       "mimo": sensitivity.TRAIN_CODE, "last": probes.POLICY_CODE}.items():
+        assert set(cache.POLICY_CODE) <= set(code), f"{name} checkpoints ignore edits to shared code"
+    for name, code in {"flomo": pipeline.EVAL_CODE, "being": being.EVAL_CODE, "rise": gating.ROLLOUT_CODE,
+                       "mimo": sensitivity.CELL_CODE}.items():
+        assert set(cache.EVAL_CODE) <= set(code), f"{name} rollouts ignore edits to the sim or harness"

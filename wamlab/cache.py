@@ -80,19 +80,26 @@ def is_stale(path: str | os.PathLike) -> bool:
     return since is not None and Path(path).stat().st_mtime < since
 
 
-def _canonical(obj: Any) -> Any:
+CACHE_PLACEHOLDER = "<cache>"
+"""What a path inside the cache root becomes in a key: artifacts that name other artifacts
+(a run folder, a dataset) keep their keys when ``$WAMLAB_CACHE`` is moved or copied."""
+
+
+def _canonical(obj: Any, root: str = "") -> Any:
     if is_dataclass(obj) and not isinstance(obj, type):
-        return _canonical(asdict(obj))
+        return _canonical(asdict(obj), root)
     if isinstance(obj, Mapping):
-        return {str(k): _canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
+        return {str(k): _canonical(v, root) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):
-        return [_canonical(v) for v in obj]
+        return [_canonical(v, root) for v in obj]
+    if isinstance(obj, (str, Path)) and root and (str(obj) == root or str(obj).startswith(root + os.sep)):
+        return CACHE_PLACEHOLDER + str(obj)[len(root):]
     if isinstance(obj, Path):
         return str(obj)
     if isinstance(obj, float) and obj == int(obj) and abs(obj) < 2**53:
         return obj  # keep floats as floats: 1.0 and 1 are different configs on purpose
     if hasattr(obj, "item") and callable(obj.item):  # numpy / torch scalars
-        return _canonical(obj.item())
+        return _canonical(obj.item(), root)
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
     from wamlab.errors import ConfigError
@@ -101,8 +108,10 @@ def _canonical(obj: Any) -> Any:
 
 
 def config_json(config: Any) -> str:
-    """Canonical JSON of ``config`` (dataclasses, mappings, sequences, scalars)."""
-    return json.dumps(_canonical(config), sort_keys=True, separators=(",", ":"))
+    """Canonical JSON of ``config`` (dataclasses, mappings, sequences, scalars); paths inside
+    the cache root are written relative to it (:data:`CACHE_PLACEHOLDER`)."""
+    root = str(cache_root().resolve())
+    return json.dumps(_canonical(config, root), sort_keys=True, separators=(",", ":"))
 
 
 def _module_files(mod: ModuleType) -> list[Path]:
@@ -352,6 +361,16 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
     return load_json(path / "result.json")
 
 
+POLICY_CODE = ("wamlab.keys", "wamlab.io", "wamlab.nn", "wamlab.policy", "wamlab.train",
+               "wamlab.encoders", "wamlab.data")
+"""Modules every trained policy depends on besides its own model package: batch keys,
+checkpoint I/O, the shared blocks, the policy API and training loop, the frozen image and
+text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
+its model's modules, so an edit to any of them retrains what it can change."""
+
+EVAL_CODE = POLICY_CODE + ("wamlab.evaluate", "wamlab.sim")
+"""What a closed-loop evaluation depends on besides the policy: the harness and the simulator."""
+
 DATA_CODE = (
     "wamlab.keys",
     "wamlab.sim.assets", "wamlab.sim.camera", "wamlab.sim.embodiment", "wamlab.sim.env",
@@ -384,4 +403,5 @@ def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
 
 __all__ = ["cache_root", "fresh_mode", "fresh_since", "is_stale", "config_json", "code_version", "artifact_key",
            "artifact_path", "is_cached", "cached", "manifest", "cached_json", "cached_dataset",
-           "STATS", "CacheStats", "report", "collected_stats", "EVENTS_ENV", "DATA_CODE", "MANIFEST"]
+           "STATS", "CacheStats", "report", "collected_stats", "EVENTS_ENV", "DATA_CODE", "POLICY_CODE",
+           "EVAL_CODE", "CACHE_PLACEHOLDER", "MANIFEST"]

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import STATS, cached, cached_dataset, cached_json
+from wamlab.cache import POLICY_CODE, STATS, cached, cached_dataset, cached_json
 from wamlab.models.being import data as bd
 
 __all__ = [
@@ -59,8 +59,7 @@ __all__ = [
     "train_all",
 ]
 
-CODE = ("wamlab.models.being", "wamlab.models.baselines", "wamlab.nn", "wamlab.policy", "wamlab.train",
-        "wamlab.studies.being")
+CODE = (*POLICY_CODE, "wamlab.models.being", "wamlab.models.baselines", "wamlab.studies.being")
 EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
 
 PAPER_TABLE1 = {  # Being-M0.7 Table 1 (real Unitree G1; successes / trials)

@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.cache import POLICY_CODE
 
 __all__ = [
     "HORIZONS",
@@ -262,8 +263,8 @@ def _train_config(cfg: GatingConfig):
 
 
 # modules whose source keys the cached checkpoints / rollouts (docs-only modules left out)
-TRAIN_CODE = ("wamlab.models.rise.model", "wamlab.models.rise.losses", "wamlab.models.rise.config",
-              "wamlab.models.baselines.flow_dit", "wamlab.nn", "wamlab.train", "wamlab.data", "wamlab.sim")
+TRAIN_CODE = (*POLICY_CODE, "wamlab.models.rise.model", "wamlab.models.rise.losses", "wamlab.models.rise.config",
+              "wamlab.models.baselines.flow_dit", "wamlab.sim")
 ROLLOUT_CODE = TRAIN_CODE + ("wamlab.models.rise.transitions", "wamlab.evaluate")
 
 

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from wamlab import keys
+from wamlab import cache, keys
 
 __all__ = [
     "ABLATIONS",
@@ -73,8 +73,8 @@ __all__ = [
     "train_variant",
 ]
 
-POLICY_CODE = ("wamlab.models.last.model", "wamlab.models.last.config", "wamlab.models.last.targets",
-               "wamlab.train")
+POLICY_CODE = (*cache.POLICY_CODE, "wamlab.models.last.model", "wamlab.models.last.config",
+               "wamlab.models.last.targets")
 """Modules whose source keys the cached policies (editing the bench or this study does not retrain)."""
 
 CORE = ("geometry_registers", "geometry_pooled", "reconstruction", "semantic", "none")
@@ -500,7 +500,7 @@ def success(study: ProbeStudy, name: str, extra_axes: Sequence[str] = ()) -> dic
         return {"sr": res.success_rate, "tp": res.task_progress, "mean_steps": res.mean_steps,
                 "latency_ms": res.latency_ms, "episodes": res.n, "randomize": list(axes)}
 
-    return cached_json("last/eval", cfg, compute, code=["wamlab.evaluate"])
+    return cached_json("last/eval", cfg, compute, code=(*POLICY_CODE, "wamlab.evaluate", "wamlab.sim"))
 
 
 # ----------------------------------------------------------------------------------

@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+from wamlab.cache import POLICY_CODE
+
 __all__ = [
     "ALPHAS",
     "EVAL_SEED",
@@ -67,8 +69,7 @@ EVAL_SEED = 100_000  # evaluation seeds start here; demonstrations use 0 .. epis
 PAPER_FIG7 = {"best_success_rate": 0.64, "best_alpha": 0.4, "best_k": 6, "trials_per_cell": 50,
               "task": "BoxStowing"}
 
-TRAIN_CODE = ("wamlab.models.mimo", "wamlab.models.baselines", "wamlab.train", "wamlab.policy", "wamlab.nn",
-              "wamlab.data")
+TRAIN_CODE = (*POLICY_CODE, "wamlab.models.mimo", "wamlab.models.baselines")
 CELL_CODE = TRAIN_CODE + ("wamlab.evaluate", "wamlab.sim", "wamlab.studies.sensitivity")
 
 

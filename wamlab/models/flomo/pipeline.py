@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.cache import POLICY_CODE
 from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.data import (
     LatentWindows,
@@ -46,8 +47,10 @@ __all__ = ["APPEARANCE", "DataConfig", "Source", "action_normalizer", "collect_s
 APPEARANCE = ("position", "object", "background", "camera")
 """Randomisation of the studies' data: textures, lighting and colours vary like real video."""
 
-CODE = ("wamlab.models.flomo",)
-LATENT_CODE = ("wamlab.models.flomo.config", "wamlab.models.flomo.data", "wamlab.models.flomo.tokenize")
+CODE = (*POLICY_CODE, "wamlab.models.flomo")
+LATENT_CODE = ("wamlab.models.flomo.config", "wamlab.models.flomo.data", "wamlab.models.flomo.tokenize",
+               "wamlab.encoders", "wamlab.data")
+EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
 """Latent windows depend on these modules only (model / training edits keep them cached)."""
 
 

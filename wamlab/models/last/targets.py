@@ -161,7 +161,7 @@ def cached_latents(dataset_root: str | Path, kind: str, cameras: Sequence[str] =
         shape = np.load(path, mmap_mode="r").shape
         return {"shape": list(shape)}
 
-    return cached("last/latents", config, build, code=["wamlab.models.last.targets"]) / "latents.npy"
+    return cached("last/latents", config, build, code=["wamlab.models.last.targets", "wamlab.encoders", "wamlab.data"]) / "latents.npy"
 
 
 class LatentTable:
