@@ -184,3 +184,20 @@ def test_compare_files_skips_timing_plots_and_recordings(tmp_path):
     ax.plot([1.0, 0.0])
     save_figure(fig, "heatmap", tmp_path / "b" / "04_x")
     assert figures.compare_files(tmp_path / "a", tmp_path / "b") == ["04_x/heatmap.png: bytes differ"]
+
+
+def test_executed_notebooks_carry_no_random_ids_or_addresses(tmp_path):
+    nb_dir, out = tmp_path / "nb", tmp_path / "fig"
+    nb_dir.mkdir()
+    nbformat.write(_notebook(["object()"]), nb_dir / "01_d.ipynb")
+    copies = []
+    for run in ("a", "b"):
+        assert figures.run(notebooks_dir=nb_dir, figures_dir=out / run) == 0
+        copies.append(nbformat.read(out / run / "01_d" / "01_d.ipynb", as_version=4))
+    for nb in copies:
+        injected = [c for c in nb.cells if "injected-parameters" in c.metadata.get("tags", [])]
+        assert [c.id for c in injected] == ["injected-parameters"]
+        shown = [o["data"]["text/plain"] for c in nb.cells if c.cell_type == "code"
+                 for o in c.get("outputs", []) if "data" in o]
+        assert shown == ["<object at 0x...>"]
+    assert [c.id for c in copies[0].cells] == [c.id for c in copies[1].cells]

@@ -202,8 +202,8 @@ def report() -> str:
     st = collected_stats()
     return (f"cache: {len(st.hits)} hit(s), {len(st.misses)} miss(es) "
             f"(built in {st.build_s:.1f} s)"
-            + (f"; hits: {', '.join(st.hits)}" if st.hits else "")
-            + (f"; built: {', '.join(st.misses)}" if st.misses else ""))
+            + (f"; hits: {', '.join(sorted(st.hits))}" if st.hits else "")  # sorted: worker
+            + (f"; built: {', '.join(sorted(st.misses))}" if st.misses else ""))  # order varies
 
 
 def _check_kind(kind: str) -> None:

@@ -92,10 +92,30 @@ def execute_notebook(
     res.cache = stats
     if res.status != "ok":
         return res
+    _stabilise(partial)
     os.replace(partial, output)
     res.output = str(output)
     res.files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
     return res
+
+
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+>")
+
+
+def _stabilise(nb_path: Path) -> None:
+    """Make an executed notebook depend only on what it computed: papermill gives the injected
+    parameters cell a random id, and reprs print object addresses (`<IFrame at 0x7f...>`)."""
+    import nbformat
+
+    nb = nbformat.read(str(nb_path), as_version=4)
+    for cell in nb.cells:
+        if "injected-parameters" in cell.get("metadata", {}).get("tags", []):
+            cell["id"] = "injected-parameters"
+        for out in cell.get("outputs", []):
+            text = out.get("data", {}).get("text/plain")
+            if isinstance(text, str):
+                out["data"]["text/plain"] = _ADDRESS.sub(" at 0x...>", text)
+    nbformat.write(nb, str(nb_path))
 
 
 @contextlib.contextmanager
