@@ -48,10 +48,12 @@ APPEARANCE = ("position", "object", "background", "camera")
 """Randomisation of the studies' data: textures, lighting and colours vary like real video."""
 
 CODE = (*POLICY_CODE, "wamlab.models.flomo")
+"""Modules whose source keys the trained FLOMO policies."""
 LATENT_CODE = ("wamlab.models.flomo.config", "wamlab.models.flomo.data", "wamlab.models.flomo.tokenize",
                "wamlab.encoders", "wamlab.data")
-EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
 """Latent windows depend on these modules only (model / training edits keep them cached)."""
+EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
+"""Closed-loop cells also depend on the harness and the simulator."""
 
 
 @dataclasses.dataclass(frozen=True)
