@@ -58,6 +58,7 @@ __all__ = [
     "Policy",
     "PolicyConfig",
     "TemporalEnsembler",
+    "augment_state",
     "make_config",
     "make_policy",
     "offline_temporal_ensemble",
@@ -109,6 +110,11 @@ class PolicyConfig:
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ``"cuda:1"``...
         temporal_ensemble_m: ``None`` (action queue) or the attenuation ``m`` of
             temporal ensembling (MIMO Alg. 2, ACT); needs ``n_action_steps == 1``.
+        state_dropout: training only: the probability that a sample's whole
+            ``observation.state`` (every frame of its history) is replaced by zeros, the
+            middle of the normalised range (see :func:`augment_state`).
+        state_noise: training only: the standard deviation of Gaussian noise added to the
+            normalised ``observation.state``.
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
@@ -122,6 +128,8 @@ class PolicyConfig:
     cameras: tuple[str, ...] = ("head",)
     device: str = "auto"
     temporal_ensemble_m: float | None = None
+    state_dropout: float = 0.0
+    state_noise: float = 0.0
 
     def __post_init__(self) -> None:
         # JSON gives lists where the dataclass wants tuples
@@ -166,6 +174,8 @@ class PolicyConfig:
             resolve_device(self.device)
         except (RuntimeError, TypeError) as exc:
             raise ConfigError(f"{self._where('device')} is not a device: {self.device!r} ({exc})") from None
+        self._check_float("state_dropout", minimum=0.0, maximum=1.0)
+        self._check_float("state_noise", minimum=0.0)
         if self.temporal_ensemble_m is not None:
             m = self.temporal_ensemble_m
             if isinstance(m, bool) or not isinstance(m, int | float) or not math.isfinite(m):
@@ -360,6 +370,54 @@ def offline_temporal_ensemble(chunks: Sequence[Tensor] | Tensor, m: float) -> Te
 
 
 # ----------------------------------------------------------------------------------
+# proprioception augmentation (training only)
+
+
+def augment_state(batch: Mapping[str, Any], *, dropout: float, noise: float,
+                  generator: torch.Generator | None = None) -> Mapping[str, Any]:
+    """``batch`` with its normalised ``observation.state`` dropped out and / or noised.
+
+    Why: the robot's state holds the previous action almost verbatim (joint positions
+    track the previous joint targets; the base velocity is the integrated locomotion
+    command; ``hand_command`` is the last hand action). A head that sees it can fit the
+    demos by copying it and ignore the cameras, then never starts the motions the images
+    call for (the copycat / causal-confusion failure of imitation learning; Wen et al.
+    2020, de Haan et al. 2019). Dropping the state for a random subset of the training
+    samples, or blurring it with noise, forces the images to carry the decision.
+
+    Each sample's state (all frames of a ``[B, T, S]`` history alike) is replaced by zeros
+    with probability ``dropout``; then ``N(0, noise**2)`` is added to every entry. Draws
+    come from ``generator`` (default: the global torch RNG, which the training loop seeds
+    and checkpoints, so a resumed run draws the same masks). A batch without a float
+    state is returned unchanged; otherwise a shallow copy with the new state.
+    """
+    state = batch.get(keys.OBS_STATE) if isinstance(batch, Mapping) else None
+    if (dropout <= 0 and noise <= 0) or not isinstance(state, Tensor) or not state.is_floating_point():
+        return batch
+    out = dict(batch)
+    if dropout > 0:
+        keep = torch.rand(state.shape[0], generator=generator, device="cpu") >= dropout
+        keep = keep.to(device=state.device, dtype=state.dtype).view(-1, *([1] * (state.ndim - 1)))
+        state = state * keep
+    if noise > 0:
+        eps = torch.randn(state.shape, generator=generator, device="cpu", dtype=state.dtype)
+        state = state + noise * eps.to(state.device)
+    out[keys.OBS_STATE] = state
+    return out
+
+
+def _state_augmentation_hook(module: nn.Module, args: tuple[Any, ...]) -> tuple[Any, ...] | None:
+    """Forward pre-hook of every :class:`Policy`: :func:`augment_state` on the training
+    batch (``forward`` only, in training mode; inference never sees it)."""
+    config = getattr(module, "config", None)
+    if not module.training or not args or config is None:
+        return None
+    if not (config.state_dropout > 0 or config.state_noise > 0):
+        return None
+    return (augment_state(args[0], dropout=config.state_dropout, noise=config.state_noise), *args[1:])
+
+
+# ----------------------------------------------------------------------------------
 # policy base
 
 
@@ -401,6 +459,7 @@ class Policy(nn.Module):
             if config.temporal_ensemble_m is not None
             else None
         )
+        self.register_forward_pre_hook(_state_augmentation_hook)
 
     # -- batch contract
     def input_keys(self) -> list[str]:
