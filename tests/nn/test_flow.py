@@ -330,3 +330,21 @@ def test_functions_stay_on_the_input_device():
     assert clean_estimate(x_tau, tau, target).device.type == "meta"
     assert euler_sample(lambda x, t: x, eps, 2, shift=3.0).device.type == "meta"
     assert sample_time(3, schedule="beta", alpha=2.0, beta=2.0, device="meta").device.type == "meta"
+
+
+def test_noise_scale_scales_the_prior_and_zero_is_deterministic():
+    from wamlab.nn.flow import FlowMatching, euler_sample
+
+    def fn(x, t):
+        return x * 0.5 + t.view(-1, 1)
+
+    unit, half, zero = (FlowMatching(num_steps=3, noise_scale=s) for s in (1.0, 0.5, 0.0))
+    eps = unit.prior((4, 2), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(half.prior((4, 2), generator=torch.Generator().manual_seed(0)), eps * 0.5)
+    a = zero.sample(fn, (4, 2), generator=torch.Generator().manual_seed(1))
+    b = zero.sample(fn, (4, 2), generator=torch.Generator().manual_seed(2))
+    assert torch.equal(a, b) and torch.equal(a, euler_sample(fn, torch.zeros(4, 2), 3))
+    given = torch.ones(4, 2)  # explicit noise is used exactly as given, whatever the scale
+    assert torch.equal(zero.sample(fn, (4, 2), noise=given), euler_sample(fn, given, 3))
+    with pytest.raises(ValueError, match="noise_scale"):
+        FlowMatching(noise_scale=-1.0)

@@ -444,6 +444,11 @@ class FlowMatching:
         s: scale of the pi0 mapping, ``tau = (1 - s) + s * xi``.
         num_steps: Euler steps at inference.
         shift: timestep shift of the inference grid.
+        noise_scale: inference only: the start of the ODE is ``x(tau = 1) = noise_scale *
+            eps``, ``eps ~ N(0, I)`` (:meth:`prior`). 1 samples the learned distribution;
+            0 integrates from the prior's mean, a deterministic map from observation to
+            chunk (the choice ACT makes for its CVAE latent at test time). Training is
+            unaffected: :meth:`noisy` always draws unit noise.
     """
 
     schedule: str = "uniform"
@@ -452,6 +457,7 @@ class FlowMatching:
     s: float = 0.999
     num_steps: int = 10
     shift: float = 1.0
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
@@ -468,6 +474,25 @@ class FlowMatching:
             or self.num_steps < 1
         ):
             raise ValueError(f"num_steps must be a positive int, got {self.num_steps!r}")
+        if not (isinstance(self.noise_scale, int | float) and not isinstance(self.noise_scale, bool)
+                and math.isfinite(self.noise_scale) and self.noise_scale >= 0):
+            raise ValueError(f"noise_scale must be a finite number >= 0, got {self.noise_scale!r}")
+
+    def prior(
+        self,
+        shape: tuple[int, ...] | torch.Size,
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """The start of sampling, ``noise_scale * eps`` with ``eps ~ N(0, I)`` of ``shape``.
+
+        ``eps`` is drawn even when ``noise_scale`` is 0, so the generator advances alike
+        for every scale."""
+        eps = torch.randn(tuple(shape), device=device, dtype=dtype or torch.get_default_dtype(),
+                          generator=generator)
+        return eps if self.noise_scale == 1 else eps * self.noise_scale
 
     def sample_time(
         self,
@@ -522,15 +547,10 @@ class FlowMatching:
         callback: Callback | None = None,
         return_trajectory: bool = False,
     ) -> Tensor | tuple[Tensor, list[Tensor]]:
-        """Draw ``noise ~ N(0, I)`` of ``shape`` (or use ``noise``) and run
-        :func:`euler_sample` with this config's ``num_steps`` and ``shift``."""
+        """Start from :meth:`prior` of ``shape`` (or from ``noise`` exactly as given) and
+        run :func:`euler_sample` with this config's ``num_steps`` and ``shift``."""
         if noise is None:
-            noise = torch.randn(
-                tuple(shape),
-                device=device,
-                dtype=dtype or torch.get_default_dtype(),
-                generator=generator,
-            )
+            noise = self.prior(shape, device=device, dtype=dtype, generator=generator)
         elif tuple(noise.shape) != tuple(shape):
             raise ValueError(f"noise shape {tuple(noise.shape)} must equal shape {tuple(shape)}")
         return euler_sample(
