@@ -41,11 +41,11 @@ def _one_thread():
 class Windows(torch.utils.data.Dataset):
     """Synthetic WindowDataset-like samples; the action chunk is a function of the state."""
 
-    def __init__(self, n=44, drop=(), crash_after=None):
-        g = torch.Generator().manual_seed(7)
+    def __init__(self, n=44, drop=(), crash_after=None, seed=7):
+        g = torch.Generator().manual_seed(seed)
         self.state = torch.randn(n, S, generator=g)
         self.img = torch.rand(n, 3, IMG, IMG, generator=g)
-        mix = torch.randn(S, H * A, generator=g)
+        mix = torch.randn(S, H * A, generator=torch.Generator().manual_seed(11))  # the same task for every seed
         self.action = (self.state @ mix).view(n, H, A).tanh()
         self.drop, self.crash_after, self.calls = set(drop), crash_after, 0
 
@@ -245,6 +245,204 @@ def test_missing_batch_key_is_named():
         train(_bc(), Windows(n=4), _cfg(steps=2))
 
 
+# ---------------------------------------------------------------------------- validation, plateau, best checkpoint
+
+
+def _val_cfg(out, **kw):
+    base = dict(steps=400, lr=3e-3, schedule="constant", eval_every=5, patience=3, log_every=5)
+    base.update(kw)
+    return _cfg(out, **base)
+
+
+def _reference_stop(curve_vals, patience, min_delta):
+    """Index of the evaluation at which the plateau rule stops (None: never), replayed naively."""
+    ref, since = None, 0
+    for i, v in enumerate(curve_vals):
+        if ref is None or v < ref * (1 - min_delta):  # positive losses here
+            ref, since = v, 0
+        else:
+            since += 1
+        if since >= patience:
+            return i
+    return None
+
+
+def _reference_val_loss(policy, val, batch_size, max_batches, seed):
+    """The held-out loss by hand: eval mode, no grad, every RNG seeded as documented."""
+    import random
+
+    import numpy as np
+
+    from wamlab.train import _VAL_SEED_TAG, mix_seed
+
+    s = mix_seed(seed, _VAL_SEED_TAG)
+    random.seed(s)
+    np.random.seed(s % 2**32)  # noqa: NPY002 - the global NumPy RNG, as train() seeds it
+    torch.manual_seed(s)
+    policy.eval()
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for b in range(max_batches):
+            idx = list(range(b * batch_size, min((b + 1) * batch_size, len(val))))
+            if not idx:
+                break
+            batch = torch.utils.data.default_collate([val[i] for i in idx])
+            total += float(policy(batch)[0]) * len(idx)
+            count += len(idx)
+    return total / count
+
+
+def test_plateau_stop_keeps_the_best_checkpoint(tmp_path):
+    from wamlab.evaluate import load_for_eval
+    from wamlab.train import best_checkpoint
+
+    val = Windows(n=24, seed=8)
+    cfg = _val_cfg(tmp_path, save_every=5)  # a step checkpoint at every evaluation, to compare with
+    res = train(_bc(), Windows(), cfg, val_dataset=val)
+    vals = [e["val_loss"] for e in res.curve]
+    assert res.stop_reason == "plateau" and res.converged is True and res.step < cfg.steps
+    assert [e["step"] for e in res.curve] == list(range(5, res.step + 1, 5))
+    assert _reference_stop(vals, cfg.patience, cfg.min_delta) == len(vals) - 1  # stopped at the first chance
+    i_best = min(range(len(vals)), key=vals.__getitem__)
+    assert res.best_step == res.curve[i_best]["step"] < res.step and res.best_val_loss == vals[i_best]
+    # the best checkpoint holds exactly the weights of that step; loading the run gives them
+    best = best_checkpoint(tmp_path)
+    assert best == res.best_checkpoint == tmp_path / "checkpoints" / f"best_{res.best_step:08d}"
+    assert [p.name for p in (tmp_path / "checkpoints").iterdir() if p.name.startswith("best_")] == [best.name]
+    step_w = _weights(tmp_path / "checkpoints" / f"step_{res.best_step:08d}")
+    assert _same(_weights(best), step_w) and not _same(_weights(res.checkpoint), step_w)
+    policy, _ = load_policy(tmp_path)
+    assert _same(policy.state_dict(), step_w)
+    newest, _ = load_policy(tmp_path, best=False)
+    assert _same(newest.state_dict(), _weights(res.checkpoint))
+    assert load_for_eval(tmp_path, normalizer="identity", device="cpu")[2] == best
+    # each recorded value is the held-out loss of that step's weights, computed by hand
+    ref = _bc()
+    ref.load_state_dict(step_w)
+    assert _reference_val_loss(ref, val, cfg.batch_size, cfg.val_batches, cfg.seed) == pytest.approx(
+        res.best_val_loss, rel=1e-6)
+    # the learning curve in the metric log and the summary file
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    logged = [(r["step"], r["train_loss"], r["val_loss"]) for r in rows if "val_loss" in r]
+    assert logged == [(e["step"], e["train_loss"], e["val_loss"]) for e in res.curve]
+    assert "val_loss" in (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    summary = json.loads((tmp_path / "training_summary.json").read_text())
+    assert summary == json.loads(json.dumps(res.summary_dict()))
+    assert summary["stop_step"] == res.step and summary["max_steps"] == 400 and summary["stop_reason"] == "plateau"
+    assert "stopped on a plateau" in res.summary() and f"at step {res.best_step}" in res.summary()
+    # the run is complete: calling it again trains nothing and reports the same
+    again = train(_bc(), Windows(), cfg, val_dataset=val)
+    assert again.step == again.start_step == res.step and again.stop_reason == "plateau"
+    assert again.curve == res.curve and again.best_step == res.best_step
+
+
+def test_a_run_still_improving_at_the_cap_is_not_converged(tmp_path):
+    res = train(_bc(), Windows(), _val_cfg(tmp_path / "v", steps=12, eval_every=4, lr=1e-2),
+                val_dataset=Windows(n=24, seed=8))
+    assert [e["step"] for e in res.curve] == [4, 8, 12]
+    vals = [e["val_loss"] for e in res.curve]
+    assert vals[2] < vals[1] < vals[0]  # still improving
+    assert (res.stop_reason, res.converged, res.best_step) == ("max_steps", False, 12)
+    assert "not converged" in res.summary()
+    assert json.loads((tmp_path / "v" / "training_summary.json").read_text())["converged"] is False
+    # steps not a multiple of eval_every: the last step is evaluated too
+    odd = train(_bc(), Windows(), _val_cfg(None, steps=10, eval_every=4), val_dataset=Windows(n=24, seed=8))
+    assert [e["step"] for e in odd.curve] == [4, 8, 10]
+    # without validation: no verdict, no best checkpoint, the summary says so
+    plain = train(_bc(), Windows(), _cfg(tmp_path / "p", steps=4))
+    assert (plain.stop_reason, plain.converged, plain.best_step, plain.curve) == ("max_steps", None, None, [])
+    assert "no validation" in plain.summary()
+    summary = json.loads((tmp_path / "p" / "training_summary.json").read_text())
+    assert summary["converged"] is None and summary["best_step"] is None
+    assert not any(p.name.startswith("best_") for p in (tmp_path / "p" / "checkpoints").iterdir())
+    policy, _ = load_policy(tmp_path / "p")  # no best checkpoint: the newest
+    assert _same(policy.state_dict(), _weights(plain.checkpoint))
+
+
+def test_resume_with_validation_is_bit_for_bit(tmp_path):
+    val = Windows(n=24, seed=8)
+    cfg = dict(lr=2e-2, save_every=20, ema_decay=0.9)
+    straight = train(_bc(dropout=0.2), Windows(), _val_cfg(tmp_path / "a", **cfg), val_dataset=val)
+    assert straight.stop_reason == "plateau" and 60 < straight.step < 400
+    stop = straight.step
+    # crash during the step after the last evaluation before the stop (best checkpoints of steps
+    # after the newest step checkpoint may exist then), resume for 7 steps (mid evaluation window)
+    crash = stop - 4
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(_bc(dropout=0.2), Windows(crash_after=(crash - 1) * 8 + 3), _val_cfg(tmp_path / "b", **cfg),
+              val_dataset=val)
+    resumed_at = latest_checkpoint(tmp_path / "b").name
+    bests = [int(p.name[5:]) for p in (tmp_path / "b" / "checkpoints").iterdir() if p.name.startswith("best_")]
+    assert max(bests) > int(resumed_at[5:])  # a best written after the newest step checkpoint: replayed
+    part = train(_bc(seed=99, dropout=0.2), Windows(), _val_cfg(tmp_path / "b", max_steps_per_run=7, **cfg),
+                 val_dataset=val)
+    assert part.start_step == int(resumed_at[5:]) and part.step == part.start_step + 7
+    assert part.stop_reason == "max_steps_per_run" and part.converged is None
+    final = train(_bc(seed=98, dropout=0.2), Windows(), _val_cfg(tmp_path / "b", **cfg), val_dataset=val)
+    assert final.step == stop and final.stop_reason == "plateau"
+    assert final.curve == straight.curve and final.best_step == straight.best_step
+    assert _same(_weights(straight.checkpoint), _weights(final.checkpoint))
+    assert _same(_weights(straight.best_checkpoint), _weights(final.best_checkpoint))
+    assert _same(load_file(straight.best_checkpoint / "ema.safetensors"),
+                 load_file(final.best_checkpoint / "ema.safetensors"))
+    summaries = [(tmp_path / k / "training_summary.json").read_text() for k in "ab"]
+    assert summaries[0] == summaries[1]
+    # the curve in the metric log (the paused call adds a row of its own at its last step)
+    logged = {k: [(r["step"], r["train_loss"], r["val_loss"]) for r in map(json.loads, (
+        tmp_path / k / "metrics.jsonl").read_text().splitlines()) if "val_loss" in r] for k in "ab"}
+    assert logged["a"] == logged["b"] == [(e["step"], e["train_loss"], e["val_loss"]) for e in straight.curve]
+    assert sorted(p.name for p in (tmp_path / "b" / "checkpoints").iterdir() if p.name.startswith("best_")) == [
+        straight.best_checkpoint.name]
+
+
+def test_validation_leaves_the_training_stream_unchanged(tmp_path):
+    """Guarantee: the held-out evaluations draw from their own fixed RNG and restore the
+    training RNG, so a run that validates has, at every step, the weights of a run that
+    never validates (bit for bit on CPU), and every evaluation of the same weights draws
+    the same flow times and noise."""
+
+    def flow_dit(seed=0):
+        torch.manual_seed(seed)
+        return make_policy("flow_dit", chunk_size=H, n_action_steps=2, action_dim=A, state_dim=S, image_size=IMG,
+                           vision_width=4, dim=16, n_heads=2, n_layers=2, device="cpu")
+
+    val = Windows(n=12, seed=8)
+    cfg = dict(steps=6, eval_every=1, patience=None, save_every=1, ema_decay=0.5, log_every=3)
+    with_val = train(flow_dit(), Windows(), _cfg(tmp_path / "v", **cfg), val_dataset=val)
+    without = train(flow_dit(), Windows(), _cfg(tmp_path / "n", **cfg))
+    assert without.curve == [] and with_val.step == without.step == 6
+    assert with_val.stop_reason == "max_steps" and with_val.converged is None  # patience None: no verdict
+    assert len(with_val.curve) == 6
+    for step in range(1, 7):
+        ck = f"checkpoints/step_{step:08d}"
+        assert _same(_weights(tmp_path / "v" / ck), _weights(tmp_path / "n" / ck)), step
+    # every value is the by-hand held-out loss of that step's EMA weights under the documented seed
+    for e in with_val.curve:
+        ref = flow_dit()
+        ref.load_state_dict(load_file(tmp_path / "v" / f"checkpoints/step_{e['step']:08d}" / "ema.safetensors"))
+        assert _reference_val_loss(ref, val, 8, 8, 5) == pytest.approx(e["val_loss"], rel=1e-6), e
+    # the held-out samples are normalised like the training ones
+    norm = ScaleNormalizer()
+    train(_bc(), Windows(), _cfg(None, steps=2, eval_every=1, val_batches=2), normalizer=norm, val_dataset=val)
+    assert norm.calls == 2 + 2  # two training batches, the two held-out batches once
+
+
+@pytest.mark.parametrize("change, field", [({"eval_every": -1}, "eval_every"), ({"val_batches": 0}, "val_batches"),
+                                           ({"patience": 0}, "patience"), ({"min_delta": -0.1}, "min_delta"),
+                                           ({"min_delta": 1.0}, "min_delta"), ({"val_fraction": 1.0}, "val_fraction"),
+                                           ({"patience": 2.5}, "patience")])
+def test_validation_settings_are_checked(change, field):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field}"):
+        TrainConfig(**change)
+
+
+def test_bad_held_out_set_is_named():
+    with pytest.raises(KeyError, match="val_dataset: .*observation.images.head"):
+        train(_bc(), Windows(), _cfg(steps=2, eval_every=1), val_dataset=Windows(n=4, drop=[keys.image_key("head")]))
+    with pytest.raises(ValueError, match="val_dataset is empty"):
+        train(_bc(), Windows(), _cfg(steps=2, eval_every=1), val_dataset=Windows(n=0))
+
+
 # ---------------------------------------------------------------------------- DDP
 
 _WORKER = textwrap.dedent(
@@ -253,8 +451,9 @@ _WORKER = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from test_train import Windows, _bc, _cfg
     from wamlab.train import train
-    res = train(_bc(loss="mse"), Windows(n=32), _cfg(sys.argv[1], steps=6, batch_size=4, lr=1e-2, log_every=3))
-    assert res.world_size == 2 and res.step == 6
+    res = train(_bc(loss="mse"), Windows(n=32), _cfg(sys.argv[1], steps=6, batch_size=4, lr=1e-2, log_every=3,
+                eval_every=3), val_dataset=Windows(n=8, seed=8))
+    assert res.world_size == 2 and res.step == 6 and len(res.curve) == 2
     """
 )
 
@@ -266,7 +465,8 @@ def test_ddp_two_gloo_processes_match_one_process_with_the_global_batch(tmp_path
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script),
          str(tmp_path / "ddp")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    single = train(_bc(loss="mse"), Windows(n=32), _cfg(tmp_path / "one", steps=6, batch_size=8, lr=1e-2, log_every=3))
+    single = train(_bc(loss="mse"), Windows(n=32), _cfg(tmp_path / "one", steps=6, batch_size=8, lr=1e-2, log_every=3,
+                                                        eval_every=3), val_dataset=Windows(n=8, seed=8))
     a, b = _weights(single.checkpoint), _weights(latest_checkpoint(tmp_path / "ddp"))
     assert a.keys() == b.keys()
     for k in a:
@@ -275,7 +475,14 @@ def test_ddp_two_gloo_processes_match_one_process_with_the_global_batch(tmp_path
     rows = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [3, 6]  # one writer (rank 0): two ranks appending would give 4 rows
     assert rows[-1]["loss"] == pytest.approx(single.metrics["loss"], rel=1e-4)  # averaged over ranks
-    assert [p.name for p in (tmp_path / "ddp" / "checkpoints").iterdir()] == ["step_00000006"]
+    # the held-out curve: every rank evaluates all 8 held-out samples, rank 0's value is written
+    curve = json.loads((tmp_path / "ddp" / "training_summary.json").read_text())["curve"]
+    assert [e["step"] for e in curve] == [e["step"] for e in single.curve] == [3, 6]
+    for e, f in zip(curve, single.curve):
+        assert e["val_loss"] == pytest.approx(f["val_loss"], rel=1e-4)
+        assert e["train_loss"] == pytest.approx(f["train_loss"], rel=1e-4)  # averaged over ranks
+    best = f"best_{single.best_step:08d}"
+    assert sorted(p.name for p in (tmp_path / "ddp" / "checkpoints").iterdir()) == sorted({best, "step_00000006"})
 
 
 def _weights_init():
@@ -303,8 +510,22 @@ def test_cli_train_without_a_dataset_module_or_folder(tmp_path, capsys, monkeypa
 
 
 def test_bench_train_suite_runs(monkeypatch):
-    monkeypatch.setattr(train_bench, "SIZES", {"steps": 3, "repeats": 1, "batch": 4, "image": 16, "samples": 16,
-                                                "latency_repeats": 2})
+    monkeypatch.setattr(train_bench, "SIZES", {"policies": ("bc", "act"), "steps": 2, "repeats": 2, "batch": 4,
+                                                "samples": 8, "latency_repeats": 2})
+    torch.set_num_threads(2)
     out = train_bench.bench_train(False)
-    assert out["overhead_x"] > 0 and out["bare_samples_per_s"] > 0
+    assert torch.get_num_threads() == 2 and out["threads"] == 1  # one thread while it measures, then restored
+    assert set(out["policies"]) == {"bc", "act"} and out["target_overhead_x"] == 1.25
+    for name, r in out["policies"].items():
+        assert r["bare_steps_per_s"] > 0 and r["train_steps_per_s"] > 0 and r["overhead_x"] > 0
+        assert r["overhead_x"] == min(r["train_loop_cpu_s"]) / min(r["bare_cpu_s"])  # cpu here
+        assert r["overhead_wall_x"] == min(r["train_loop_s"]) / min(r["bare_s"])
+        assert r["meets_target"] == (r["overhead_x"] <= 1.25) and out[f"{name}_overhead_x"] == r["overhead_x"]
+        assert len(r["bare_s"]) == len(r["train_loop_s"]) == 2 and r["steps_per_repeat"] == 2
+    assert out["meets_target"] == all(r["meets_target"] for r in out["policies"].values())
+    assert out["worst_overhead_x"] == max(r["overhead_x"] for r in out["policies"].values())
+    assert out["policies"]["bc"]["sample_shapes"]["observation.images.head"] == [3, 64, 64]
     assert out["predict_chunk_ms_min"] <= out["predict_chunk_ms_mean"] <= out["predict_chunk_ms_max"]
+    with pytest.raises(ValueError, match="unknown policies"):
+        monkeypatch.setattr(train_bench, "SIZES", {**train_bench.SIZES, "policies": ("nope",)})
+        train_bench.bench_train(False)

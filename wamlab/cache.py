@@ -362,10 +362,10 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
 
 
 POLICY_CODE = ("wamlab.keys", "wamlab.io", "wamlab.nn", "wamlab.policy", "wamlab.train",
-               "wamlab.encoders", "wamlab.data")
+               "wamlab.prepare", "wamlab.encoders", "wamlab.data")
 """Modules every trained policy depends on besides its own model package: batch keys,
-checkpoint I/O, the shared blocks, the policy API and training loop, the frozen image and
-text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
+checkpoint I/O, the shared blocks, the policy API, training loop and prepare step, the frozen
+image and text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
 its model's modules, so an edit to any of them retrains what it can change."""
 
 EVAL_CODE = POLICY_CODE + ("wamlab.evaluate", "wamlab.sim")

@@ -108,13 +108,35 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _randomize(values: Sequence[str] | None) -> str | None:
+    """The ``--randomize`` occurrences as one comma-separated list (each may itself be a
+    comma-separated list): None when the flag was not given, ``"none"`` when every
+    occurrence is ``none`` (or empty); ``none`` next to an axis is an error."""
+    from wamlab.errors import ConfigError
+
+    if values is None:
+        return None
+    axes, none = [], False
+    for value in values:
+        parts = [a.strip() for a in value.split(",") if a.strip()]
+        if not parts or [a.lower() for a in parts] == ["none"]:
+            none = True
+        elif any(a.lower() == "none" for a in parts):
+            raise ConfigError(f"--randomize {value!r}: 'none' cannot be combined with axes")
+        else:
+            axes += parts
+    if none and axes:
+        raise ConfigError(f"--randomize: 'none' cannot be combined with axes {axes}")
+    return ",".join(dict.fromkeys(axes)) if axes else "none"
+
+
 def _cmd_collect(args: argparse.Namespace) -> int:
     from wamlab.data.collect import CollectConfig, collect, dataset_size
 
     axes = None
-    if args.randomize is not None:
-        axes = () if args.randomize.strip().lower() in ("", "none") else tuple(
-            a.strip() for a in args.randomize.split(",") if a.strip())
+    randomize = _randomize(args.randomize)
+    if randomize is not None:
+        axes = () if randomize == "none" else tuple(randomize.split(","))
     cfg = CollectConfig(
         task=args.task, episodes=args.episodes, embodiment=args.embodiment, segmented=args.segmented,
         randomize=axes, seed=args.seed, image_size=args.image_size, depth=args.depth,
@@ -133,8 +155,8 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from wamlab.evaluate import eval_cli
 
     eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
-             out=args.out, embodiment=args.embodiment, randomize=args.randomize, max_steps=args.max_steps,
-             image_size=args.image_size, rerun_save=args.rerun_save, device=args.device,
+             out=args.out, embodiment=args.embodiment, randomize=_randomize(args.randomize),
+             max_steps=args.max_steps, image_size=args.image_size, rerun_save=args.rerun_save, device=args.device,
              progress=not args.no_progress, normalizer="identity" if args.no_normalization else None)
     if args.live is not None and not args.exit:
         import time
@@ -194,7 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
         "have no notebook yet; never fabricates a figure.",
     )
     p.add_argument("--quick", action="store_true", help="small budgets (CI / smoke run)")
-    p.add_argument("--only", nargs="+", metavar="NAME", help="run only these notebooks (stem or prefix)")
+    p.add_argument("--only", nargs="+", action="extend", metavar="NAME",
+                   help="run only these notebooks (stem or prefix; repeatable)")
     p.add_argument("--jobs", type=int, default=1, help="notebooks executed in parallel")
     p.add_argument("--seed", type=int, default=0, help="seed passed to every notebook")
     p.add_argument("--notebooks", default="notebooks", help="folder of notebooks (default: notebooks)")
@@ -247,16 +270,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "train",
         help="train a policy on a dataset (checkpoints, metrics, resume)",
-        description="Train MODEL (e.g. bc) on the LeRobot-v3 dataset in DIR through wamlab.train. "
-        "State/action sizes and cameras come from the data; an existing run in --out is resumed.",
+        description="Train MODEL (any of wamlab.policy.policy_names()) on the LeRobot-v3 dataset in DIR "
+        "through wamlab.train, holding out val_fraction of the episodes. The model's prepare hook "
+        "(wamlab.prepare) takes its sizes and cameras from the data and builds what it trains on "
+        "(frozen-encoder features, latent targets, scene-flow windows), cached for the next run; "
+        "an existing run in --out is resumed.",
     )
     p.add_argument("model", help="policy name (see wamlab.policy.policy_names())")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset folder (LeRobot v3 layout)")
     p.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="model size preset (default: cpu)")
     p.add_argument("--steps", type=int, default=None, help="optimizer steps (default: TrainConfig.steps)")
     p.add_argument("--out", default=None, metavar="DIR", help="run folder (default: runs/MODEL-PRESET)")
-    p.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                   help="override config fields: policy.FIELD=V, train.FIELD=V, or a bare FIELD=V")
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="override config fields: policy.FIELD=V, train.FIELD=V, or a bare FIELD=V "
+                   "(repeatable; a later value of the same field wins)")
     p.set_defaults(func=_cmd_train)
     p = sub.add_parser(
         "collect",
@@ -274,9 +301,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="human: video + motion, action zero-filled with action_available False")
     p.add_argument("--segmented", action="store_true",
                    help="each episode records one subtask from its start state (RISE), cycling")
-    p.add_argument("--randomize", default=None, metavar="AXES",
+    p.add_argument("--randomize", action="append", default=None, metavar="AXES",
                    help="comma-separated axes (object,background,position,camera,distractors) or "
-                   "'none' (default: the task's)")
+                   "'none' (default: the task's; repeatable, the axes add up)")
     p.add_argument("--workers", type=int, default=1, help="processes (the bytes do not depend on it)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
     p.add_argument("--image-size", type=int, default=64, help="square image size (default 64)")
@@ -324,8 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", choices=["meshcat", "rerun"], default=None, help="live view (needs --workers 1)")
     p.add_argument("--out", default=None, metavar="FILE.json", help="save the results as JSON")
     p.add_argument("--embodiment", choices=["robot", "human"], default="robot", help="human: expert only")
-    p.add_argument("--randomize", default=None, metavar="AXES",
-                   help="comma-separated axes or 'none' (default: the task's)")
+    p.add_argument("--randomize", action="append", default=None, metavar="AXES",
+                   help="comma-separated axes or 'none' (default: the task's; repeatable, the axes add up)")
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
     p.add_argument("--image-size", type=int, default=64, help="rendered image size (default 64, as collected)")
     p.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="also log the rollouts to a file")

@@ -1,7 +1,8 @@
 """The one training loop of wamlab: every policy trains through :func:`train`.
 
-``train(policy, dataset, config)`` runs ``config.steps`` optimizer steps of AdamW on
-``policy.forward(batch) -> (loss, metrics)``:
+``train(policy, dataset, config, val_dataset=...)`` runs at most ``config.steps``
+optimizer steps of AdamW on ``policy.forward(batch) -> (loss, metrics)``, stopping
+earlier when the held-out loss has reached a plateau:
 
 * **Optimizer and schedule**: AdamW (weight decay on weights with ``ndim >= 2`` only, not
   on biases / norms / scalars); linear warm-up over ``warmup_steps`` from
@@ -27,16 +28,48 @@
       model.safetensors     the policy's weights
       config.json           {"policy": {"name", "config"}, "train": TrainConfig}
       extra.json            step, world size, last metrics, "normalization": the
-                            normalizer's state_dict() (None without a normalizer)
+                            normalizer's state_dict() (None without a normalizer),
+                            "best_step" / "best_val_loss" (None without validation)
       ema.safetensors       EMA weights (when ema_decay is set)
-      training_state.pt     optimizer, scheduler, grad scaler, sampler state and the
-                            RNG states (torch, CUDA, Python, NumPy) of every rank
-
+      training_state.pt     optimizer, scheduler, grad scaler, sampler state, the
+                            RNG states (torch, CUDA, Python, NumPy) of every rank and
+                            the plateau state (below)
+* **Validation and early stopping** (``val_dataset`` given and ``eval_every > 0``):
+  after every ``eval_every``-th step and after step ``config.steps``, the held-out loss
+  is the sample-weighted mean of ``policy.forward(batch)[0]`` over the first
+  ``val_batches`` batches of ``batch_size`` samples of ``val_dataset`` in index order
+  (collated and normalised like the training batches once, then kept in memory), with
+  the policy in eval mode under ``torch.no_grad()``, with the EMA weights when
+  ``ema_decay`` is set, and with every RNG (torch, CUDA, Python, NumPy) seeded from
+  ``(seed, "validation")``: a flow policy draws the same noise and flow times at every
+  evaluation, so the curve compares weights, not draws. The RNG states of the training
+  stream are restored afterwards, so a run with validation has, at every step it
+  reaches, bit-for-bit the weights of the same run without validation (on CPU). An
+  evaluation *improves* when the loss is below ``(1 - min_delta)`` times the loss of
+  the last improving evaluation (``min_delta`` relative; the first evaluation always
+  improves); after ``patience`` evaluations without improvement the run stops
+  (``stop_reason`` ``"plateau"``). The **best** checkpoint is the evaluation with the
+  lowest held-out loss: it is written as ``checkpoints/best_XXXXXXXX/`` (weights, EMA,
+  config, extra; no training state) when it occurs, older ones are removed at the next
+  step checkpoint; :func:`best_checkpoint` finds it and :func:`load_policy` loads it by
+  default, while resume continues from the newest ``step_*``. Under DDP every rank
+  evaluates the whole held-out set and rank 0's value decides. The learning curve
+  (``step``, ``train_loss``: mean training loss since the previous evaluation,
+  ``val_loss``) is added to the metric rows of the evaluation steps, returned in
+  :class:`TrainResult` and written with the stop step, best step and convergence
+  verdict to ``training_summary.json`` (atomically) at the end of every call.
+  ``converged`` is True for a plateau stop, False ("not converged") when the run reached
+  ``steps`` while still improving (an improvement within the last ``patience``
+  evaluations), None without validation, without ``patience``, or when the call stopped
+  at ``max_steps_per_run``.
 * **Resume** (``resume=True``): if ``out_dir`` holds checkpoints, the newest is loaded and
-  training continues from its step. On CPU with a fixed seed the result is bit-for-bit
-  the result of an uninterrupted run (the tests check ``torch.equal``). A checkpoint of
-  another policy, or of the same policy with another config, raises ValueError naming
-  the differing fields (``device`` may differ); changed training settings only warn.
+  training continues from its step, with its plateau state (best loss and step, the
+  evaluations since the last improvement, the curve); a run that stopped on a plateau
+  is complete (raise ``patience`` to continue it). On CPU with a fixed seed the result
+  is bit-for-bit the result of an uninterrupted run (the tests check ``torch.equal``). A
+  checkpoint of another policy, or of the same policy with another config, raises
+  ValueError naming the differing fields (``device`` may differ); changed training
+  settings only warn.
   Randomness inside ``dataset.__getitem__`` running in DataLoader *worker* processes is
   re-seeded deterministically at each (re)start, but is not the stream of an
   uninterrupted run.
@@ -56,6 +89,7 @@ callable, before the forward.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -90,6 +124,7 @@ __all__ = [
     "StepSampler",
     "TrainConfig",
     "TrainResult",
+    "best_checkpoint",
     "latest_checkpoint",
     "load_policy",
     "lr_factor",
@@ -104,10 +139,13 @@ TRAINING_STATE = "training_state.pt"
 EMA_FILE = "ema.safetensors"
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
+SUMMARY = "training_summary.json"
+BEST_PREFIX = "best_"
 
 # TrainConfig fields whose change on resume is expected (no warning)
 _BENIGN_TRAIN_FIELDS = {"steps", "log_every", "save_every", "out_dir", "device", "num_workers",
-                        "progress", "max_steps_per_run", "keep_checkpoints", "ddp_find_unused_parameters"}
+                        "progress", "max_steps_per_run", "keep_checkpoints", "ddp_find_unused_parameters",
+                        "patience"}
 
 
 # ----------------------------------------------------------------------------------
@@ -119,7 +157,8 @@ class TrainConfig:
     """Settings of :func:`train` (validated on construction, errors name the field).
 
     Attributes:
-        steps: total optimizer steps of the run (a resumed run continues to it).
+        steps: the maximum number of optimizer steps of the run (a resumed run continues
+            to it; validation may stop it earlier).
         batch_size: samples per step *per process* (global batch = batch_size * world size).
         lr, weight_decay: AdamW; ``betas`` its moment coefficients.
         warmup_steps: linear warm-up steps.
@@ -141,6 +180,15 @@ class TrainConfig:
             e.g. for time-limited jobs; calling :func:`train` again resumes.
         ddp_find_unused_parameters: passed to DistributedDataParallel (needed by models
             whose forward leaves some parameters unused on some batches).
+        eval_every: steps between held-out evaluations (0 = no validation); the last
+            step (``steps``) is always evaluated. Needs ``train(..., val_dataset=...)``.
+        val_batches: the held-out loss uses at most this many batches of ``batch_size``.
+        patience: evaluations without improvement after which training stops (None =
+            never stop early; the run goes to ``steps``).
+        min_delta: the relative decrease of the held-out loss that counts as an
+            improvement (0.01: 1% below the loss of the last improving evaluation).
+        val_fraction: the share of episodes that :func:`train_cli` holds out for
+            validation (:func:`train` itself takes a ``val_dataset``).
     """
 
     steps: int = 1000
@@ -165,6 +213,11 @@ class TrainConfig:
     progress: bool = True
     max_steps_per_run: int | None = None
     ddp_find_unused_parameters: bool = False
+    eval_every: int = 100
+    val_batches: int = 8
+    patience: int | None = 10
+    min_delta: float = 0.01
+    val_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if isinstance(self.betas, list):
@@ -182,7 +235,8 @@ class TrainConfig:
             return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
         for f, lo in (("steps", 1), ("batch_size", 1), ("warmup_steps", 0), ("seed", 0),
-                      ("num_workers", 0), ("log_every", 1), ("save_every", 0), ("keep_checkpoints", 0)):
+                      ("num_workers", 0), ("log_every", 1), ("save_every", 0), ("keep_checkpoints", 0),
+                      ("eval_every", 0), ("val_batches", 1)):
             v = getattr(self, f)
             if not is_int(v) or v < lo:
                 raise bad(f, f"must be an int >= {lo}")
@@ -207,6 +261,12 @@ class TrainConfig:
             raise bad("amp_dtype", "must be 'bfloat16' or 'float16'")
         if self.max_steps_per_run is not None and (not is_int(self.max_steps_per_run) or self.max_steps_per_run < 1):
             raise bad("max_steps_per_run", "must be an int >= 1 or None")
+        if self.patience is not None and (not is_int(self.patience) or self.patience < 1):
+            raise bad("patience", "must be an int >= 1 or None")
+        if not is_num(self.min_delta) or not 0 <= self.min_delta < 1:
+            raise bad("min_delta", "must be a number in [0, 1) (relative)")
+        if not is_num(self.val_fraction) or not 0 <= self.val_fraction < 1:
+            raise bad("val_fraction", "must be a number in [0, 1)")
         if self.out_dir is not None and not isinstance(self.out_dir, str):
             raise bad("out_dir", "must be a path or None")
         if self.device is not None:
@@ -241,8 +301,24 @@ class TrainResult:
         checkpoint: the last checkpoint written (None without out_dir).
         out_dir: the run folder (None without out_dir).
         wall_s: seconds of the whole call; ``loop_s`` seconds of the step loop only.
-        samples_per_s: global samples per second over the step loop.
+        samples_per_s: global samples per second over the step loop (held-out
+            evaluations and checkpoint writes excluded).
         world_size: processes that trained.
+        max_steps: ``config.steps``.
+        stop_reason: ``"plateau"`` (patience ran out), ``"max_steps"`` (reached
+            ``config.steps``) or ``"max_steps_per_run"`` (this call's budget; resumable).
+        converged: True after a plateau stop, False when ``steps`` was reached while the
+            held-out loss was still improving (an improvement within the last
+            ``patience`` evaluations: "not converged"); None without validation, with
+            ``patience`` None, or when stopped by ``max_steps_per_run``.
+        best_step, best_val_loss: the evaluation with the lowest held-out loss (None
+            without one); ``best_checkpoint`` its folder (None without out_dir).
+        curve: every evaluation of the run (resumed calls included), oldest first:
+            ``{"step", "train_loss", "val_loss"}``.
+        val_s: seconds this call spent on held-out evaluations (inside ``loop_s``).
+        save_s: seconds this call spent writing checkpoints (inside ``loop_s``).
+        loop_cpu_s: CPU seconds of this process in the step loop, evaluations and
+            checkpoint writes excluded (all threads; a load-independent measure on CPU).
     """
 
     step: int
@@ -255,6 +331,39 @@ class TrainResult:
     loop_s: float
     samples_per_s: float
     world_size: int
+    max_steps: int = 0
+    stop_reason: str = "max_steps"
+    converged: bool | None = None
+    best_step: int | None = None
+    best_val_loss: float | None = None
+    best_checkpoint: Path | None = None
+    curve: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    val_s: float = 0.0
+    save_s: float = 0.0
+    loop_cpu_s: float = 0.0
+
+    def summary(self) -> str:
+        """One line: the step reached, why training stopped, the best held-out loss and
+        the convergence verdict, e.g. ``"step 340/1000, stopped on a plateau; best
+        val_loss 0.0213 at step 240; converged"``."""
+        why = {"plateau": "stopped on a plateau", "max_steps": "reached max_steps",
+               "max_steps_per_run": "paused at max_steps_per_run (resume to continue)"}[self.stop_reason]
+        parts = [f"step {self.step}/{self.max_steps}, {why}"]
+        if self.best_step is not None:
+            parts.append(f"best val_loss {self.best_val_loss:.4g} at step {self.best_step}")
+        else:
+            parts.append("no validation")
+        if self.converged is True:
+            parts.append("converged")
+        elif self.converged is False:
+            parts.append("not converged")
+        return "; ".join(parts)
+
+    def summary_dict(self) -> dict[str, Any]:
+        """What ``training_summary.json`` holds."""
+        return {"stop_step": self.step, "best_step": self.best_step, "best_val_loss": self.best_val_loss,
+                "max_steps": self.max_steps, "stop_reason": self.stop_reason, "converged": self.converged,
+                "curve": [dict(e) for e in self.curve]}
 
 
 # ----------------------------------------------------------------------------------
@@ -499,6 +608,23 @@ def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
+@contextlib.contextmanager
+def _fixed_rng(seed: int, device: torch.device) -> Iterator[None]:
+    """Run the block with every RNG (torch CPU, ``device``'s CUDA generator, Python,
+    NumPy) seeded from ``seed``; restore their previous states afterwards."""
+    saved = _rng_state(device)
+    try:
+        random.seed(seed)
+        np.random.seed(seed % 2**32)  # noqa: NPY002 - the global NumPy RNG that user code may draw from
+        torch.default_generator.manual_seed(seed)
+        if device.type == "cuda":
+            with torch.cuda.device(device):
+                torch.cuda.manual_seed(seed)
+        yield
+    finally:
+        _set_rng_state(saved, device)
+
+
 # ----------------------------------------------------------------------------------
 # checkpoints
 
@@ -517,6 +643,52 @@ def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
         if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit() and (p / "model.safetensors").is_file():
             found.append((int(p.name[5:]), p))
     return max(found)[1] if found else None
+
+
+def _best_name(step: int) -> str:
+    return f"{BEST_PREFIX}{step:08d}"
+
+
+def _best_dirs(out_dir: Path) -> list[tuple[int, Path]]:
+    root = out_dir / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    n = len(BEST_PREFIX)
+    return sorted((int(p.name[n:]), p) for p in root.iterdir()
+                  if p.is_dir() and p.name.startswith(BEST_PREFIX) and p.name[n:].isdigit())
+
+
+def best_checkpoint(out_dir: str | os.PathLike) -> Path | None:
+    """The run's best checkpoint ``<out_dir>/checkpoints/best_XXXXXXXX`` (lowest held-out
+    loss), or None when the run has none.
+
+    With step checkpoints present it is the best step recorded by the newest of them
+    (``extra.json`` ``"best_step"``), so that it always matches the state a resume
+    continues from; without any, the newest complete ``best_*`` folder.
+    """
+    out_dir = Path(out_dir)
+    latest = latest_checkpoint(out_dir)
+    if latest is not None:
+        from wamlab.io import load_json
+
+        extra = load_json(latest / "extra.json") if (latest / "extra.json").is_file() else {}
+        step = extra.get("best_step") if isinstance(extra, Mapping) else None
+        if not isinstance(step, int):
+            return None
+        path = out_dir / CHECKPOINTS / _best_name(step)
+        return path if (path / "model.safetensors").is_file() else None
+    found = [p for _, p in _best_dirs(out_dir) if (p / "model.safetensors").is_file()]
+    return found[-1] if found else None
+
+
+def _prune_best(out_dir: Path, keep: int | None = None, after: int | None = None) -> None:
+    """Remove the ``best_*`` folders other than ``best_<keep>`` (``after`` given: only
+    those of steps after ``after``)."""
+    import shutil
+
+    for step, path in _best_dirs(out_dir):
+        if (after is not None and step > after) or (after is None and step != keep):
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def _policy_record(policy: Policy) -> dict[str, Any]:
@@ -546,15 +718,18 @@ def _safetensors_bytes(tensors: Mapping[str, Tensor]) -> bytes:
 
 
 def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device | None = "cpu",
-                config_overrides: Mapping[str, Any] | None = None) -> tuple[Policy, Any]:
+                config_overrides: Mapping[str, Any] | None = None, best: bool = True) -> tuple[Policy, Any]:
     """Policy (in eval mode) and normalisation state from a checkpoint written by :func:`train`.
 
     Args:
-        path: a checkpoint folder, or a run's ``out_dir`` (its newest checkpoint).
+        path: a checkpoint folder, or a run's ``out_dir``: its best checkpoint
+            (:func:`best_checkpoint`) when it has one and ``best`` is True, else its
+            newest step checkpoint.
         use_ema: load the EMA weights when the checkpoint has them.
         device: where the policy goes (None = its config's device).
         config_overrides: inference-time config changes, e.g.
             ``{"n_action_steps": 1, "temporal_ensemble_m": 0.01}``.
+        best: for a run folder, prefer the best checkpoint over the newest.
 
     Returns:
         ``(policy, normalization)`` where ``normalization`` is what the training
@@ -562,10 +737,10 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
     """
     path = Path(path)
     if not (path / "model.safetensors").is_file():
-        latest = latest_checkpoint(path)
-        if latest is None:
+        found = (best_checkpoint(path) if best else None) or latest_checkpoint(path)
+        if found is None:
             raise CheckpointNotFoundError(f"no wamlab checkpoint in {path}")
-        path = latest
+        path = found
     state, config, extra = load_checkpoint(path)
     if "policy" not in config:
         raise CheckpointError(f"{path} is not a wamlab training checkpoint (config has no 'policy')")
@@ -649,6 +824,120 @@ class _MetricsLog:
 
 
 # ----------------------------------------------------------------------------------
+# validation
+
+_VAL_SEED_TAG = 0x7A11DA7E  # mixed with config.seed: the RNG seed of every held-out evaluation
+
+
+@dataclasses.dataclass
+class _Plateau:
+    """Early-stopping state: the best evaluation (lowest held-out loss), the loss of the
+    last improving evaluation (``ref_val``), evaluations since then, and the curve."""
+
+    best_val: float | None = None
+    best_step: int | None = None
+    ref_val: float | None = None
+    since: int = 0
+    curve: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def update(self, step: int, val: float, train_loss: float | None, min_delta: float) -> bool:
+        """Record an evaluation; True when it is a new best (lowest loss so far)."""
+        self.curve.append({"step": step, "train_loss": train_loss, "val_loss": val})
+        if self.ref_val is None or val < self.ref_val - min_delta * abs(self.ref_val):
+            self.ref_val, self.since = val, 0
+        else:
+            self.since += 1
+        if self.best_val is None or val < self.best_val:
+            self.best_val, self.best_step = val, step
+            return True
+        return False
+
+    def exhausted(self, patience: int | None) -> bool:
+        return patience is not None and bool(self.curve) and self.since >= patience
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best_val": self.best_val, "best_step": self.best_step, "ref_val": self.ref_val,
+                "since": self.since, "curve": [dict(e) for e in self.curve]}
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> _Plateau:
+        return cls(best_val=state["best_val"], best_step=state["best_step"], ref_val=state["ref_val"],
+                   since=int(state["since"]), curve=[dict(e) for e in state["curve"]])
+
+
+class _HeldOut:
+    """The held-out set of a run: the first ``max_batches`` batches of ``batch_size``
+    samples of ``dataset`` in index order (the last may be smaller), collated and
+    normalised once (with a fixed RNG, in case the dataset or normaliser draws random
+    numbers) and kept in CPU memory."""
+
+    def __init__(self, dataset: Any, batch_size: int, max_batches: int, collate_fn: Any, norm_fn: Any,
+                 seed: int, device: torch.device) -> None:
+        try:
+            n = len(dataset)
+        except TypeError:
+            raise ConfigError(f"val_dataset must be a map-style dataset with a length, got "
+                              f"{type(dataset).__name__}") from None
+        if n < 1:
+            raise ConfigError("val_dataset is empty: hold out at least one sample, or set eval_every=0")
+        self.dataset, self.collate_fn, self.norm_fn = dataset, collate_fn, norm_fn
+        self.seed, self.device = seed, device
+        stop = min(n, batch_size * max_batches)
+        self.index = [list(range(i, min(i + batch_size, stop))) for i in range(0, stop, batch_size)]
+        self._batches: list[tuple[Any, int]] | None = None
+
+    def batches(self, policy: Policy) -> list[tuple[Any, int]]:
+        if self._batches is None:
+            out = []
+            with _fixed_rng(mix_seed(self.seed, _VAL_SEED_TAG, 1), self.device):
+                for idx in self.index:
+                    batch = self.collate_fn([self.dataset[i] for i in idx])
+                    if not out:
+                        _check_val_batch(policy, batch)
+                    out.append((self.norm_fn(batch) if self.norm_fn is not None else batch, len(idx)))
+            self._batches = out
+        return self._batches
+
+    def loss(self, policy: Policy, ema: EMA | None, use_amp: bool, amp_dtype: torch.dtype) -> float:
+        """Sample-weighted mean of ``policy.forward(batch)[0]`` over the held-out batches:
+        eval mode, no gradients, EMA weights if ``ema``, every RNG seeded alike at every
+        call; the policy's weights, mode and the caller's RNG states are restored."""
+        batches = self.batches(policy)
+        device = self.device
+        saved = None
+        if ema is not None:
+            saved = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+            ema.copy_to(policy)
+        was_training = policy.training
+        policy.eval()
+        total, count = 0.0, 0
+        try:
+            with _fixed_rng(mix_seed(self.seed, _VAL_SEED_TAG), device), torch.no_grad():
+                for batch, size in batches:
+                    with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=use_amp):
+                        loss, _ = policy(_to_device(batch, device))
+                    total += float(loss) * size
+                    count += size
+        finally:
+            if saved is not None:
+                policy.load_state_dict(saved)
+            policy.train(was_training)
+        return total / count
+
+
+def _check_val_batch(policy: Policy, batch: Any) -> None:
+    try:
+        policy.check_batch(batch, training=True)
+    except (KeyError, ValueError, TypeError) as exc:
+        msg = exc.args[0] if len(exc.args) == 1 and isinstance(exc.args[0], str) else str(exc)
+        try:
+            err = type(exc)(f"val_dataset: {msg}")
+        except Exception:  # an exception type that takes other arguments
+            raise exc from None
+        raise err from None
+
+
+# ----------------------------------------------------------------------------------
 # the loop
 
 
@@ -695,6 +984,7 @@ def train(
     resume: bool = True,
     *,
     collate_fn: Any = None,
+    val_dataset: torch.utils.data.Dataset | None = None,
 ) -> TrainResult:
     """Train ``policy`` on ``dataset`` (see the module docstring).
 
@@ -710,6 +1000,9 @@ def train(
         resume: continue from the newest checkpoint in ``config.out_dir`` if any.
         collate_fn: batches a list of samples (default: ``default_collate`` with errors
             naming the key; pass ``wamlab.data.collate`` for mixtures of sources).
+        val_dataset: held-out samples in the format of ``dataset`` (same collate_fn and
+            normalizer); with ``config.eval_every > 0`` the held-out loss decides the
+            best checkpoint and the plateau stop. None: no validation.
     """
     t_call = time.perf_counter()
     config = config or TrainConfig()
@@ -721,7 +1014,7 @@ def train(
     d, device = _setup_distributed(device)
     try:
         return _train(policy, dataset, config, normalizer, sampler, resume, device, d, t_call,
-                      collate_fn or _collate)
+                      collate_fn or _collate, val_dataset)
     finally:
         if d.created:
             import torch.distributed as dist
@@ -730,7 +1023,7 @@ def train(
 
 
 def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dist, t_call,
-           collate_fn) -> TrainResult:
+           collate_fn, val_dataset) -> TrainResult:
     norm_fn = None
     if normalizer is not None:
         norm_fn = getattr(normalizer, "normalize", None)
@@ -748,6 +1041,11 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     sampler = sampler if sampler is not None else EpochSampler(n, seed=config.seed)
     if not isinstance(sampler, StepSampler):
         raise TypeError("sampler must implement batch_indices(step, batch_size), state_dict(), load_state_dict()")
+    val_on = val_dataset is not None and config.eval_every > 0
+    if val_dataset is not None and not val_on:
+        log.info("val_dataset given but TrainConfig.eval_every is 0: no validation")
+    held_out = (_HeldOut(val_dataset, config.batch_size, config.val_batches, collate_fn, norm_fn, config.seed,
+                         device) if val_on else None)
 
     out = Path(config.out_dir) if config.out_dir else None
     if callable(getattr(policy, "prepare", None)) and (out is None or latest_checkpoint(out) is None):
@@ -768,11 +1066,18 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             f"{out} already holds checkpoints ({ckpt.name}); pass resume=True to continue that run, "
             "or choose another out_dir"
         )
+    plateau, t_sum, t_count = _Plateau(), 0.0, 0  # t_*: this rank's training loss since the last evaluation
     if ckpt is not None:
-        start = _restore(ckpt, policy, optimizer, scheduler, scaler, ema, sampler, config, device, d)
+        start, saved_plateau, (t_sum, t_count) = _restore(ckpt, policy, optimizer, scheduler, scaler, ema,
+                                                          sampler, config, device, d)
+        plateau = saved_plateau or plateau
+        if out is not None and d.main:
+            _prune_best(out, after=start)  # best checkpoints of steps after the resumed one are replayed
     else:
         _seed_all(mix_seed(config.seed, d.rank))
     stop = config.steps if config.max_steps_per_run is None else min(config.steps, start + config.max_steps_per_run)
+    if val_on and plateau.exhausted(config.patience):
+        stop = start  # the run already ended on a plateau
 
     model: nn.Module = policy
     if d.world > 1:
@@ -802,7 +1107,10 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     last_row: dict[str, float] = {}
     step = start
     policy.train()
+    t_val = t_save = 0.0
+    cpu_aside = 0.0  # process CPU seconds of evaluations and checkpoint writes
     t_loop = t_window = time.perf_counter()
+    cpu_loop = time.process_time()
     try:
         for batch in loader:
             if step == start:
@@ -837,9 +1145,35 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 if not math.isfinite(v):
                     raise RuntimeError(f"non-finite metric {k!r} = {v} at step {step} (metrics: {metrics})")
                 sums[k] = sums.get(k, 0.0) + v
+            if val_on:
+                t_sum += float(metrics["loss"]) if "loss" in metrics else float(loss.detach())
+                t_count += 1
             bar.update(1)
 
-            if step % config.log_every == 0 or step == stop:
+            val_row: dict[str, float] = {}
+            stopping = False
+            if val_on and (step % config.eval_every == 0 or step == config.steps):
+                t0, t_save_before, c0 = time.perf_counter(), t_save, time.process_time()
+                value = held_out.loss(policy, ema, use_amp, amp_dtype)
+                ranks = _gather((value, t_sum, t_count), d)
+                value = ranks[0][0]  # rank 0 decides, so every rank stops at the same step
+                if not math.isfinite(value):
+                    raise RuntimeError(f"non-finite held-out loss {value} at step {step}")
+                n_train = sum(r[2] for r in ranks)
+                train_loss = sum(r[1] for r in ranks) / n_train if n_train else None
+                t_sum, t_count = 0.0, 0
+                if plateau.update(step, value, train_loss, config.min_delta) and out is not None:
+                    t1 = time.perf_counter()
+                    _save_best(out, step, value, policy, ema, normalizer, config, d)
+                    t_save += time.perf_counter() - t1
+                stopping = plateau.exhausted(config.patience)
+                val_row = {"val_loss": value} if train_loss is None else {"val_loss": value, "train_loss": train_loss}
+                spent = time.perf_counter() - t0
+                t_val += spent - (t_save - t_save_before)
+                t_window += spent  # the metric rows' samples_per_s leave evaluations out
+                cpu_aside += time.process_time() - c0
+
+            if step % config.log_every == 0 or step == stop or val_row:
                 now = time.perf_counter()
                 local = {k: v / window for k, v in sums.items()}
                 if grad_norm_sum is not None:
@@ -849,33 +1183,75 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 for k in local:
                     row[k] = sum(r.get(k, 0.0) for r in rows) / len(rows)
                 row["samples_per_s"] = window * global_batch / max(now - t_window, 1e-9)
+                row.update(val_row)
                 history.append(row)
                 last_row = row
                 if logger is not None:
                     logger.write(row)
-                bar.set_postfix(loss=f"{row.get('loss', float('nan')):.4g}", lr=f"{lr_now:.2e}")
+                post = {"loss": f"{row.get('loss', float('nan')):.4g}", "lr": f"{lr_now:.2e}"}
+                if plateau.best_val is not None:
+                    post["best_val"] = f"{plateau.best_val:.4g}@{plateau.best_step}"
+                bar.set_postfix(post)
                 sums, window, grad_norm_sum, t_window = {}, 0, None, time.perf_counter()
 
             if out is not None and (
-                (config.save_every and step % config.save_every == 0) or step == stop
+                (config.save_every and step % config.save_every == 0) or step == stop or stopping
             ):
+                t1, c1 = time.perf_counter(), time.process_time()
                 last_ckpt = _save(out, step, policy, optimizer, scheduler, scaler, ema, sampler,
-                                  normalizer, config, last_row, d, device)
+                                  normalizer, config, last_row, d, device, plateau, (t_sum, t_count))
+                t_save += time.perf_counter() - t1
+                t_window += time.perf_counter() - t1
+                cpu_aside += time.process_time() - c1
+            if stopping:
+                break
     finally:
         bar.close()
     loop_s = time.perf_counter() - t_loop
+    loop_cpu_s = time.process_time() - cpu_loop - cpu_aside
     _barrier(d)
     done = step - start
-    return TrainResult(
+    if val_on and plateau.exhausted(config.patience):
+        stop_reason = "plateau"
+    else:
+        stop_reason = "max_steps" if step >= config.steps else "max_steps_per_run"
+    converged: bool | None = None
+    if val_on and plateau.curve and config.patience is not None and stop_reason != "max_steps_per_run":
+        converged = stop_reason == "plateau" or plateau.since >= config.patience
+    best_path = (out / CHECKPOINTS / _best_name(plateau.best_step)
+                 if out is not None and plateau.best_step is not None else None)
+    result = TrainResult(
         step=step, start_step=start, metrics=last_row, history=history, checkpoint=last_ckpt,
         out_dir=out, wall_s=time.perf_counter() - t_call, loop_s=loop_s,
-        samples_per_s=done * global_batch / loop_s if done and loop_s > 0 else 0.0, world_size=d.world,
+        samples_per_s=done * global_batch / (loop_s - t_val - t_save) if done and loop_s > t_val + t_save else 0.0,
+        world_size=d.world, max_steps=config.steps, stop_reason=stop_reason, converged=converged,
+        best_step=plateau.best_step, best_val_loss=plateau.best_val, best_checkpoint=best_path,
+        curve=[dict(e) for e in plateau.curve], val_s=t_val, save_s=t_save, loop_cpu_s=loop_cpu_s,
     )
+    if out is not None and d.main:
+        from wamlab.io import save_json
+
+        save_json(out / SUMMARY, result.summary_dict())
+    return result
+
+
+def _save_best(out: Path, step: int, value: float, policy: Policy, ema, normalizer, config: TrainConfig,
+               d: _Dist) -> Path | None:
+    """Write the new best checkpoint ``checkpoints/best_<step>`` (rank 0)."""
+    if not d.main:
+        return None
+    files = {EMA_FILE: _safetensors_bytes(ema.state_dict())} if ema is not None else None
+    norm = normalizer.state_dict() if normalizer is not None else None
+    extra = {"step": step, "world_size": d.world, "best_step": step, "best_val_loss": value, "normalization": norm}
+    cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
+    return save_checkpoint(out / CHECKPOINTS / _best_name(step), policy.state_dict(), cfg, extra, extra_files=files)
 
 
 def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, ema, sampler, normalizer,
-          config: TrainConfig, metrics: Mapping[str, float], d: _Dist, device: torch.device) -> Path | None:
-    rng = _gather(_rng_state(device), d)  # every rank's RNG, so each resumes its own stream
+          config: TrainConfig, metrics: Mapping[str, float], d: _Dist, device: torch.device,
+          plateau: _Plateau, train_window: tuple[float, int]) -> Path | None:
+    # every rank's RNG and training-loss window, so each resumes its own stream
+    ranks = _gather((_rng_state(device), train_window), d)
     if not d.main:
         return None
     state = {
@@ -885,7 +1261,9 @@ def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, em
         "scheduler": scheduler.state_dict(),
         "scaler": scaler.state_dict() if scaler is not None else None,
         "sampler": sampler.state_dict(),
-        "rng": rng,
+        "rng": [r[0] for r in ranks],
+        "plateau": plateau.state_dict(),
+        "train_loss_window": [[float(r[1][0]), int(r[1][1])] for r in ranks],
     }
     buf = io.BytesIO()
     torch.save(state, buf)
@@ -893,10 +1271,12 @@ def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, em
     if ema is not None:
         files[EMA_FILE] = _safetensors_bytes(ema.state_dict())
     norm = normalizer.state_dict() if normalizer is not None else None
-    extra = {"step": step, "world_size": d.world, "metrics": dict(metrics), "normalization": norm}
+    extra = {"step": step, "world_size": d.world, "metrics": dict(metrics), "normalization": norm,
+             "best_step": plateau.best_step, "best_val_loss": plateau.best_val}
     cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
     path = save_checkpoint(out / CHECKPOINTS / _ckpt_name(step), policy.state_dict(), cfg, extra,
                            extra_files=files)
+    _prune_best(out, keep=plateau.best_step)  # superseded best checkpoints
     if config.keep_checkpoints:
         import shutil
 
@@ -908,7 +1288,9 @@ def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, em
 
 
 def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, sampler, config: TrainConfig,
-             device: torch.device, d: _Dist) -> int:
+             device: torch.device, d: _Dist) -> tuple[int, _Plateau | None, tuple[float, int]]:
+    """Load ``ckpt`` into the training objects; returns ``(step, plateau state or None,
+    this rank's training-loss window since the last evaluation)``."""
     weights, cfg, extra = load_checkpoint(ckpt)
     if "policy" not in cfg:
         raise CheckpointError(f"cannot resume from {ckpt}: not a wamlab training checkpoint (no 'policy' in config.json)")
@@ -952,8 +1334,10 @@ def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, samp
         sampler.load_state_dict(state["sampler"])
         step = int(state["step"])
         rng = list(state["rng"])
+        plateau = _Plateau.from_state(state["plateau"]) if state.get("plateau") is not None else None
+        windows = [(float(w[0]), int(w[1])) for w in state.get("train_loss_window") or []]
     except Exception as exc:
-        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} lacks a valid sampler/step/rng "
+        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} lacks a valid sampler/step/rng/plateau "
                                f"entry: {type(exc).__name__}: {exc}") from None
     if len(rng) == d.world:
         _set_rng_state(rng[d.rank], device)
@@ -961,8 +1345,9 @@ def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, samp
         log.warning("checkpoint was written by %d processes, resuming with %d: RNG streams are reseeded",
                     len(rng), d.world)
         _seed_all(mix_seed(config.seed, d.rank, step))
+    window = windows[d.rank] if len(windows) == d.world else (0.0, 0)
     log.info("resumed %s at step %d", ckpt, step)
-    return step
+    return step, plateau, window
 
 
 # ----------------------------------------------------------------------------------
@@ -1043,19 +1428,26 @@ def _data_module() -> Any:
 
 def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps: int | None = None,
               out_dir: str | os.PathLike | None = None, overrides: Sequence[str] = ()) -> TrainResult:
-    """What ``wamlab train MODEL --data DIR`` does.
+    """What ``wamlab train MODEL --data DIR`` does, for every policy.
 
-    The policy config is ``preset`` plus the ``--set`` overrides; ``state_dim``,
-    ``action_dim`` and (unless set) ``cameras`` come from the dataset's features
-    (cameras: the preset's that the data has, else all its RGB cameras). Samples are
-    ``wamlab.data.WindowDataset(WamDataset(DIR), horizon=chunk_size, keys=<the policy's
-    inputs>)`` batched by ``wamlab.data.collate``; state and action are normalised with
-    the dataset's q01/q99 quantiles (``wamlab.data.Normalizer``, saved with every
-    checkpoint) when its stats have them. Output defaults to ``runs/<model>-<preset>``;
-    an existing run there is resumed.
+    1. The ``--set`` overrides are split into policy and train fields
+       (:func:`parse_overrides`); the train config is ``TrainConfig`` with the train fields,
+       ``steps`` and ``out_dir`` (default ``runs/<model>-<preset>``; an existing run there
+       is resumed).
+    2. The dataset's episodes are split into training and held-out episodes
+       (``wamlab.prepare.split_episodes``: ``val_fraction`` of them, at least one when
+       ``val_fraction > 0`` and there are two or more, drawn from ``seed``).
+    3. The policy's prepare hook (``wamlab.prepare.prepare_data``: its ``prepare_data``
+       classmethod, else ``wamlab.prepare.default_prepare``) builds the config (the preset,
+       the fields the model takes from the data and from its cached artifacts, then the
+       overrides), the policy (initial weights drawn from the run's seed, so that two runs
+       of the same command, or a run killed before its first checkpoint and restarted, are
+       the same run), the training and held-out datasets, the normalizer (saved with every
+       checkpoint) and the collate function; what it derives from the data (frozen-encoder
+       features, latent targets, statistics) is cached by ``wamlab.cache`` and reused by the
+       next run.
+    4. :func:`train` runs on the training dataset with the held-out one as ``val_dataset``.
     """
-    from wamlab import keys
-
     data = Path(data)
     if not data.exists():
         raise _DatasetNotFound("dataset folder not found", file=data)
@@ -1065,44 +1457,34 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
         overrides, {f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
         {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)},
     )
-    reader, windows, normalize = _data_module()
-    from wamlab.data.errors import FeatureError
+    reader, _windows, _normalize = _data_module()
+    from wamlab import prepare
 
-    ds = reader.WamDataset(data)
-    feats = ds.features
-    if keys.ACTION not in feats:
-        raise FeatureError(f"the dataset has no such feature (features: {', '.join(feats)})", file=data, feature=keys.ACTION)
-    inferred: dict[str, Any] = {"action_dim": int(np.prod(feats[keys.ACTION].shape))}
-    inferred["state_dim"] = int(np.prod(feats[keys.OBS_STATE].shape)) if keys.OBS_STATE in feats else 0
-    prefix = keys.OBS_IMAGES + "."
-    data_cams = [k[len(prefix):] for k, spec in feats.items() if k.startswith(prefix) and spec.is_image]
-    if "cameras" not in pol_over:
-        chosen = [c for c in base.cameras if c in data_cams]
-        inferred["cameras"] = tuple(chosen or data_cams)
-    cfg = cls.config_class.from_preset(preset, **{**inferred, **pol_over})
-    # the initial weights follow the run's seed, so that two runs of the same command (and
-    # a run killed before its first checkpoint, then restarted) are the same run
-    seed = trn_over.get("seed", TrainConfig.seed)
-    _seed_all(mix_seed(seed if isinstance(seed, int) and not isinstance(seed, bool) else 0, 0xC0FFEE))
-    policy = make_policy(model, cfg)
-    obs_keys = [k for k in policy.input_keys() if k != keys.TASK]
-    dataset = windows.WindowDataset(ds, horizon=cfg.chunk_size, keys=obs_keys)
-    if len(dataset) == 0:
-        raise DatasetError("the dataset has no training windows", file=data)
-    modes = {k: "quantile" for k in (keys.OBS_STATE, keys.ACTION)
-             if k in obs_keys + [keys.ACTION] and {"q01", "q99"} <= set(ds.stats.get(k, {}))}
-    normalizer = normalize.Normalizer(ds.stats, modes) if modes else None
-    if keys.ACTION not in modes:
-        log.warning("dataset %s has no q01/q99 stats for %r: actions are not normalised", data, keys.ACTION)
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{model}-{preset}"
     tc = {"out_dir": os.fspath(out), **trn_over}
     if steps is not None:
         tc["steps"] = steps
     config = TrainConfig(**tc)
+    ds = reader.WamDataset(data)
+    train_eps, val_eps = prepare.split_episodes(ds.num_episodes, config.val_fraction, config.seed)
+
+    def build_policy(cfg: Any) -> Policy:
+        _seed_all(mix_seed(config.seed, 0xC0FFEE))
+        return make_policy(model, cfg)
+
+    request = prepare.PrepareRequest(policy_class=cls, root=data, dataset=ds, preset=preset, overrides=pol_over,
+                                     train_episodes=train_eps, val_episodes=val_eps, build_policy=build_policy,
+                                     progress=config.progress)
+    prep = prepare.prepare_data(request)
+    policy, cfg = prep.policy, prep.policy.config
+    if len(prep.train) == 0:
+        raise DatasetError("the dataset has no training windows", file=data)
+    held = f"{len(prep.val)} held-out windows of {len(val_eps)} episode(s)" if prep.val is not None else "none held out"
     print(f"wamlab train: {model} ({preset}, {policy.num_parameters():,} parameters) on {data} "
-          f"({len(dataset)} windows; cameras {list(cfg.cameras)}, state {cfg.state_dim}, action {cfg.action_dim}) "
-          f"-> {out}")
-    result = train(policy, dataset, config, normalizer=normalizer, collate_fn=windows.collate)
+          f"({len(prep.train)} windows of {len(train_eps)} episode(s), {held}; cameras {list(cfg.cameras)}, "
+          f"state {cfg.state_dim}, action {cfg.action_dim}) -> {out}")
+    result = train(policy, prep.train, config, normalizer=prep.normalizer, collate_fn=prep.collate_fn,
+                   val_dataset=prep.val)
     loss = result.metrics.get("loss")
     print(f"wamlab train: step {result.step}/{config.steps}"
           + (f", loss {loss:.4g}" if loss is not None else "")

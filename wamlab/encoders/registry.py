@@ -114,6 +114,7 @@ __all__ = [
     "cache_key",
     "checkpoint_path",
     "encoder_config",
+    "encoder_identity",
     "encoder_info",
     "freeze",
     "get_encoder",
@@ -552,6 +553,20 @@ def effective_preset(preset: str) -> str:
                              f"(have: {', '.join(CORPUS_PRESETS)})")
         return override
     return preset
+
+
+def encoder_identity(name: str, preset: str = "cpu", *, weights: str | os.PathLike | None = None) -> dict:
+    """What decides the outputs of ``get_encoder(name, preset, weights=weights)`` in this
+    process, for cache keys of what an encoder computes: ``{"name", "weights"}`` (the
+    resolved path) when user weights are given or set in ``$WAMLAB_<NAME>_WEIGHTS``, else
+    ``{"name", "preset", "key"}`` with the effective preset (:func:`effective_preset`) and
+    its checkpoint's :func:`cache_key`. Loads and trains nothing."""
+    _spec(name)
+    weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
+    if weights:
+        return {"name": name, "weights": str(Path(weights).expanduser().resolve())}
+    used = effective_preset(preset)
+    return {"name": name, "preset": used, "key": cache_key(name, used)}
 
 
 def get_encoder(

@@ -285,6 +285,7 @@ def train_method(cfg: GatingConfig, method: str, root: str | os.PathLike | None 
     import torch
 
     from wamlab.cache import cached
+    from wamlab.encoders.registry import get_encoder
     from wamlab.policy import make_policy
     from wamlab.train import train
 
@@ -297,6 +298,7 @@ def train_method(cfg: GatingConfig, method: str, root: str | os.PathLike | None 
         assert_segmented(data_root)  # RISE learns from segmented demonstrations only
         pcfg = policy_config(cfg, method)
         win, norm = training_data(data_root, pcfg)
+        get_encoder("semantic", pcfg.encoder_preset)  # the frozen encoder RISE loads (cached)
         policy = make_policy("rise", pcfg)
         res = train(policy, win, dataclasses.replace(_train_config(cfg), out_dir=str(work)), normalizer=norm)
         return {"steps": res.step, "loop_s": res.loop_s, "metrics": res.metrics}

@@ -59,6 +59,7 @@ __all__ = [
     "encode_frames",
     "episode_keypoints",
     "feedback_obs",
+    "pool_tokens",
     "select_keypoints",
     "window_motion",
 ]
@@ -99,17 +100,21 @@ def encode_frames(encoder: torch.nn.Module, images: np.ndarray | Tensor, pool: i
         device = next(encoder.parameters()).device
     except StopIteration:
         device = torch.device("cpu")
-    out = []
-    for i in range(0, x.shape[0], batch):
-        tok = encoder(x[i:i + batch].to(device))
-        cls, patches = tok[:, :1], tok[:, 1:]
-        g = int(round(patches.shape[1] ** 0.5))
-        if g * g != patches.shape[1]:
-            raise ValueError(f"encoder returned {patches.shape[1]} patch tokens, not a square grid")
-        grid = patches.transpose(1, 2).reshape(tok.shape[0], tok.shape[-1], g, g)
-        pooled = F.adaptive_avg_pool2d(grid, pool).flatten(2).transpose(1, 2)
-        out.append(torch.cat([cls, pooled], dim=1).float())
+    out = [pool_tokens(encoder(x[i:i + batch].to(device)), pool) for i in range(0, x.shape[0], batch)]
     return torch.cat(out) if out else torch.zeros(0, 1 + pool * pool, 0)
+
+
+def pool_tokens(tokens: Tensor, pool: int) -> Tensor:
+    """Encoder tokens ``[N, 1 + g*g, D]`` (CLS first, row-major patches) -> float32
+    ``[N, 1 + pool**2, D]``: the CLS token, then the ``g x g`` patch grid average-pooled to
+    ``pool x pool``."""
+    cls, patches = tokens[:, :1], tokens[:, 1:]
+    g = int(round(patches.shape[1] ** 0.5))
+    if g * g != patches.shape[1]:
+        raise ValueError(f"encoder returned {patches.shape[1]} patch tokens, not a square grid")
+    grid = patches.transpose(1, 2).reshape(tokens.shape[0], tokens.shape[-1], g, g)
+    pooled = F.adaptive_avg_pool2d(grid, pool).flatten(2).transpose(1, 2)
+    return torch.cat([cls, pooled], dim=1).float()
 
 
 def episode_keypoints(motion: np.ndarray) -> Keypoints:

@@ -49,12 +49,13 @@ _STRINGS = (keys.TASK, keys.EMBODIMENT, keys.SOURCE)
 
 def raw_flow_windows(root: str | Path, *, flow_frames: Sequence[int], horizon: int = 16,
                      window: int = 16, cameras: Sequence[str] = ("head",),
-                     episodes: Sequence[int] | None = None) -> list[dict[str, Any]]:
+                     episodes: Sequence[int] | None = None, images: bool = True) -> list[dict[str, Any]]:
     """The raw samples of the windows of dataset ``root`` that start a track query window.
 
-    Each: the current images, ``future.images.head [F, 3, H, W]`` at ``flow_frames``,
-    ``flow [F, G, G, 3]`` (cumulative, first frame's head-camera frame, invalid cells 0),
-    ``flow_valid [F, G, G]``, the action chunk, masks and strings.
+    Each: the current images, ``future.images.head [F, 3, H, W]`` at ``flow_frames``
+    (both left out with ``images=False``), ``flow [F, G, G, 3]`` (cumulative, first frame's
+    head-camera frame, invalid cells 0), ``flow_valid [F, G, G]``, the action chunk, masks,
+    strings, ``episode_index`` and ``frame_index`` (the window's first frame).
     """
     from wamlab.data.collect import flow_window_starts
     from wamlab.data.reader import WamDataset
@@ -66,8 +67,8 @@ def raw_flow_windows(root: str | Path, *, flow_frames: Sequence[int], horizon: i
         raise ValueError(f"{root}: no {keys.OBS_TRACKS} feature (collect with tracks=True)")
     grid = int(round(np.sqrt(feats[keys.OBS_TRACKS].shape[0])))
     head = keys.image_key("head")
-    wd = WindowDataset(ds, context=1, horizon=horizon, keys=[keys.image_key(c) for c in cameras],
-                       future={head: tuple(int(t) for t in flow_frames)}, flow_window=window,
+    wd = WindowDataset(ds, context=1, horizon=horizon, keys=[keys.image_key(c) for c in cameras] if images else [],
+                       future={head: tuple(int(t) for t in flow_frames)} if images else None, flow_window=window,
                        flow_camera_key=keys.camera_pose_key("head"), episodes=episodes,
                        image_dtype="uint8")
     out = []
@@ -77,14 +78,17 @@ def raw_flow_windows(root: str | Path, *, flow_frames: Sequence[int], horizon: i
         flow = s[keys.FUTURE_SCENE_FLOW].numpy()[frames]  # [F, N, 3]
         vis = s[keys.FUTURE_TRACKS_VISIBLE].numpy()[frames] if keys.FUTURE_TRACKS_VISIBLE in s else None
         valid = np.isfinite(flow).all(-1) & (vis if vis is not None else True)
-        out.append({
-            "images": {c: s[keys.image_key(c)][-1] for c in cameras},  # uint8 [3, H, W]
-            "future_head": s[keys.future_key("images.head")],  # uint8 [F, 3, H, W]
+        rec = {
             "flow": flow_grid(flow, valid, grid), "flow_valid": valid.reshape(len(frames), grid, grid),
             keys.ACTION: s[keys.ACTION].float(), keys.pad_key(keys.ACTION): s[keys.pad_key(keys.ACTION)],
             keys.MASK_ACTION: bool(s[keys.MASK_ACTION]), keys.TASK: s[keys.TASK],
             keys.EMBODIMENT: s[keys.EMBODIMENT], keys.EPISODE_INDEX: int(s[keys.EPISODE_INDEX]),
-        })
+            keys.FRAME_INDEX: int(s[keys.FRAME_INDEX]),
+        }
+        if images:
+            rec["images"] = {c: s[keys.image_key(c)][-1] for c in cameras}  # uint8 [3, H, W]
+            rec["future_head"] = s[keys.future_key("images.head")]  # uint8 [F, 3, H, W]
+        out.append(rec)
     return out
 
 

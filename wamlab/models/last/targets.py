@@ -49,12 +49,14 @@ from wamlab.models.last.model import FUTURE_LATENT
 __all__ = [
     "ENCODER_OF",
     "POOLED_TOKENS",
+    "TARGET_OUTPUTS",
     "LatentTable",
     "LatentWindows",
     "cached_latents",
     "encode_frames",
     "precompute_latents",
     "target_shape",
+    "target_tokens",
 ]
 
 ENCODER_OF = {
@@ -64,6 +66,13 @@ ENCODER_OF = {
     "semantic": "semantic",
 }
 POOLED_TOKENS = 16  # §IV-B.1: "pooled to 16 tokens per future timestep"
+TARGET_OUTPUTS = {
+    "geometry_registers": ("geometry", "registers"),
+    "geometry_pooled": ("geometry", "patches"),
+    "reconstruction": ("reconstruction", "latent"),
+    "semantic": ("semantic", "tokens"),
+}
+"""kind -> (frozen encoder, its output that :func:`target_tokens` turns into the targets)."""
 
 
 def _check_kind(kind: str) -> str:
@@ -83,27 +92,34 @@ def _pool_grid(tokens: Tensor, n_out: int = POOLED_TOKENS) -> Tensor:
     return F.adaptive_avg_pool2d(grid, s).flatten(2).transpose(1, 2)
 
 
+def target_tokens(kind: str, output: Tensor) -> Tensor:
+    """The target tokens ``[N, 16, D]`` of ``kind`` from the frozen encoder's output for the
+    frames (``TARGET_OUTPUTS[kind]``, i.e. ``wamlab.prepare.encoder_output``): geometry
+    registers as they are, geometry patch tokens or semantic patch tokens (CLS dropped)
+    2 x 2 average-pooled, reconstruction latents ``[N, C, h, w]`` pooled to 4 x 4 cells."""
+    _check_kind(kind)
+    z = output.float()
+    if kind == "geometry_registers":
+        return z
+    if kind == "geometry_pooled":
+        return _pool_grid(z)
+    if kind == "reconstruction":
+        s = int(round(POOLED_TOKENS**0.5))
+        return F.adaptive_avg_pool2d(z, s).flatten(2).transpose(1, 2)
+    return _pool_grid(z[:, 1:])  # semantic: [N, 1 + P, D], CLS first
+
+
 @torch.no_grad()
 def encode_frames(kind: str, encoder: torch.nn.Module, images: Tensor) -> Tensor:
     """Frozen-encoder tokens of wrist frames: ``images [N, 3, H, W]`` -> ``[N, 16, D]``.
 
     ``images`` are uint8 or float in [0, 1] (the encoders resize them).
     """
-    _check_kind(kind)
-    if kind == "geometry_registers":
-        return encoder(images).float()
-    if kind == "geometry_pooled":
-        from wamlab.encoders.frames import to_float_images
+    from wamlab.prepare import encoder_output
 
-        x, _ = to_float_images(images, encoder.image_size)
-        _, patches = encoder.encode_tokens(x)
-        return _pool_grid(patches.float())
-    if kind == "reconstruction":
-        z = encoder.encode(images).float()  # [N, C, h, w]
-        s = int(round(POOLED_TOKENS**0.5))
-        return F.adaptive_avg_pool2d(z, s).flatten(2).transpose(1, 2)
-    tokens = encoder(images).float()  # semantic: [N, 1 + P, D], CLS first
-    return _pool_grid(tokens[:, 1:])
+    _check_kind(kind)
+    name, output = TARGET_OUTPUTS[kind]
+    return target_tokens(kind, encoder_output(name, output, encoder, images))
 
 
 def target_shape(kind: str, preset: str = "cpu") -> tuple[int, int]:
@@ -161,7 +177,8 @@ def cached_latents(dataset_root: str | Path, kind: str, cameras: Sequence[str] =
         shape = np.load(path, mmap_mode="r").shape
         return {"shape": list(shape)}
 
-    return cached("last/latents", config, build, code=["wamlab.models.last.targets", "wamlab.encoders", "wamlab.data"]) / "latents.npy"
+    code = ["wamlab.models.last.targets", "wamlab.prepare", "wamlab.encoders", "wamlab.data"]
+    return cached("last/latents", config, build, code=code) / "latents.npy"
 
 
 class LatentTable:

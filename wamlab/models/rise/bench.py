@@ -11,6 +11,8 @@ instruction, K = 4 Euler steps, batch 1, one torch thread), random weights:
   evaluates every control step;
 * ``chunk_ratio_M2_vs_M1``: the cost of the second expert;
 * ``train_step_ms_M{m}``: one forward + backward at batch 32 (chunk 16).
+
+A missing frozen encoder is trained (and cached) before the first policy is built.
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ def bench_rise(quick: bool) -> dict[str, Any]:
     import torch
 
     from wamlab import keys
-    from wamlab.policy import make_policy
+    from wamlab.encoders.registry import get_encoder
+    from wamlab.policy import make_config, make_policy
 
     torch.set_num_threads(1)
+    get_encoder("semantic", make_config("rise").encoder_preset)  # the constructor only loads it: train it once here
     torch.manual_seed(0)
     reps = 5 if quick else 20
     out: dict[str, Any] = {"preset": "cpu", "K": None, "device": "cpu"}
