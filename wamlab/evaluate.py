@@ -122,6 +122,8 @@ __all__ = [
     "load_for_eval",
     "subtask_success",
     "task_progress",
+    "wilson_interval",
+    "within_noise",
 ]
 
 log = logging.getLogger(__name__)
@@ -162,6 +164,44 @@ def subtask_success(episodes_done: Sequence[Sequence[bool]]) -> list[float]:
         raise ValueError(f"subtask_success: episodes have different numbers of subtasks: "
                          f"{sorted({len(r) for r in rows})}")
     return [sum(r[k] for r in rows) / len(rows) for k in range(n)]
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval ``(lo, hi)`` of a success rate of ``successes`` out of ``n`` trials.
+
+    The bounds are the two solutions ``p`` of ``|k/n - p| = z * sqrt(p (1 - p) / n)``
+    (``z = 1.96``: 95 %), in closed form ``(p_hat + z^2/2n -+ z sqrt(p_hat (1 - p_hat)/n +
+    z^2/4n^2)) / (1 + z^2/n)``. Unlike the normal approximation it stays inside [0, 1]
+    and is not empty at 0 or n successes (0 of 10: ``(0, 0.2775)``).
+    """
+    for name, v in (("successes", successes), ("n", n)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            raise ConfigError(f"wilson_interval: {name} must be an int, got {v!r}")
+    if n < 1 or not 0 <= successes <= n:
+        raise ConfigError(f"wilson_interval: need n >= 1 and 0 <= successes <= n, got successes={successes}, n={n}")
+    if not (isinstance(z, int | float) and not isinstance(z, bool) and z > 0 and np.isfinite(z)):
+        raise ConfigError(f"wilson_interval: z must be a positive finite number, got {z!r}")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    center = (p + z2 / (2 * n)) / denom
+    half = z * np.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denom
+    lo = 0.0 if successes == 0 else max(0.0, float(center - half))
+    hi = 1.0 if successes == n else min(1.0, float(center + half))
+    return lo, hi
+
+
+def within_noise(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether two intervals ``(lo, hi)`` overlap (closed intervals; touching counts).
+
+    A comparison of two rates whose intervals overlap is reported as "within noise", never
+    as a difference; a rate against a fixed threshold ``t`` is the interval ``(t, t)``.
+    """
+    (alo, ahi), (blo, bhi) = (tuple(map(float, x)) for x in (a, b))
+    for lo, hi in ((alo, ahi), (blo, bhi)):
+        if not lo <= hi:
+            raise ConfigError(f"within_noise: an interval needs lo <= hi, got ({lo}, {hi})")
+    return alo <= bhi and blo <= ahi
 
 
 # ----------------------------------------------------------------------------------
@@ -246,10 +286,13 @@ class ObservationAdapter:
 
     @classmethod
     def for_policy(cls, policy: Any, normalizer: Any = None, **kwargs: Any) -> ObservationAdapter:
-        """The adapter of ``policy``: its input keys, context, device and input sizes."""
+        """The adapter of ``policy``: its input keys, device, input sizes and observation
+        history (``context``, ``decimation`` = :meth:`~wamlab.policy.Policy.observation_history`,
+        the frames and stride its training windows hold)."""
         cfg = policy.config
-        kwargs.setdefault("context", int(getattr(cfg, "context", 1) or 1))
-        kwargs.setdefault("decimation", int(getattr(cfg, "decimation", 1) or 1))
+        frames, stride = policy.observation_history()
+        kwargs.setdefault("context", frames)
+        kwargs.setdefault("decimation", stride)
         try:
             kwargs.setdefault("device", next(policy.parameters()).device)
         except StopIteration:
@@ -388,14 +431,17 @@ class ObservationAdapter:
 
 
 def _checkpoint_dir(path: str | os.PathLike) -> Path:
-    from wamlab.train import latest_checkpoint
+    """``path`` if it is a checkpoint folder; for a run folder its best checkpoint
+    (lowest held-out loss, :func:`wamlab.train.best_checkpoint`) when it has one, else
+    its newest step checkpoint."""
+    from wamlab.train import best_checkpoint, latest_checkpoint
 
     path = Path(path)
     if not path.exists():
         raise CheckpointNotFoundError(f"checkpoint not found: {path}")
     if (path / "model.safetensors").is_file():
         return path
-    latest = latest_checkpoint(path)
+    latest = best_checkpoint(path) or latest_checkpoint(path)
     if latest is None:
         raise CheckpointNotFoundError(f"no wamlab checkpoint in {path} (expected model.safetensors there or "
                                 f"checkpoints/step_*/ below it)")
@@ -521,6 +567,13 @@ class EvalResult:
         return sum(e.success for e in self.episodes) / self.n if self.n else float("nan")
 
     @property
+    def success_interval(self) -> tuple[float, float]:
+        """Wilson 95 % interval of :attr:`success_rate` (:func:`wilson_interval`); NaNs for no episodes."""
+        if not self.n:
+            return float("nan"), float("nan")
+        return wilson_interval(sum(bool(e.success) for e in self.episodes), self.n)
+
+    @property
     def task_progress(self) -> float:
         return sum(e.progress for e in self.episodes) / self.n if self.n else float("nan")
 
@@ -604,7 +657,8 @@ class EvalResult:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         lat = self.latency_ms
-        d["metrics"] = {"success_rate": self.success_rate, "task_progress": self.task_progress,
+        d["metrics"] = {"success_rate": self.success_rate, "success_interval": list(self.success_interval),
+                        "task_progress": self.task_progress,
                         "subtask_success": dict(zip(self.subtask_labels(), self.subtask_success)),
                         "mean_steps": self.mean_steps, "latency_ms": lat}
         return d

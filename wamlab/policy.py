@@ -58,6 +58,7 @@ __all__ = [
     "Policy",
     "PolicyConfig",
     "TemporalEnsembler",
+    "FLOW_HEAD_REMEDY",
     "augment_state",
     "make_config",
     "make_policy",
@@ -115,6 +116,9 @@ class PolicyConfig:
             middle of the normalised range (see :func:`augment_state`).
         state_noise: training only: the standard deviation of Gaussian noise added to the
             normalised ``observation.state``.
+        noise_scale: inference only, for the flow-matching heads: the scale of the prior
+            sample the action ODE starts from (:attr:`wamlab.nn.flow.FlowMatching.noise_scale`;
+            1 = sample, 0 = integrate from the prior's mean). Heads without a prior ignore it.
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
@@ -130,6 +134,7 @@ class PolicyConfig:
     temporal_ensemble_m: float | None = None
     state_dropout: float = 0.0
     state_noise: float = 0.0
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         # JSON gives lists where the dataclass wants tuples
@@ -176,6 +181,7 @@ class PolicyConfig:
             raise ConfigError(f"{self._where('device')} is not a device: {self.device!r} ({exc})") from None
         self._check_float("state_dropout", minimum=0.0, maximum=1.0)
         self._check_float("state_noise", minimum=0.0)
+        self._check_float("noise_scale", minimum=0.0)
         if self.temporal_ensemble_m is not None:
             m = self.temporal_ensemble_m
             if isinstance(m, bool) or not isinstance(m, int | float) or not math.isfinite(m):
@@ -406,6 +412,16 @@ def augment_state(batch: Mapping[str, Any], *, dropout: float, noise: float,
     return out
 
 
+#: The settings every flow-matching head's "cpu" preset applies against the
+#: proprioception trap (see :func:`augment_state`): drop the state for half of the
+#: training samples, and integrate the action ODE from the prior's mean at inference.
+#: Measured on the task ladder (``figures/bench/state_remedy.json``, made by
+#: ``scripts/state_remedy_ablation.py``): each alone leaves the flow DiT far below ACT,
+#: together they close most of the gap. The "paper" presets keep the papers' inputs and
+#: sampler; where a paper fixes them, this is a labelled deviation in the model's docstring.
+FLOW_HEAD_REMEDY: dict[str, float] = {"state_dropout": 0.5, "noise_scale": 0.0}
+
+
 def _state_augmentation_hook(module: nn.Module, args: tuple[Any, ...]) -> tuple[Any, ...] | None:
     """Forward pre-hook of every :class:`Policy`: :func:`augment_state` on the training
     batch (``forward`` only, in training mode; inference never sees it)."""
@@ -472,6 +488,24 @@ class Policy(nn.Module):
     def target_keys(self) -> list[str]:
         """Keys :meth:`forward` needs besides :meth:`input_keys`."""
         return [keys.ACTION]
+
+    def observation_history(self) -> tuple[int, int]:
+        """``(frames, stride)``: the observation history the policy reads.
+
+        At frame ``t`` every observation key of :meth:`input_keys` holds the ``frames``
+        frames ``t - stride * (frames - 1), ..., t - stride, t``, oldest first, as
+        ``[B, frames, ...]``; positions before the episode start repeat its first frame and
+        are True in ``<key>_is_pad`` (the LeRobot convention). This is the one declaration
+        that both the training windows (:func:`wamlab.prepare.default_prepare` and the
+        models' prepare hooks) and closed-loop evaluation
+        (:meth:`wamlab.evaluate.ObservationAdapter.for_policy`) build from.
+
+        Default: the config's ``context`` and ``decimation`` fields where it has them
+        (Being-M0.7's prior context), else ``(1, 1)``, the current frame only. A model
+        whose config names its history otherwise overrides this.
+        """
+        c = self.config
+        return int(getattr(c, "context", 1)), int(getattr(c, "decimation", 1))
 
     def check_batch(self, batch: Mapping[str, Any], *, training: bool = True) -> None:
         """Validate a batch (``training=True``) or an observation before the model sees it.

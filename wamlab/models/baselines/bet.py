@@ -191,6 +191,10 @@ class BeTPolicy(Policy):
     def _device(self) -> torch.device:
         return self.bin_head.weight.device
 
+    def observation_history(self) -> tuple[int, int]:
+        """``(window, 1)``: the last ``window`` control steps, consecutive (BeT's context)."""
+        return self.config.window, 1
+
     # -- bins
     def prepare(self, data: Any, *, normalizer: Any = None, is_pad: Tensor | None = None,
                 max_frames: int | None = None) -> Tensor:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from wamlab.policy import PolicyConfig
+from wamlab.policy import FLOW_HEAD_REMEDY, PolicyConfig
 
 __all__ = ["BCConfig"]
 
@@ -266,6 +266,7 @@ class DiffusionConfig(_BaselineChecks, PolicyConfig):
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "cpu": {
+            **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 16,
             "n_action_steps": 8,
             "n_obs_steps": 2,
@@ -383,6 +384,7 @@ class FlowDiTConfig(_BaselineChecks, PolicyConfig):
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "cpu": {
+            **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 16,
             "n_action_steps": 8,
             "cameras": ("head",),

@@ -25,6 +25,12 @@ generative objective changes: DDPM noise prediction becomes wamlab's flow matchi
    ``metrics``: ``loss`` and ``flow``.
 4. **Inference**: :func:`~wamlab.nn.flow.euler_sample` with ``num_inference_steps``
    Euler steps from ``N(0, I)`` (DDPM: 100 denoising steps).
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+Diffusion Policy conditions on the state and samples from noise; the cpu preset drops the state for half of the training samples
+(``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
+= 0``) at inference, since a small head fed the state copies it and ignores its camera.
+The "paper" preset keeps the paper's inputs and sampler.
 """
 
 from __future__ import annotations
@@ -160,10 +166,15 @@ class DiffusionPolicy(FlowChunkPolicy):
         self.obs_dim = c.state_dim + len(c.cameras) * c.vision_out_dim
         self.unet = ConditionalUnet1D(c.action_dim, c.n_obs_steps * self.obs_dim, c.down_dims,
                                       c.kernel_size, c.n_groups, c.time_embed_dim, c.film_scale)
-        self.flow = FlowMatching(schedule=c.time_schedule, num_steps=c.num_inference_steps, shift=c.shift)
+        self.flow = FlowMatching(schedule=c.time_schedule, num_steps=c.num_inference_steps, shift=c.shift,
+                                 noise_scale=c.noise_scale)
 
     def _device(self) -> torch.device:
         return self.unet.final[1].weight.device
+
+    def observation_history(self) -> tuple[int, int]:
+        """``(n_obs_steps, 1)``: the last ``n_obs_steps`` control steps, consecutive (``T_o``)."""
+        return self.config.n_obs_steps, 1
 
     def encode_observation(self, obs: Mapping[str, Any]) -> Tensor:
         """The global condition ``[B, n_obs_steps * obs_dim]`` (frames oldest first)."""

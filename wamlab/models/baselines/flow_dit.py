@@ -39,6 +39,12 @@ so a mixture is ``sum_i g_i * head_i(x, tau, **ctx)``.
 
 Shared helpers used by the other baselines (ACT, Diffusion Policy) also live here:
 :func:`obs_history`, :func:`fill_padded_actions`, :func:`action_target`.
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+GR00T puts the state token in the DiT sequence and samples from noise; the cpu preset drops the state for half of the training samples
+(``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
+= 0``) at inference, since a small head fed the state copies it and ignores its camera.
+The "paper" preset keeps the paper's inputs and sampler.
 """
 
 from __future__ import annotations
@@ -403,7 +409,8 @@ class FlowDiTPolicy(FlowChunkPolicy):
             context_dim=ctx_dim if has_context else None, cross_every=2 if c.interleave else 1,
             n_future_tokens=c.n_future_tokens, qk_norm=c.qk_norm)
         self.flow = FlowMatching(schedule=c.time_schedule, alpha=c.time_alpha, beta=c.time_beta,
-                                 s=c.time_s, num_steps=c.num_inference_steps, shift=c.shift)
+                                 s=c.time_s, num_steps=c.num_inference_steps, shift=c.shift,
+                                 noise_scale=c.noise_scale)
 
     def input_keys(self) -> list[str]:
         out = super().input_keys()

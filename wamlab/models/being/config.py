@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from wamlab.policy import PolicyConfig
+from wamlab.policy import FLOW_HEAD_REMEDY, PolicyConfig
 
 __all__ = ["BeingConfig", "uniform_layers"]
 
@@ -98,6 +98,7 @@ class BeingConfig(PolicyConfig):
             "num_inference_steps": 4, "refresh_every": 6, "text_encoder": "hashing",
         },
         "cpu": {
+            **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 16, "n_action_steps": 8, "action_dim": 16, "state_dim": 35,
             "context": 3, "future": 6, "decimation": 4, "latent_dim": 96, "visual_pool": 2,
             "prior_dim": 64, "prior_layers": 4, "prior_heads": 4,

@@ -50,6 +50,12 @@ Read top to bottom; each part cites the paper (../shared/papers/being-m0.7_laten
 
 Deviations (stated in the notebook): no dropout (Table 2: 0.1); MiniLM / hashing text
 features instead of DistilBERT; tokens per frame pooled (the paper does not say).
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+Being-M0.7 App. A feeds the action expert the proprioceptive state (joint positions, velocities, gravity) and samples from noise; the cpu preset drops the state for half of the training samples
+(``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
+= 0``) at inference, since a small head fed the state copies it and ignores its camera.
+The "paper" preset keeps the paper's inputs and sampler.
 """
 
 from __future__ import annotations
@@ -67,7 +73,7 @@ from wamlab.models.being import data as bd
 from wamlab.models.being.config import BeingConfig
 from wamlab.nn.attention import CapturableAttention, chunk_mask_from_flags
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_1d
-from wamlab.nn.flow import clean_estimate, flow_loss, interpolate, velocity_target
+from wamlab.nn.flow import FlowMatching, clean_estimate, flow_loss, interpolate, velocity_target
 from wamlab.nn.mot import MoTBlock
 from wamlab.nn.transformer import FeedForward
 from wamlab.policy import Policy, register_policy
@@ -384,11 +390,21 @@ class BeingPolicy(Policy):
 
     config_class = BeingConfig
 
+    @classmethod
+    def prepare_data(cls, request: Any) -> Any:
+        """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
+        policy, its training and held-out data (:func:`wamlab.models.being.prepare.prepare_data`)."""
+        from wamlab.models.being.prepare import prepare_data
+
+        return prepare_data(request)
+
     def __init__(self, config: BeingConfig) -> None:
         super().__init__(config)
         c = config
         self.prior = PriorWAM(c)
         self.expert = ActionExpert(c)
+        # the start of both ODEs at inference (future latents / motion, and the actions)
+        self.flow = FlowMatching(num_steps=c.num_inference_steps, noise_scale=c.noise_scale)
         self.layers = c.layers_connected
         D = c.latent_dim
         self.register_buffer("latent_mean", torch.zeros(D))
@@ -575,8 +591,8 @@ class BeingPolicy(Policy):
         dev = self._device()
         z_c, m_c = self.std_latent(z_ctx.to(dev)), self.std_motion(m_ctx_raw.to(dev))
         if noise is None:
-            zf = torch.randn((B, F, *z_c.shape[2:]), device=dev, generator=generator)
-            mf = torch.randn((B, F, c.motion_dim), device=dev, generator=generator)
+            zf = self.flow.prior((B, F, *z_c.shape[2:]), device=dev, generator=generator)
+            mf = self.flow.prior((B, F, c.motion_dim), device=dev, generator=generator)
         else:
             zf, mf = (n.to(dev) for n in noise)
         valid = torch.ones(B, K + F, dtype=torch.bool, device=dev)
@@ -614,7 +630,7 @@ class BeingPolicy(Policy):
         dev = self._device()
         B = latent.shape[0]
         N = c.num_inference_steps
-        a = (torch.randn((B, c.chunk_size, c.action_dim), device=dev, generator=generator)
+        a = (self.flow.prior((B, c.chunk_size, c.action_dim), device=dev, generator=generator)
              if noise is None else noise.to(dev))
         obs = self.expert.obs_tokens(self.std_latent(latent.to(dev)), state.to(dev), progress.to(dev))
         static = self.expert.obs_kv(obs)  # [layer] (k, v)

@@ -49,7 +49,7 @@ import dataclasses
 from typing import Any, ClassVar
 
 from wamlab import keys
-from wamlab.policy import PolicyConfig
+from wamlab.policy import FLOW_HEAD_REMEDY, PolicyConfig
 
 __all__ = [
     "FUTURE_FLOW_LATENT",
@@ -112,6 +112,7 @@ class FlomoConfig(PolicyConfig):
             "encoder_preset": "test", "text_encoder": None,
         },
         "cpu": {
+            "noise_scale": FLOW_HEAD_REMEDY["noise_scale"],  # the remedy (wamlab.policy); no state to drop
             "chunk_size": 16, "n_action_steps": 16, "action_dim": 17, "state_dim": 0,
             "cameras": ("head",), "dim": 64, "n_layers": 4, "n_heads": 4, "ffn_ratio": 4.0,
             "latent_channels": 16, "latent_size": 8, "patch": 2, "flow_frames": (5, 10, 15),

@@ -49,6 +49,11 @@ LoRA on a pretrained 5B video DiT; a per-frame conv autoencoder instead of the c
 Wan VAE (latent frames are kept at ``flow_frames`` offsets instead of a temporal stride
 4); one adaLN time for all tokens, clean prefix included (Wan 2.2 TI2V gives the clean
 first frame timestep 0 per token); Euler instead of UniPC.
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+FLOMO samples its joint action / scene-flow chunk from noise; the cpu preset integrates the action ODE from the prior's mean
+(``noise_scale = 0``) at inference. FLOMO uses no state, so nothing is dropped. The
+"paper" preset keeps the paper's sampler.
 """
 
 from __future__ import annotations
@@ -201,11 +206,20 @@ class FlomoPolicy(Policy):
 
     config_class = FlomoConfig
 
+    @classmethod
+    def prepare_data(cls, request: Any) -> Any:
+        """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
+        policy, its training and held-out data (:func:`wamlab.models.flomo.prepare.prepare_data`)."""
+        from wamlab.models.flomo.prepare import prepare_data
+
+        return prepare_data(request)
+
     def __init__(self, config: FlomoConfig) -> None:
         super().__init__(config)
         c = config
         self.net = FlomoDenoiser(c, MINILM_DIM if c.text_encoder is not None else None)
-        self.flow = FlowMatching(schedule=c.time_schedule, num_steps=c.num_inference_steps, shift=c.shift)
+        self.flow = FlowMatching(schedule=c.time_schedule, num_steps=c.num_inference_steps, shift=c.shift,
+                                 noise_scale=c.noise_scale)
         self._frozen: dict[str, nn.Module] = {}  # frozen encoder; a plain dict keeps it out of the state dict
         self._text = None
 
@@ -375,7 +389,8 @@ class FlomoPolicy(Policy):
         names = list(shapes)
         sizes = [int(torch.Size(s[1:]).numel()) for s in shapes.values()]
         if noise is None:
-            x = torch.cat([torch.randn(shapes[n], device=dev, generator=generator).reshape(b, -1) for n in names], 1)
+            x = torch.cat([self.flow.prior(shapes[n], device=dev, generator=generator).reshape(b, -1)
+                           for n in names], 1)
         else:
             x = torch.cat([noise[n].to(dev).reshape(b, -1) for n in names], 1)
 

@@ -40,7 +40,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from wamlab.policy import PolicyConfig
+from wamlab.policy import FLOW_HEAD_REMEDY, PolicyConfig
 
 __all__ = ["FFNS", "LATENT_TARGETS", "MASKS", "ROPES", "LaSTConfig"]
 
@@ -78,6 +78,7 @@ class LaSTConfig(PolicyConfig):
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "cpu": {
+            **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 8,
             "n_action_steps": 4,
             "cameras": ("head", "wrist_left", "wrist_right"),

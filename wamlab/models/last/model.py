@@ -43,6 +43,12 @@ Paper: ../shared/papers/last1.0_control-centric-latent-wam.md. Read top to botto
    integrates latent and action jointly -- what the probes read and the bench compares.
 
 Normalisation lives outside the model (state / action quantiles: ``wamlab.data.Normalizer``).
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+LaST 1.0 feeds the proprioceptive state to the action branch and samples from noise; the cpu preset drops the state for half of the training samples
+(``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
+= 0``) at inference, since a small head fed the state copies it and ignores its camera.
+The "paper" preset keeps the paper's inputs and sampler.
 """
 
 from __future__ import annotations
@@ -326,6 +332,14 @@ class LaSTPolicy(Policy):
 
     config_class = LaSTConfig
 
+    @classmethod
+    def prepare_data(cls, request: Any) -> Any:
+        """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
+        policy, its training and held-out data (:func:`wamlab.models.last.prepare.prepare_data`)."""
+        from wamlab.models.last.prepare import prepare_data
+
+        return prepare_data(request)
+
     def __init__(self, config: LaSTConfig) -> None:
         super().__init__(config)
         c = config
@@ -343,7 +357,7 @@ class LaSTPolicy(Policy):
         self.latent_head = _head(d, c.latent_in_dim) if c.has_latent else None
         self.rope = rope_for(c)
         self.flow = FlowMatching(schedule="beta", alpha=c.time_alpha, beta=c.time_beta, s=c.time_s,
-                                 num_steps=c.num_inference_steps)
+                                 num_steps=c.num_inference_steps, noise_scale=c.noise_scale)
         self._warned = False
         for include in (True, False):
             lay = token_layout(c, include_latent=include)
@@ -531,14 +545,15 @@ class LaSTPolicy(Policy):
         ctx = self.encode_context(obs)
         b = ctx[0].shape[0]
         shape_a = (b, c.chunk_size, c.action_dim)
-        x_a = noise if noise is not None else torch.randn(shape_a, generator=generator, device=dev)
+        x_a = noise if noise is not None else self.flow.prior(shape_a, generator=generator, device=dev)
         if tuple(x_a.shape) != shape_a:
             raise ValueError(f"last: noise must be {shape_a}, got {tuple(x_a.shape)}")
         x_a = x_a.to(dev)
         x_z = None
         if keep:
             shape_z = (b, c.num_latent_tokens, c.latent_in_dim)
-            x_z = latent_noise if latent_noise is not None else torch.randn(shape_z, generator=generator, device=dev)
+            x_z = (latent_noise if latent_noise is not None
+                   else self.flow.prior(shape_z, generator=generator, device=dev))
             x_z = x_z.to(dev)
         grid = time_grid(c.num_inference_steps, device=dev)
         h_act = None

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
-from wamlab.policy import PolicyConfig
+from wamlab.policy import FLOW_HEAD_REMEDY, PolicyConfig
 
 __all__ = ["TRAINING_MODES", "RISEConfig"]
 
@@ -89,6 +89,7 @@ class RISEConfig(PolicyConfig):
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "cpu": {
+            **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 16,
             "n_action_steps": 8,
             "action_dim": 16,

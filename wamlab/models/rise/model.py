@@ -9,7 +9,10 @@ Read top to bottom; section / equation numbers are the paper's.
    features (:func:`wamlab.encoders.text.get_text_encoder`), each projected to the model
    width with a learned type embedding, then ``n_backbone_layers`` trainable
    self-attention blocks. ``vision="conv"`` swaps the frozen encoder for a small
-   trainable conv grid (tests).
+   trainable conv grid (tests). The constructor loads the encoder from its cache and
+   never trains it (:func:`frozen_encoder`); in training the tokens come precomputed in
+   the batch (``observation.features.semantic.<cam>``, cached once per dataset by
+   :mod:`wamlab.models.rise.prepare`), so the frozen ViT runs only at inference.
 2. **M DiT experts** (Eq. 9): ``M`` copies of the GR00T-style
    :class:`~wamlab.models.baselines.flow_dit.FlowActionHead`; expert ``i`` maps
    ``(z_t, u^tau, q_t, tau)`` to a velocity. ``z_t`` is its cross-attention context and the
@@ -39,6 +42,12 @@ Read top to bottom; section / equation numbers are the paper's.
 
 The energy statistics of Eq. 17 (dataset-level centres and scales) are fitted by
 :meth:`RISEPolicy.prepare`, which :func:`wamlab.train.train` calls before the first step.
+
+Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
+RISE (Sec. III) conditions the experts on the proprioceptive state s_t^pro and samples from noise; the cpu preset drops the state for half of the training samples
+(``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
+= 0``) at inference, since a small head fed the state copies it and ignores its camera.
+The "paper" preset keeps the paper's inputs and sampler.
 """
 
 from __future__ import annotations
@@ -71,11 +80,28 @@ from wamlab.nn.flow import FlowMatching, flow_loss, from_pi0_time, to_pi0_veloci
 from wamlab.nn.transformer import TransformerBlock
 from wamlab.policy import Policy, register_policy
 
-__all__ = ["MetaController", "RISEBackbone", "RISEPolicy", "rise_euler_reference"]
+__all__ = ["MetaController", "RISEBackbone", "RISEPolicy", "frozen_encoder", "rise_euler_reference"]
 
 
 # ----------------------------------------------------------------------------------
 # backbone (Eq. 8)
+
+
+def frozen_encoder(config: RISEConfig) -> nn.Module:
+    """The frozen ``semantic`` encoder of ``config.encoder_preset`` from the encoder cache.
+
+    Never trains one: a missing encoder raises ``EncoderNotTrainedError`` (a
+    ``FileNotFoundError``) saying how to build it -- ``wamlab train rise`` does in its
+    prepare step (:mod:`wamlab.models.rise.prepare`).
+    """
+    from wamlab.encoders.registry import EncoderNotTrainedError, get_encoder
+
+    try:
+        return get_encoder("semantic", config.encoder_preset, train_if_missing=False)
+    except EncoderNotTrainedError as exc:
+        raise EncoderNotTrainedError(
+            f"rise: its frozen image encoder is not trained yet ({exc}); `wamlab train rise --data DIR` "
+            f"trains it in its prepare step") from None
 
 
 class RISEBackbone(nn.Module):
@@ -91,9 +117,7 @@ class RISEBackbone(nn.Module):
             vision_width=c.vision_width, text_encoder=c.text_encoder)
         self._frozen: list[nn.Module] = []  # the frozen encoder, outside the module tree
         if not conv and c.cameras:
-            from wamlab.encoders.registry import get_encoder
-
-            enc = get_encoder("semantic", c.encoder_preset)
+            enc = frozen_encoder(c)
             self._frozen.append(enc)
             n_tok = 1 + int(enc.grid_size) ** 2
             self.image_proj = nn.Linear(int(enc.embed_dim), c.dim)
@@ -115,14 +139,20 @@ class RISEBackbone(nn.Module):
             return None
         if self.image_proj is None:
             return self.tokenizer.image_tokens(obs)
-        enc = self.frozen_encoder
+        from wamlab.prepare import feature_key
+
         w = self.image_proj.weight
-        enc.to(w.device)
         out = []
         for i, cam in enumerate(c.cameras):
-            img = obs_history(obs[keys.image_key(cam)], 3, 1)[:, -1].to(w.device)
-            with torch.no_grad():
-                feats = enc(img)  # [B, 1 + N, D], frozen
+            fk = feature_key("semantic", cam)
+            if fk in obs:  # precomputed by the prepare step (wamlab.prepare.frame_features)
+                feats = obs[fk]
+                feats = (feats[:, -1] if feats.ndim == 4 else feats).to(w.device)
+            else:
+                enc = self.frozen_encoder.to(w.device)
+                img = obs_history(obs[keys.image_key(cam)], 3, 1)[:, -1].to(w.device)
+                with torch.no_grad():
+                    feats = enc(img)  # [B, 1 + N, D], frozen
             out.append(self.image_proj(feats.to(w.dtype)) + self.image_pos + self.camera_embed[i])
         return torch.cat(out, dim=1)
 
@@ -197,6 +227,14 @@ class RISEPolicy(Policy):
 
     config_class = RISEConfig
 
+    @classmethod
+    def prepare_data(cls, request: Any) -> Any:
+        """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
+        policy, its training and held-out data (:func:`wamlab.models.rise.prepare.prepare_data`)."""
+        from wamlab.models.rise.prepare import prepare_data
+
+        return prepare_data(request)
+
     def __init__(self, config: RISEConfig) -> None:
         super().__init__(config)
         c = config
@@ -208,7 +246,7 @@ class RISEPolicy(Policy):
             for _ in range(c.n_experts))
         self.meta = MetaController(c.dim, c.meta_hidden, c.n_experts)
         self.flow = FlowMatching(schedule="beta", alpha=c.time_alpha, beta=c.time_beta, s=c.time_s,
-                                 num_steps=c.num_inference_steps)
+                                 num_steps=c.num_inference_steps, noise_scale=c.noise_scale)
         u0, u1 = c.upper_dims
         l0, l1 = c.lower_dims
         self.upper, self.lower = slice(u0, u1), slice(l0, l1)
