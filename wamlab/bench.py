@@ -30,6 +30,7 @@ _SUITE_MODULES = {
     "mimo": "wamlab.models.mimo.bench",
     "last": "wamlab.models.last.bench",
     "rise": "wamlab.models.rise.bench",
+    "policies": "wamlab.studies.benchmark",
 }
 
 

@@ -34,6 +34,7 @@ EXPECTED_STUDIES: dict[str, str] = {
     "05_gating_transitions": "RISE Fig. 7 / Table I: gating-weight traces and transitions",
     "06_being_latent_wam": "Being-M0.7 Table 1: latent WAM, cached-prior inference",
     "07_flomo_ood": "FLOMO Tables 1 and 5: in-distribution and OOD success",
+    "08_policy_benchmark": "competence benchmark: all ten policies on one task ladder, with Wilson intervals",
 }
 
 

@@ -28,7 +28,10 @@ from typing import Any
 from wamlab.io import atomic_write, save_json
 
 AGREES, PARTLY, DISAGREES, NOT_COMPARABLE = "agrees", "partly", "disagrees", "not comparable"
-VERDICTS = (AGREES, PARTLY, DISAGREES, NOT_COMPARABLE)
+#: a comparison of rates whose Wilson intervals overlap (or straddle a threshold): the trials
+#: cannot tell the two apart, so it is neither agreement nor disagreement
+WITHIN_NOISE = "within noise"
+VERDICTS = (AGREES, PARTLY, DISAGREES, WITHIN_NOISE, NOT_COMPARABLE)
 FINDING_MD, FINDING_JSON = "finding.md", "finding.json"
 
 Value = float | int | str | None
@@ -156,5 +159,5 @@ def report(claims: Sequence[Claim], figure_dir: str | os.PathLike | None = None,
     return Markdown(md)
 
 
-__all__ = ["Claim", "VERDICTS", "AGREES", "PARTLY", "DISAGREES", "NOT_COMPARABLE", "FINDING_MD",
+__all__ = ["Claim", "VERDICTS", "AGREES", "PARTLY", "DISAGREES", "WITHIN_NOISE", "NOT_COMPARABLE", "FINDING_MD",
            "FINDING_JSON", "format_value", "holds", "ordering", "reproduced", "to_markdown", "report"]

@@ -1,0 +1,302 @@
+"""wamlab.studies.benchmark: config, ladder stages, ranking, rollout caps, verdicts on synthetic
+results (each verdict reached, "disagrees" included), figures and numbers, and one tiny real
+run that resumes from the cache."""
+
+import csv
+import json
+import math
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from wamlab import cache
+from wamlab.errors import ConfigError
+from wamlab.evaluate import wilson_interval
+from wamlab.studies import benchmark as B
+from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_full_and_quick_configs_follow_the_protocol():
+    full = B.BenchmarkConfig.full()
+    assert full.policies == B.POLICIES and len(set(full.policies)) == 10
+    assert full.n_demos == 50 and full.n_trials >= 30 and full.rollout_factor >= 1.5
+    assert full.short_tasks == ("PushToMark", "CloseCabinet", "PutInBowl", "MovePick")
+    ladder = set(full.short_tasks) | set(full.long_tasks)
+    assert {"Move", "Pick", "Place", "PickMovePlace", "MovePickMovePlace", "BoxStowing"} <= ladder
+    assert full.top_k >= 1 and set(full.own_tasks) == set(B.PAPER_MODELS)
+    assert full.eval_seed >= 1000 * full.n_demos  # held-out seeds far from the demonstrations'
+    quick = B.BenchmarkConfig.quick()
+    assert len(quick.policies) == 2 and len(quick.short_tasks) == 1 and quick.n_trials == 3
+    assert quick.long_cells([]) == [] and quick.n_demos < 10 and quick.steps < 50
+
+
+@pytest.mark.parametrize("kw, field", [
+    ({"n_trials": 0}, "n_trials"), ({"n_demos": 1}, "n_demos"), ({"steps": True}, "steps"),
+    ({"policies": ("act", "act")}, "policies"), ({"policies": ()}, "policies"),
+    ({"short_tasks": ("NoSuchTask",)}, "short_tasks"), ({"long_tasks": "Move"}, "long_tasks"),
+    ({"policy_overrides": {"rise": ["a=1"]}, "policies": ("act",)}, "policy_overrides"),
+    ({"train_overrides": ("lr",)}, "override"), ({"rollout_factor": 0.0}, "rollout_factor"),
+    ({"rollout_cap_max": 0}, "rollout_cap_max"), ({"own_tasks": {"rise": ("Nope",)}}, "own_tasks"),
+])
+def test_config_rejects_bad_fields_naming_them(kw, field):
+    with pytest.raises(ConfigError, match=field):
+        B.BenchmarkConfig(**kw)
+
+
+def test_config_round_trips_through_json_and_carries_overrides():
+    cfg = B.BenchmarkConfig(policies=("act", "flow_dit"), policy_overrides={"flow_dit": ["state_dropout=0.5"]},
+                            train_overrides=["eval_every=50"], own_tasks={"mimo": ["BoxStowing"]})
+    back = B.BenchmarkConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg
+    assert cfg.overrides_for("flow_dit") == ("eval_every=50", "state_dropout=0.5")
+    assert cfg.overrides_for("act") == ("eval_every=50",)
+
+
+def test_long_stage_cells_are_the_promoted_policies_plus_own_tasks():
+    cfg = B.BenchmarkConfig(policies=("bc", "act", "mimo", "rise"), short_tasks=("PushToMark", "MovePick"),
+                            long_tasks=("Pick", "PickMovePlace"), own_tasks={"rise": ("Move", "PickMovePlace"),
+                                                                             "mimo": ("MovePick",), "last": ("Pick",)})
+    cells = cfg.long_cells(["act", "rise"])
+    # act: its long rungs; mimo: its own task is a short rung (already run); rise: long rungs + Move, ladder order
+    assert cells == [("act", "Pick"), ("act", "PickMovePlace"), ("rise", "Pick"), ("rise", "PickMovePlace"),
+                     ("rise", "Move")]
+    assert cfg.long_cells([]) == [("rise", "PickMovePlace"), ("rise", "Move")]  # tasks off the ladder go last
+
+
+def _row(policy, task, k, n, *, status="ok", tp=None, stage="short", converged=True, curve=None):
+    if status != "ok":
+        return {"policy": policy, "task": task, "stage": stage, "status": status, "error": "ValueError: boom",
+                "subtasks": 1, "k": None, "n": 0, "success_rate": None, "ci_lo": None, "ci_hi": None}
+    lo, hi = wilson_interval(k, n)
+    return {"policy": policy, "task": task, "stage": stage, "status": "ok", "error": None, "subtasks": 1, "k": k,
+            "n": n, "success_rate": k / n, "ci_lo": lo, "ci_hi": hi, "task_progress": k / n if tp is None else tp,
+            "converged": converged, "stop_step": 100, "step_cap": 400, "train_wall_s": 1.0, "curve": curve}
+
+
+def test_ranking_by_mean_short_success_then_progress_then_order():
+    rows = [_row("bc", "PushToMark", 3, 10), _row("bc", "MovePick", 3, 10),
+            _row("act", "PushToMark", 6, 10), _row("act", "MovePick", 0, 10),
+            _row("mimo", "PushToMark", 6, 10, tp=0.9), _row("mimo", "MovePick", 0, 10),
+            _row("rise", "PushToMark", 10, 10), _row("rise", "MovePick", 0, 0, status="error"),
+            _row("act", "Pick", 10, 10)]  # not a short rung: ignored
+    ranking = B.rank_policies(rows, ["bc", "act", "mimo", "rise"], ["PushToMark", "MovePick"])
+    # rise 0.5 (its failed cell counts as 0); mimo, bc, act 0.3: mimo by progress, then bc before act by order
+    assert [r["policy"] for r in ranking] == ["rise", "mimo", "bc", "act"]
+    assert ranking[0]["mean_success"] == pytest.approx(0.5)
+    assert ranking[1]["mean_progress"] == pytest.approx((0.9 + 0.0) / 2)
+
+
+def test_rollout_cap_is_the_ceiling_of_factor_times_mean_length():
+    for lengths in ([64, 65], [70] * 3, [61, 66, 68, 64], [421], [1, 2]):
+        mean = sum(lengths) / len(lengths)
+        ref = math.ceil(Fraction(3, 2) * Fraction(sum(lengths), len(lengths)))  # exact arithmetic
+        assert B.rollout_cap(mean) == ref
+        assert B.rollout_cap(mean, 1.5, cap_max=40) == min(ref, 40)
+    assert B.rollout_cap(64.2, 1.5) == 97
+    with pytest.raises(ConfigError):
+        B.rollout_cap(0.0)
+
+
+def test_expert_mean_length_counts_each_episodes_frames():
+    import pyarrow.parquet as pq
+
+    root = ROOT / "data_samples" / "PushToMark-robot"
+    ep = pq.read_table(root / "data" / "chunk-000" / "file-000.parquet", columns=["episode_index"])
+    counts = np.bincount(np.asarray(ep.column("episode_index")))
+    assert B.expert_mean_length(root) == pytest.approx(float(counts[counts > 0].mean()), abs=1e-12)
+
+
+def test_segment_seeds_skip_unreachable_starts_and_make_blocks():
+    unreachable = {100002, 100003, 100007}
+    seeds = B._first_usable(lambda s: s not in unreachable, 6, 100000, 20, "t")
+    assert seeds == [100000, 100001, 100004, 100005, 100006, 100008]
+    assert B._seed_blocks(seeds) == [(100000, 2), (100004, 3), (100008, 1)]
+    assert [s for a, c in B._seed_blocks(seeds) for s in range(a, a + c)] == seeds
+    with pytest.raises(ConfigError, match="only 2 of seeds"):
+        B._first_usable(lambda s: s < 2, 3, 0, 5, "t")
+    assert B.eval_seeds("PushToMark", 4, 100000) == [100000, 100001, 100002, 100003]
+    assert B.eval_seeds("Move", 2, 7) == [7, 8]  # the first segment needs no fast-forward
+
+
+# ----------------------------------------------------------------------------- verdicts
+
+
+def test_threshold_verdict_uses_the_whole_interval():
+    assert B.threshold_verdict(wilson_interval(30, 30), 0.8) == AGREES  # (0.886, 1)
+    assert B.threshold_verdict(wilson_interval(10, 30), 0.8) == DISAGREES  # hi 0.51
+    assert B.threshold_verdict(wilson_interval(24, 30), 0.8) == B.WITHIN_NOISE  # (0.63, 0.90)
+    assert B.threshold_verdict((0.8, 0.9), 0.8) == AGREES and B.threshold_verdict((0.7, 0.79), 0.8) == DISAGREES
+
+
+def _results(rows, *, wall_s=600.0, cfg=None, built=None):
+    cfg = cfg or B.BenchmarkConfig.full()
+    built = 3 * len(rows) if built is None else built  # a cold run: every cell's training and evaluation built
+    return B.BenchmarkResults(config=cfg.to_dict(), rows=rows, wall_s=wall_s, cache={"hits": 0, "built": built})
+
+
+def _by_what(cl):
+    return {c.what: c for c in cl}
+
+
+def _competent():
+    rows = [_row(p, t, 30, 30) for p in ("act", "mimo") for t in ("PushToMark", "CloseCabinet", "PutInBowl")]
+    rows += [_row(p, t, 29, 30) for p in ("being", "flomo", "last", "rise") for t in ("PushToMark", "MovePick")]
+    rows += [_row("mimo", "MovePick", 28, 30)]
+    rows += [_row("rise", t, 27, 30, stage="long") for t in ("Move", "Pick", "Place")]
+    rows += [_row("being", "PickMovePlace", 20, 30, stage="long"), _row("rise", "MovePickMovePlace", 5, 30)]
+    return rows
+
+
+def test_claims_agree_on_a_competent_benchmark():
+    cl = B.claims(_results(_competent()))
+    assert all(c.verdict == AGREES for c in cl), [(c.what, c.ours, c.verdict) for c in cl if c.verdict != AGREES]
+    by = _by_what(cl)
+    assert "being on PickMovePlace" in by["best paper model on a rung of >= 3 subtasks"].ours
+    assert by["act success on PushToMark"].ours == f"1.00 (30/30, [{wilson_interval(30, 30)[0]:.2f}, 1.00])"
+    timing = [c for c in cl if c.timing]
+    assert len(timing) == 1 and timing[0].ours == 10.0 and timing[0].unit == "min"
+    assert not [c for c in B.claims(_results(_competent()), include_timing=False) if c.timing]
+    warm = [c for c in B.claims(_results(_competent(), built=0)) if c.timing]  # a warm run says nothing
+    assert warm[0].verdict == NOT_COMPARABLE
+    other = B.BenchmarkConfig(steps=10)
+    assert [c for c in B.claims(_results(_competent(), cfg=other)) if c.timing][0].verdict == NOT_COMPARABLE
+
+
+def test_claims_disagree_when_the_targets_are_missed():
+    rows = [r for r in _competent() if not (r["policy"] == "act" and r["task"] == "PushToMark")]
+    rows = [r for r in rows if r["policy"] != "flomo" and r["task"] not in ("PickMovePlace", "MovePickMovePlace")]
+    rows += [_row("act", "PushToMark", 10, 30), _row("flomo", "PushToMark", 2, 30, converged=False),
+             _row("flomo", "MovePick", 15, 30), _row("flomo", "CloseCabinet", 0, 30),
+             _row("flomo", "PutInBowl", 0, 30), _row("bc", "PutInBowl", 0, 0, status="error"),
+             _row("being", "PickMovePlace", 1, 30, stage="long"), _row("rise", "MovePickMovePlace", 2, 30)]
+    by = _by_what(B.claims(_results(rows, wall_s=90 * 60.0)))
+    assert by["act success on PushToMark"].verdict == DISAGREES
+    assert by["act success on CloseCabinet"].verdict == AGREES
+    # flomo: 2/30, 15/30 ([0.33, 0.67] reaches 0.6), 0/30, 0/30 -> at most one rung can be >= 0.6
+    assert by["flomo: short rungs at >= 0.60"].verdict == DISAGREES
+    assert by["flomo: short rungs at >= 0.60"].ours.startswith("0 sure, 1 possible of 4")
+    assert by["best paper model on a rung of >= 3 subtasks"].verdict == DISAGREES
+    nc = by["cells whose training hit its step cap while still improving (not converged)"]
+    assert nc.verdict == DISAGREES and "flomo/PushToMark" in nc.ours
+    failed = by["cells that failed to run"]
+    assert failed.verdict == DISAGREES and "bc/PutInBowl: ValueError: boom" in failed.ours
+    timing = [c for c in by.values() if c.timing]
+    assert timing[0].verdict == DISAGREES
+
+
+def test_claims_within_noise_and_not_comparable():
+    rows = [r for r in _competent() if not (r["policy"] == "mimo" and r["task"] == "PutInBowl")
+            and r["policy"] not in ("last", "rise")]
+    rows += [_row("mimo", "PutInBowl", 24, 30),  # [0.63, 0.90] straddles 0.8
+             _row("last", "PushToMark", 18, 30), _row("last", "MovePick", 19, 30),  # both straddle 0.6
+             _row("last", "CloseCabinet", 30, 30)]
+    by = _by_what(B.claims(_results(rows)))
+    assert by["mimo success on PutInBowl"].verdict == B.WITHIN_NOISE
+    # one rung surely >= 0.6, two more possibly, two needed
+    assert by["last: short rungs at >= 0.60"].verdict == B.WITHIN_NOISE
+    assert by["last: short rungs at >= 0.60"].ours.startswith("1 sure, 3 possible of 3")
+    assert by["rise: short rungs at >= 0.60"].verdict == NOT_COMPARABLE
+    assert by["rise: short rungs at >= 0.60"].ours == "not run"
+    assert by["rise success on segment Pick"].verdict == NOT_COMPARABLE
+    empty = _by_what(B.claims(_results([_row("act", "PushToMark", 3, 3, converged=None)])))
+    assert empty["mimo success on PushToMark"].ours == "not run"
+    assert empty["best paper model on a rung of >= 3 subtasks"].verdict == NOT_COMPARABLE
+    assert empty["cells whose training hit its step cap while still improving (not converged)"].verdict == NOT_COMPARABLE
+
+
+def test_a_paper_model_missing_rungs_is_not_a_disagreement():
+    # 0/30 on the only rung run, but three rungs were not run (or failed): they could still reach 0.6
+    rows = [_row("being", "PushToMark", 0, 30), _row("being", "MovePick", 0, 0, status="error")]
+    assert _by_what(B.claims(_results(rows)))["being: short rungs at >= 0.60"].verdict == NOT_COMPARABLE
+    rows += [_row("being", t, 0, 30) for t in ("CloseCabinet", "PutInBowl")]  # now at most one rung can make it
+    assert _by_what(B.claims(_results(rows)))["being: short rungs at >= 0.60"].verdict == DISAGREES
+
+
+# ----------------------------------------------------------------------------- figures and numbers
+
+
+def test_figures_write_heatmap_numbers_and_the_bench_record(tmp_path):
+    curve = [{"step": 50, "train_loss": 1.0, "val_loss": 0.9}, {"step": 100, "train_loss": 0.5, "val_loss": 0.6}]
+    rows = [_row("act", "PushToMark", 7, 10, curve=curve), _row("bc", "PushToMark", 0, 10, converged=False),
+            _row("act", "Move", 4, 10, stage="long"), _row("bc", "Move", 0, 0, status="error")]
+    cfg = B.BenchmarkConfig(policies=("act", "bc"), short_tasks=("PushToMark",), long_tasks=("Move",), top_k=1)
+    res = B.BenchmarkResults(config=cfg.to_dict(), rows=rows, ranking=[{"policy": "act", "mean_success": 0.7,
+                                                                        "mean_progress": 0.7}], promoted=["act"],
+                             wall_s=12.0, cache={"hits": 1, "built": 2})
+    again = B.BenchmarkResults.from_dict(json.loads(json.dumps(res.to_dict())))
+    assert again.to_dict() == res.to_dict()
+    assert res.tasks == ["PushToMark", "Move"] and res.policies == ["act", "bc"] and len(res.errors) == 1
+    out = B.figures(res, tmp_path / "fig", bench_dir=tmp_path / "bench")
+    assert out["heatmap"].name == "policy_task_success.png" and out["heatmap"].stat().st_size > 1000
+    assert out["curves"].name == "learning_curves.png"
+    with open(tmp_path / "fig" / "policies.csv", newline="") as f:
+        got = list(csv.DictReader(f))
+    want = B.table(res)
+    assert [(r["policy"], r["task"]) for r in got] == [(r["policy"], r["task"]) for r in want] == [
+        ("act", "PushToMark"), ("act", "Move"), ("bc", "PushToMark"), ("bc", "Move")]
+    for g, w in zip(got, want):
+        for key in ("k", "n", "ci_lo", "ci_hi", "success_rate"):
+            assert (g[key] == "" and w[key] is None) or float(g[key]) == pytest.approx(w[key], abs=0, rel=1e-15)
+    curves = json.loads((tmp_path / "fig" / "learning_curves.json").read_text())
+    assert curves["act/PushToMark"] == curve and curves["bc/PushToMark"] is None
+    record = json.loads((tmp_path / "bench" / "policies.json").read_text())
+    assert record["suite"] == "policies" and record["quick"] is False and "environment" in record
+    assert record["results"]["cells"] == json.loads(json.dumps(want))
+    figs = json.loads((tmp_path / "fig" / "figures.json").read_text())
+    assert "Wilson" in figs["policy_task_success"]["caption"]
+
+
+def test_bench_suite_is_registered():
+    import importlib
+
+    from wamlab import bench
+
+    assert bench._SUITE_MODULES["policies"] == "wamlab.studies.benchmark"
+    importlib.import_module(bench._SUITE_MODULES["policies"])
+    assert bench.SUITES["policies"] is B.bench_policies
+
+
+# ----------------------------------------------------------------------------- a real run
+
+
+@pytest.fixture
+def tmp_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("WAMLAB_FRESH", raising=False)
+    cache.STATS.reset()
+    yield tmp_path / "cache"
+    cache.STATS.reset()
+
+
+@pytest.mark.slow
+def test_a_tiny_benchmark_runs_end_to_end_and_resumes_from_the_cache(tmp_cache):
+    from wamlab.data.collect import read_collection
+    from wamlab.evaluate import EvalResult
+
+    cfg = B.BenchmarkConfig(policies=("bc",), short_tasks=("PushToMark",), long_tasks=(), top_k=0, own_tasks={},
+                            n_demos=2, n_trials=2, steps=2, rollout_cap_max=6, workers=1)
+    res = B.run(cfg, progress=False)
+    (row,) = res.rows
+    assert row["status"] == "ok", row["error"]
+    data = B.dataset("PushToMark", cfg)
+    lengths = [e["length"] for e in read_collection(data)["episodes"]]
+    assert row["demos"] == 2 and row["expert_mean_length"] == pytest.approx(sum(lengths) / 2)
+    assert row["rollout_cap"] == min(math.ceil(1.5 * sum(lengths) / 2), 6)
+    assert row["n"] == 2 and row["eval_seed_first"] == cfg.eval_seed and row["stop_step"] == 2
+    ev_dirs = list((tmp_cache / "artifacts" / "bench" / "evals").glob("*/result.json"))
+    (ev,) = [EvalResult.from_dict(json.loads(p.read_text())) for p in ev_dirs]
+    assert [e.seed for e in ev.episodes] == [cfg.eval_seed, cfg.eval_seed + 1]
+    assert row["k"] == sum(e.success for e in ev.episodes) and (row["ci_lo"], row["ci_hi"]) == wilson_interval(
+        row["k"], 2)
+    assert all(e.steps <= row["rollout_cap"] for e in ev.episodes)
+    assert res.cache["built"] >= 3  # dataset, run, evaluation
+    again = B.run(cfg, progress=False)
+    assert again.cache["built"] == 0 and again.cache["hits"] >= 3
+    strip = lambda r: {k: v for k, v in r.items() if not k.endswith("wall_s")}  # noqa: E731
+    assert [strip(r) for r in again.rows] == [strip(r) for r in res.rows]
