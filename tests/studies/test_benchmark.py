@@ -36,6 +36,19 @@ def test_full_and_quick_configs_follow_the_protocol():
     assert quick.long_cells([]) == [] and quick.n_demos < 10 and quick.steps < 50
 
 
+def test_a_restricted_config_runs_the_full_configs_cells():
+    full = B.BenchmarkConfig.full()
+    part = full.restricted(["PushToMark"], ["act", "flow_dit"])
+    assert part.short_tasks == ("PushToMark",) and part.policies == ("act", "flow_dit")
+    assert part.long_cells(["act"]) == [] and part.top_k == 0
+    # a cell's training and evaluation settings are the full run's, so they share cache keys
+    for p in part.policies:
+        assert part.overrides_for(p) == full.overrides_for(p)
+    same = ("n_demos", "n_trials", "steps", "preset", "rollout_factor", "eval_seed", "seed", "image_size")
+    assert all(getattr(part, f) == getattr(full, f) for f in same)
+    assert full.restricted(["PutInBowl"]).policies == full.policies
+
+
 @pytest.mark.parametrize("kw, field", [
     ({"n_trials": 0}, "n_trials"), ({"n_demos": 1}, "n_demos"), ({"steps": True}, "steps"),
     ({"policies": ("act", "act")}, "policies"), ({"policies": ()}, "policies"),

@@ -303,10 +303,14 @@ class BenchmarkConfig:
         return cls(steps=2000, train_overrides=("eval_every=100", "patience=5"),
                    policy_overrides={p: ("lr=3e-4",) for p in FLOW_HEADS})
 
-    def restricted(self, tasks: Sequence[str]) -> BenchmarkConfig:
-        """This config on the short rungs ``tasks`` only, with no long stage and no own
-        tasks: a part of the ladder, for a run that cannot afford all of it."""
-        return dataclasses.replace(self, short_tasks=tuple(tasks), long_tasks=(), top_k=0, own_tasks={})
+    def restricted(self, tasks: Sequence[str], policies: Sequence[str] | None = None) -> BenchmarkConfig:
+        """This config on the short rungs ``tasks`` only (and only ``policies``, when given),
+        with no long stage and no own tasks: a part of the ladder, for a run that cannot
+        afford all of it. Its cells are the same cells (same cache keys) as the full run's."""
+        pols = self.policies if policies is None else tuple(policies)
+        return dataclasses.replace(self, short_tasks=tuple(tasks), long_tasks=(), top_k=0, own_tasks={},
+                                   policies=pols,
+                                   policy_overrides={p: v for p, v in self.policy_overrides.items() if p in pols})
 
     @classmethod
     def quick(cls) -> BenchmarkConfig:
