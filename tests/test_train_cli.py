@@ -88,7 +88,9 @@ def _dataset():
 
 
 def test_every_policy_has_a_run():
-    assert set(RUNS) == set(policy_names())
+    # the library's policies (other test modules register test doubles of their own)
+    shipped = {n for n in policy_names() if policy_class(n).__module__.startswith("wamlab.")}
+    assert set(RUNS) == shipped
 
 
 @pytest.mark.parametrize("name", list(RUNS))
