@@ -615,6 +615,16 @@ class Policy(nn.Module):
             )
         return chunk
 
+    @property
+    def device(self) -> torch.device:
+        """Where the policy lives: its first parameter's device, else its first buffer's,
+        else the CPU (a policy without either)."""
+        for tensor in self.parameters():
+            return tensor.device
+        for tensor in self.buffers():
+            return tensor.device
+        return torch.device("cpu")
+
     def num_parameters(self, trainable_only: bool = True) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 

@@ -5,8 +5,9 @@ import torch
 
 import wamlab.models.baselines.act  # noqa: F401  (registers "act")
 from wamlab import keys
-from wamlab.models.baselines.act import ACTPolicy, gaussian_kl
+from wamlab.models.baselines.act import ACTPolicy
 from wamlab.models.baselines.config import ACTConfig
+from wamlab.models.common import gaussian_kl
 from wamlab.policy import make_policy, offline_temporal_ensemble
 
 H, A, S, IMG = 4, 3, 5, 16

@@ -5,7 +5,7 @@ import torch
 
 from wamlab import keys
 from wamlab.models.baselines import BCConfig, BCPolicy
-from wamlab.models.baselines.bc import masked_regression_loss
+from wamlab.models.common import masked_regression_loss
 from wamlab.policy import make_config, make_policy
 
 H, A, S, IMG = 4, 3, 5, 16

@@ -6,12 +6,9 @@ import torch
 import wamlab.models.baselines.flow_dit  # noqa: F401  (registers "flow_dit")
 from wamlab import keys
 from wamlab.models.baselines.config import FlowDiTConfig
-from wamlab.models.baselines.flow_dit import (
-    FlowActionHead,
-    FlowDiTPolicy,
-    fill_padded_actions,
-    obs_history,
-)
+from wamlab.models.baselines.flow_dit import FlowDiTPolicy
+from wamlab.models.common import fill_padded_actions, obs_history
+from wamlab.models.dit import FlowActionHead
 from wamlab.policy import make_policy
 
 H, A, S, IMG = 4, 3, 5, 16

@@ -12,6 +12,7 @@ from wamlab.nn.flow import (
     FlowMatching,
     clean_estimate,
     euler_sample,
+    euler_sample_streams,
     flow_loss,
     from_pi0_time,
     from_pi0_velocity,
@@ -285,6 +286,95 @@ def test_euler_callback_and_trajectory():
         assert torch.equal(x, traj[step])  # callback sees the state at tau, before the update
     with pytest.raises(ValueError, match="velocity_fn"):
         euler_sample(lambda x, tau: x[:, :1], noise, 2)
+
+
+# ---------------------------------------------------------------- several streams
+
+
+def _field(x, tau):
+    return 0.5 * x + tau.view(-1, *([1] * (x.ndim - 1))) * x.square()
+
+
+def test_one_stream_sampler_equals_the_single_tensor_sampler_bit_for_bit():
+    fm = FlowMatching(num_steps=7, shift=3.0, noise_scale=0.5)
+    single = fm.sample(_field, (3, 4, 2), generator=_gen(20))
+    streams = fm.sample_streams(lambda x, tau, step: {"a": _field(x["a"], tau)}, {"a": (3, 4, 2)},
+                                generator=_gen(20))
+    assert list(streams) == ["a"] and torch.equal(streams["a"], single)
+
+    calls, stream_calls = [], []
+    noise = torch.randn(3, 4, 2, generator=_gen(21))
+    out, traj = euler_sample(_field, noise, 5, shift=2.0, return_trajectory=True,
+                             callback=lambda step, tau, x, u: calls.append((step, tau, x, u)))
+    out2, traj2 = euler_sample_streams(lambda x, tau, step: {"a": _field(x["a"], tau)}, {"a": noise}, 5, shift=2.0,
+                                       return_trajectory=True,
+                                       callback=lambda step, tau, x, u: stream_calls.append((step, tau, x, u)))
+    assert torch.equal(out2["a"], out) and len(traj2) == len(traj) == 6
+    assert all(torch.equal(t2["a"], t) for t2, t in zip(traj2, traj))
+    for (n, tau, x, u), (n2, tau2, x2, u2) in zip(calls, stream_calls, strict=True):
+        assert n == n2 and torch.equal(tau, tau2) and torch.equal(x, x2["a"]) and torch.equal(u, u2["a"])
+
+
+def test_one_stream_noising_equals_the_single_tensor_noising_bit_for_bit():
+    for schedule in ("uniform", "beta"):
+        fm = FlowMatching(schedule=schedule)
+        x0 = torch.randn(5, 3, 2, generator=_gen(22))
+        x_tau, tau, eps, target = fm.noisy(x0, generator=_gen(23))
+        s_tau, s_time, s_eps, s_target = fm.noisy_streams({"a": x0}, generator=_gen(23))
+        assert torch.equal(s_time, tau)
+        for got, want in ((s_tau, x_tau), (s_eps, eps), (s_target, target)):
+            assert list(got) == ["a"] and torch.equal(got["a"], want)
+        torch.manual_seed(24)  # the global generator alike
+        a = fm.noisy(x0)
+        torch.manual_seed(24)
+        b = fm.noisy_streams({"a": x0})
+        assert torch.equal(a[0], b[0]["a"]) and torch.equal(a[1], b[1])
+
+
+def test_streams_share_one_time_and_draw_in_dict_order():
+    fm = FlowMatching(schedule="beta")
+    x0 = {"motion": torch.randn(4, 6, generator=_gen(25)), "video": torch.randn(4, 2, 3, 5, generator=_gen(26))}
+    x_tau, tau, eps, target = fm.noisy_streams(x0, generator=_gen(27))
+    g = _gen(27)  # tau first, then one eps per stream in the dict's order
+    want_tau = fm.sample_time(4, generator=g)
+    want_eps = {name: torch.randn(x.shape, generator=g) for name, x in x0.items()}
+    assert torch.equal(tau, want_tau)
+    for name, x in x0.items():
+        assert torch.equal(eps[name], want_eps[name])
+        assert torch.equal(x_tau[name], interpolate(x, want_eps[name], tau))
+        assert torch.equal(target[name], want_eps[name] - x)
+    with pytest.raises(ValueError, match="batch"):
+        fm.noisy_streams({"a": torch.zeros(2, 3), "b": torch.zeros(3, 3)})
+    with pytest.raises(ValueError, match="at least one"):
+        fm.noisy_streams({})
+
+
+def test_joint_sampling_of_independent_streams_equals_sampling_each_alone():
+    """With a velocity that treats the streams separately, the joint Euler integration is
+    each stream's own integration on the same grid; the prior draws follow the dict order."""
+    fm = FlowMatching(num_steps=6, shift=5.0)
+    shapes = {"action": (2, 4, 3), "flow": (2, 5)}
+    steps = []
+
+    def velocity(x, tau, step):
+        steps.append(step)
+        return {name: _field(v, tau) for name, v in x.items()}
+
+    joint = fm.sample_streams(velocity, shapes, generator=_gen(28))
+    assert steps == list(range(6))
+    g = _gen(28)
+    for name, shape in shapes.items():
+        assert torch.equal(joint[name], fm.sample(_field, shape, generator=g))
+    given = torch.ones(2, 5)  # a stream given as noise is used exactly, the others drawn
+    partial = fm.sample_streams(velocity, shapes, generator=_gen(28), noise={"flow": given})
+    assert torch.equal(partial["flow"], euler_sample(_field, given, 6, shift=5.0))
+    assert torch.equal(partial["action"], joint["action"])
+    with pytest.raises(ValueError, match="velocity_fn returned streams"):
+        fm.sample_streams(lambda x, tau, step: {"action": x["action"]}, shapes)
+    with pytest.raises(ValueError, match="shapes lacks"):
+        fm.sample_streams(velocity, shapes, noise={"video": given})
+    with pytest.raises(ValueError, match="must equal shape"):
+        fm.sample_streams(velocity, shapes, noise={"flow": torch.ones(2, 4)})
 
 
 # ---------------------------------------------------------------- config object

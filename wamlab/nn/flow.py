@@ -42,14 +42,29 @@ emphasises the **noisy end** (``tau`` near 1) and never samples below ``1 - s``
 convention as wamlab. The CDF is ``P(tau <= t) = ((t - (1 - s)) / s) ** alpha`` for
 ``beta = 1``.
 
-Sampler (:func:`euler_sample`)
-------------------------------
+Sampler (:func:`euler_sample`, :func:`euler_sample_streams`)
+-------------------------------------------------------------
 Euler with ``N`` steps on :func:`time_grid`, optionally warped by the timestep shift
 ``shift_time(t, s) = s * t / (1 + (s - 1) * t)`` (``s > 1`` spends more steps near the
 noise end; FLOMO samples with shift 5). A ``callback`` sees every step's
 ``(step, tau, x, u_hat)``: it is the hook for capturing per-step states (Being-M0.7
 App. A.5 caches the prior's hidden states ``H_n`` at each denoising step ``tau_n`` and
 reuses them at the same step of the action expert).
+
+Several streams (:func:`euler_sample_streams`, :meth:`FlowMatching.noisy_streams`)
+----------------------------------------------------------------------------------
+A model that denoises several targets jointly (Being-M0.7's future latents and motion,
+FLOMO's scene flow, video and actions, LaST's latents and actions) keeps them as a dict
+``{name: Tensor[B, ...]}`` of *streams* with **one flow time per sample shared by every
+stream** (Being-M0.7 Sec. 3.4, FLOMO Sec. 3.5, LaST Sec. III-E)::
+
+      x_tau[name] = (1 - tau) * x0[name] + tau * eps[name],   u[name] = eps[name] - x0[name]
+
+Each stream has its own shape; the Euler update is applied to every stream with the same
+``dtau``. The single-tensor functions are the one-stream case of these: same draws, same
+arithmetic, bit for bit. Random draws happen in a fixed order: ``tau`` first, then one
+``eps`` per stream in the dict's order (training); one prior sample per stream in the
+dict's order (inference).
 
 Loss (:func:`flow_loss`)
 ------------------------
@@ -61,7 +76,7 @@ the valid set ``Omega``; FLOMO's per-head loss masking; padded action chunks).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -71,6 +86,7 @@ __all__ = [
     "FlowMatching",
     "clean_estimate",
     "euler_sample",
+    "euler_sample_streams",
     "flow_loss",
     "from_pi0_time",
     "from_pi0_velocity",
@@ -88,6 +104,10 @@ REDUCTIONS = ("mean", "sum", "none", "per_sample")
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
 Callback = Callable[[int, Tensor, Tensor, Tensor], None]
+StreamVelocityFn = Callable[[dict[str, Tensor], Tensor, int], Mapping[str, Tensor]]
+StreamCallback = Callable[[int, Tensor, dict[str, Tensor], dict[str, Tensor]], None]
+
+_ONE = "x"  # the stream name of the single-tensor API
 
 
 # ----------------------------------------------------------------------------------
@@ -372,6 +392,99 @@ def time_grid(
     return grid.to(device=device, dtype=dtype or torch.get_default_dtype())
 
 
+def _check_streams(streams: Mapping[str, Tensor], what: str) -> tuple[list[str], Tensor]:
+    """``(names, first stream)`` of a dict of streams: at least one, each a floating
+    Tensor[B, ...] with B >= 1, all with the same B and device."""
+    names = list(streams)
+    if not names:
+        raise ValueError(f"{what} must hold at least one stream")
+    first = streams[names[0]]
+    for name in names:
+        x = streams[name]
+        if x.ndim < 1 or x.shape[0] < 1 or not x.dtype.is_floating_point:
+            raise ValueError(f"{what} {name!r} must be a floating Tensor[B, ...] with B >= 1, "
+                             f"got {x.dtype} {tuple(x.shape)}")
+        if x.shape[0] != first.shape[0] or x.device != first.device:
+            raise ValueError(f"{what} {name!r} has batch {x.shape[0]} on {x.device}, stream {names[0]!r} "
+                             f"has batch {first.shape[0]} on {first.device}: streams share B and device")
+    return names, first
+
+
+def euler_sample_streams(
+    velocity_fn: StreamVelocityFn,
+    noise: Mapping[str, Tensor],
+    num_steps: int = 10,
+    *,
+    shift: float = 1.0,
+    callback: StreamCallback | None = None,
+    return_trajectory: bool = False,
+) -> dict[str, Tensor] | tuple[dict[str, Tensor], list[dict[str, Tensor]]]:
+    """Integrate several streams jointly from noise (tau = 1) to data (tau = 0), one time.
+
+    Args:
+        velocity_fn: ``velocity_fn(x, tau, step) -> u_hat`` with ``x`` the dict of the
+            streams' states at the step's time, ``tau`` Tensor[B] (every entry equal to
+            the grid time ``tau_step``) and ``step`` the grid index ``0, ..., N - 1`` (so a
+            model can read states it cached at the same step of another rollout, Being-M0.7
+            App. A.5). Returns a velocity for every stream, each of its stream's shape.
+        noise: ``{name: Tensor[B, ...]}``, the start at tau = 1; every stream has the same
+            B >= 1 and device, its own shape. The grid is built in the first stream's
+            dtype and on its device.
+        num_steps, shift: as :func:`euler_sample`.
+        callback: ``callback(step, tau, x, u_hat)`` once per step, right after the
+            velocity is evaluated, with the dicts ``x`` (the state at tau, before the
+            update) and ``u_hat``.
+        return_trajectory: also return the N + 1 states (dicts) from the noise on.
+
+    Returns:
+        ``{name: x at tau = 0}``; with ``return_trajectory`` a tuple ``(x, trajectory)``.
+    """
+    names, first = _check_streams(noise, "noise")
+    grid = time_grid(num_steps, shift, device=first.device, dtype=first.dtype)
+    batch = first.shape[0]
+    state = {name: noise[name] for name in names}
+    trajectory = [state] if return_trajectory else []
+    for step in range(num_steps):
+        tau = grid[step].repeat(batch)
+        u_hat = velocity_fn(state, tau, step)
+        if set(u_hat) != set(names):
+            raise ValueError(f"velocity_fn returned streams {sorted(u_hat)}, expected {sorted(names)}")
+        for name in names:
+            if u_hat[name].shape != state[name].shape:
+                raise ValueError(f"velocity_fn returned shape {tuple(u_hat[name].shape)} for {name!r}, "
+                                 f"expected {tuple(state[name].shape)}")
+        if callback is not None:
+            callback(step, tau, state, dict(u_hat))
+        dtau = grid[step] - grid[step + 1]
+        state = {name: state[name] - u_hat[name] * dtau for name in names}
+        if return_trajectory:
+            trajectory.append(state)
+    return (state, trajectory) if return_trajectory else state
+
+
+def _as_stream(velocity_fn: VelocityFn, callback: Callback | None
+               ) -> tuple[StreamVelocityFn, StreamCallback | None]:
+    """A single-tensor velocity and callback as the one-stream ones of :func:`euler_sample_streams`."""
+
+    def stream_velocity(x: dict[str, Tensor], tau: Tensor, step: int) -> dict[str, Tensor]:
+        return {_ONE: velocity_fn(x[_ONE], tau)}
+
+    if callback is None:
+        return stream_velocity, None
+
+    def stream_callback(step: int, tau: Tensor, x: dict[str, Tensor], u_hat: dict[str, Tensor]) -> None:
+        callback(step, tau, x[_ONE], u_hat[_ONE])
+
+    return stream_velocity, stream_callback
+
+
+def _from_stream(result, return_trajectory: bool) -> Tensor | tuple[Tensor, list[Tensor]]:
+    if not return_trajectory:
+        return result[_ONE]
+    x, trajectory = result
+    return x[_ONE], [state[_ONE] for state in trajectory]
+
+
 def euler_sample(
     velocity_fn: VelocityFn,
     noise: Tensor,
@@ -403,31 +516,13 @@ def euler_sample(
         x at tau = 0, Tensor[B, ...]; with ``return_trajectory`` a tuple
         ``(x, trajectory)``.
 
-    No gradient mode is imposed: wrap the call in ``torch.no_grad()`` for inference.
+    The one-stream case of :func:`euler_sample_streams`. No gradient mode is imposed:
+    wrap the call in ``torch.no_grad()`` for inference.
     """
-    if noise.ndim < 1 or noise.shape[0] < 1:
-        raise ValueError(
-            f"noise must be Tensor[B, ...] with B >= 1, got shape {tuple(noise.shape)}"
-        )
-    if not noise.dtype.is_floating_point:
-        raise ValueError(f"noise must be floating point, got {noise.dtype}")
-    grid = time_grid(num_steps, shift, device=noise.device, dtype=noise.dtype)
-    batch = noise.shape[0]
-    x = noise
-    trajectory = [x] if return_trajectory else []
-    for step in range(num_steps):
-        tau = grid[step].repeat(batch)
-        u_hat = velocity_fn(x, tau)
-        if u_hat.shape != x.shape:
-            raise ValueError(
-                f"velocity_fn returned shape {tuple(u_hat.shape)}, expected {tuple(x.shape)}"
-            )
-        if callback is not None:
-            callback(step, tau, x, u_hat)
-        x = x - u_hat * (grid[step] - grid[step + 1])
-        if return_trajectory:
-            trajectory.append(x)
-    return (x, trajectory) if return_trajectory else x
+    stream_velocity, stream_callback = _as_stream(velocity_fn, callback)
+    result = euler_sample_streams(stream_velocity, {_ONE: noise}, num_steps, shift=shift,
+                                  callback=stream_callback, return_trajectory=return_trajectory)
+    return _from_stream(result, return_trajectory)
 
 
 # ----------------------------------------------------------------------------------
@@ -514,10 +609,34 @@ class FlowMatching:
             s=self.s,
         )
 
+    def noisy_streams(
+        self, x0: Mapping[str, Tensor], generator: torch.Generator | None = None
+    ) -> tuple[dict[str, Tensor], Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """Corrupt several clean streams for training with one flow time per sample.
+
+        Args:
+            x0: ``{name: Tensor[B, ...]}`` clean targets (floating point, one B and device).
+            generator: optional generator on their device for tau and every eps.
+
+        Returns:
+            ``(x_tau, tau, eps, target)``: dicts ``{name: like x0[name]}`` of the noisy
+            inputs, the noise and the target velocities ``eps - x0``, and tau Tensor[B],
+            drawn first, in the first stream's dtype; then one eps per stream in the
+            dict's order.
+        """
+        names, first = _check_streams(x0, "x0")
+        tau = self.sample_time(first.shape[0], device=first.device, dtype=first.dtype, generator=generator)
+        x_tau, eps, target = {}, {}, {}
+        for name in names:
+            x = x0[name]
+            eps[name] = torch.randn(x.shape, device=x.device, dtype=x.dtype, generator=generator)
+            x_tau[name], target[name] = interpolate(x, eps[name], tau), velocity_target(x, eps[name])
+        return x_tau, tau, eps, target
+
     def noisy(
         self, x0: Tensor, generator: torch.Generator | None = None
     ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Corrupt clean data for training.
+        """Corrupt clean data for training (the one-stream case of :meth:`noisy_streams`).
 
         Args:
             x0: Tensor[B, ...] clean targets (floating point).
@@ -527,13 +646,37 @@ class FlowMatching:
             ``(x_tau, tau, eps, target)``: x_tau, eps, target = eps - x0 all shaped like
             x0, and tau Tensor[B].
         """
-        if x0.ndim < 1 or not x0.dtype.is_floating_point:
-            raise ValueError(
-                f"x0 must be a floating Tensor[B, ...], got {x0.dtype} {tuple(x0.shape)}"
-            )
-        tau = self.sample_time(x0.shape[0], device=x0.device, dtype=x0.dtype, generator=generator)
-        eps = torch.randn(x0.shape, device=x0.device, dtype=x0.dtype, generator=generator)
-        return interpolate(x0, eps, tau), tau, eps, velocity_target(x0, eps)
+        x_tau, tau, eps, target = self.noisy_streams({_ONE: x0}, generator)
+        return x_tau[_ONE], tau, eps[_ONE], target[_ONE]
+
+    def sample_streams(
+        self,
+        velocity_fn: StreamVelocityFn,
+        shapes: Mapping[str, tuple[int, ...] | torch.Size],
+        *,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+        generator: torch.Generator | None = None,
+        noise: Mapping[str, Tensor] | None = None,
+        callback: StreamCallback | None = None,
+        return_trajectory: bool = False,
+    ) -> dict[str, Tensor] | tuple[dict[str, Tensor], list[dict[str, Tensor]]]:
+        """Start every stream of ``shapes`` from :meth:`prior`, drawn in the dict's order,
+        or from ``noise[name]`` exactly as given where ``noise`` has that stream, and run
+        :func:`euler_sample_streams` with this config's ``num_steps`` and ``shift``."""
+        given = dict(noise or {})
+        if not set(given) <= set(shapes):
+            raise ValueError(f"noise has streams {sorted(set(given) - set(shapes))} that shapes lacks")
+        start = {}
+        for name, shape in shapes.items():
+            if name not in given:
+                start[name] = self.prior(shape, device=device, dtype=dtype, generator=generator)
+            elif tuple(given[name].shape) != tuple(shape):
+                raise ValueError(f"noise {name!r} shape {tuple(given[name].shape)} must equal shape {tuple(shape)}")
+            else:
+                start[name] = given[name]
+        return euler_sample_streams(velocity_fn, start, self.num_steps, shift=self.shift,
+                                    callback=callback, return_trajectory=return_trajectory)
 
     def sample(
         self,
@@ -548,16 +691,10 @@ class FlowMatching:
         return_trajectory: bool = False,
     ) -> Tensor | tuple[Tensor, list[Tensor]]:
         """Start from :meth:`prior` of ``shape`` (or from ``noise`` exactly as given) and
-        run :func:`euler_sample` with this config's ``num_steps`` and ``shift``."""
-        if noise is None:
-            noise = self.prior(shape, device=device, dtype=dtype, generator=generator)
-        elif tuple(noise.shape) != tuple(shape):
-            raise ValueError(f"noise shape {tuple(noise.shape)} must equal shape {tuple(shape)}")
-        return euler_sample(
-            velocity_fn,
-            noise,
-            self.num_steps,
-            shift=self.shift,
-            callback=callback,
-            return_trajectory=return_trajectory,
-        )
+        run :func:`euler_sample` with this config's ``num_steps`` and ``shift`` (the
+        one-stream case of :meth:`sample_streams`)."""
+        stream_velocity, stream_callback = _as_stream(velocity_fn, callback)
+        result = self.sample_streams(stream_velocity, {_ONE: shape}, device=device, dtype=dtype,
+                                     generator=generator, noise=None if noise is None else {_ONE: noise},
+                                     callback=stream_callback, return_trajectory=return_trajectory)
+        return _from_stream(result, return_trajectory)

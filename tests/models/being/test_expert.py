@@ -4,6 +4,7 @@ import torch
 
 from wamlab import keys
 from wamlab.models.being import data as bd
+from wamlab.nn.flow import interpolate, velocity_target
 
 
 def test_frozen_prior_gets_no_gradient_from_the_action_loss_and_unfrozen_does(h):
@@ -20,7 +21,9 @@ def test_frozen_prior_gets_no_gradient_from_the_action_loss_and_unfrozen_does(h)
                                      motion_valid=x["motion_valid"], text=pol.text_features(batch[keys.TASK], 3),
                                      keep=pol.layers)
         plan = x["m_raw"].detach()
-        l_a = pol._action_loss(batch, hidden, kv, tau, plan)
+        a0, eps = batch[keys.ACTION], torch.randn_like(batch[keys.ACTION])
+        l_a = pol._action_loss(batch, hidden, kv, tau, plan, interpolate(a0, eps, tau), velocity_target(a0, eps),
+                               batch[keys.pad_key(keys.ACTION)])
         l_a.backward()
         prior_grad = sum(float(p.grad.abs().sum()) for p in pol.prior.parameters() if p.grad is not None)
         expert_grad = sum(float(p.grad.abs().sum()) for p in pol.expert.parameters() if p.grad is not None)

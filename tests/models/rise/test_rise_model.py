@@ -94,7 +94,7 @@ def test_single_expert_objective_is_plain_flow_matching():
     torch.manual_seed(3)
     ctx, _ = p.encode(b)
     pad = b[keys.pad_key(keys.ACTION)]
-    from wamlab.models.baselines.flow_dit import fill_padded_actions
+    from wamlab.models.common import fill_padded_actions
 
     x_tau, tau, _, u = p.flow.noisy(fill_padded_actions(b[keys.ACTION], pad))
     want = flow_loss(p.experts[0](x_tau, tau, **ctx), u, ~pad, reduction="per_sample").mean()

@@ -5,8 +5,8 @@ Modules (each registered with :func:`wamlab.policy.register_policy`):
     bc         :class:`BCPolicy` ("bc"): action-chunk regression (FLOMO's BC)
     act        :class:`ACTPolicy` ("act"): CVAE transformer + temporal ensembling (MIMO's ACT)
     diffusion  :class:`DiffusionPolicy` ("diffusion"): DP-style 1-D U-Net, flow-matching trained
-    flow_dit   :class:`FlowDiTPolicy` ("flow_dit"): GR00T-style single-expert flow DiT head;
-               its trunk :class:`FlowActionHead` is what RISE's M experts reuse
+    flow_dit   :class:`FlowDiTPolicy` ("flow_dit"): GR00T-style single-expert flow DiT head
+               over the trunk of :mod:`wamlab.models.dit` (what RISE's M experts reuse)
     bet        :class:`BeTPolicy` ("bet"): k-means action bins + offsets (call ``prepare`` first)
 """
 
@@ -21,9 +21,9 @@ from wamlab.models.baselines.config import (
     FlowDiTConfig,
 )
 from wamlab.models.baselines.diffusion import DiffusionPolicy
-from wamlab.models.baselines.flow_dit import FlowActionHead, FlowDiTPolicy
+from wamlab.models.baselines.flow_dit import FlowDiTPolicy
 
 __all__ = [
     "ACTConfig", "ACTPolicy", "BCConfig", "BCPolicy", "BeTConfig", "BeTPolicy", "DiffusionConfig",
-    "DiffusionPolicy", "FlowActionHead", "FlowDiTConfig", "FlowDiTPolicy",
+    "DiffusionPolicy", "FlowDiTConfig", "FlowDiTPolicy",
 ]

@@ -9,7 +9,7 @@ to bottom:
    the attention (key padding), so they never influence ``z``. The CLS output gives
    ``mu`` and ``log sigma^2`` of the style variable ``z`` (``latent_dim``), and
    ``z = mu + sigma * eps`` (reparameterisation).
-2. **Observation tokens** (:class:`~wamlab.models.baselines.flow_dit.ObservationTokenizer`):
+2. **Observation tokens** (:class:`~wamlab.models.dit.ObservationTokenizer`):
    the state token and each camera's ConvEncoder grid (``tokens()``) with fixed 2-D
    sin-cos positions, as ACT's ResNet features + DETR sine positions.
 3. **Transformer encoder**: ``[z token, state token, image tokens]`` (the z and state
@@ -40,25 +40,21 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.bc import masked_regression_loss
 from wamlab.models.baselines.config import ACTConfig
-from wamlab.models.baselines.flow_dit import (
-    ObservationTokenizer,
+from wamlab.models.common import (
     action_target,
     batch_size,
-    obs_history,
+    current_frame,
+    gaussian_kl,
+    masked_regression_loss,
 )
+from wamlab.models.dit import ObservationTokenizer
 from wamlab.nn.attention import key_padding_mask
 from wamlab.nn.embed import sinusoidal_positions_1d
 from wamlab.nn.transformer import TransformerBlock
 from wamlab.policy import Policy, register_policy
 
-__all__ = ["ACTPolicy", "gaussian_kl"]
-
-
-def gaussian_kl(mu: Tensor, logvar: Tensor) -> Tensor:
-    """``KL(N(mu, exp(logvar)) || N(0, I))`` summed over the last dim, averaged over the batch."""
-    return (-0.5 * (1.0 + logvar - mu.square() - logvar.exp())).sum(-1).mean()
+__all__ = ["ACTPolicy"]
 
 
 def _blocks(n: int, dim: int, heads: int, ffn_ratio: float, context: bool = False) -> nn.ModuleList:
@@ -102,9 +98,6 @@ class ACTPolicy(Policy):
         self.dec_norm = nn.LayerNorm(c.dim)
         self.action_head = nn.Linear(c.dim, c.action_dim)
 
-    def _device(self) -> torch.device:
-        return self.action_head.weight.device
-
     # -- model
     def encode_latent(self, batch: Mapping[str, Any], actions: Tensor, is_pad: Tensor | None
                       ) -> tuple[Tensor, Tensor]:
@@ -113,7 +106,7 @@ class ACTPolicy(Policy):
         parts = [self.vae_cls.expand(b, 1, -1)]
         if self.vae_state is not None:
             w = self.vae_state.weight
-            state = obs_history(batch[keys.OBS_STATE], 1, 1)[:, -1].to(device=w.device, dtype=w.dtype)
+            state = current_frame(batch[keys.OBS_STATE], 1).to(device=w.device, dtype=w.dtype)
             parts.append(self.vae_state(state).unsqueeze(1))
         parts.append(self.vae_action(actions))
         x = self.dropout(torch.cat(parts, dim=1) + self.vae_pos)
@@ -142,7 +135,7 @@ class ACTPolicy(Policy):
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         self.check_batch(batch, training=True)
         c = self.config
-        target, pad = action_target(batch, c, self._device(), "act")
+        target, pad = action_target(batch, c, self.device, "act")
         if c.use_vae:
             mu, logvar = self.encode_latent(batch, target, pad)
             z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
@@ -160,5 +153,5 @@ class ACTPolicy(Policy):
     def predict_action_chunk(self, obs: Mapping[str, Any]) -> Tensor:
         """Deterministic: ``z = 0`` (the prior mean), no CVAE encoder."""
         self.check_batch(obs, training=False)
-        z = torch.zeros(batch_size(obs, self.config), self.config.latent_dim, device=self._device())
+        z = torch.zeros(batch_size(obs, self.config), self.config.latent_dim, device=self.device)
         return self.decode(obs, z)

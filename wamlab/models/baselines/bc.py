@@ -12,7 +12,7 @@ Read top to bottom:
 3. **Trunk**: concatenation -> ``n_layers`` x (Linear, LayerNorm, GELU, Dropout) ->
    Linear to ``chunk_size * action_dim`` -> ``[B, H, A]``.
 4. **Loss**: L1 or MSE against ``action`` over the positions where ``action_is_pad`` is
-   False (mean over valid elements). ``metrics`` reports ``loss``, ``l1`` and ``mse``.
+   False (mean over valid elements, :func:`~wamlab.models.common.masked_regression_loss`). ``metrics`` reports ``loss``, ``l1`` and ``mse``.
 """
 
 from __future__ import annotations
@@ -25,29 +25,11 @@ from torch import Tensor, nn
 
 from wamlab import keys
 from wamlab.models.baselines.config import BCConfig
+from wamlab.models.common import current_frame, masked_regression_loss, task_list
 from wamlab.nn.vision import ConvEncoder, camera_encoders
 from wamlab.policy import Policy, register_policy
 
-__all__ = ["BCPolicy", "masked_regression_loss"]
-
-
-def masked_regression_loss(pred: Tensor, target: Tensor, is_pad: Tensor | None, kind: str) -> Tensor:
-    """Mean L1 / squared error over the unpadded chunk positions.
-
-    ``pred``, ``target``: ``[B, H, A]``; ``is_pad``: ``[B, H]`` bool (True = outside the
-    episode, ignored) or None. Returns 0 (with a gradient) if every position is padded.
-    """
-    err = (pred - target).abs() if kind == "l1" else (pred - target).square()
-    if is_pad is None:
-        return err.mean()
-    valid = (~is_pad.bool()).unsqueeze(-1).to(err.dtype)  # [B, H, 1]
-    denom = valid.sum() * err.shape[-1]
-    return (err * valid).sum() / denom.clamp_min(1.0)
-
-
-def _current(x: Tensor, ndim: int) -> Tensor:
-    """``[B, *shape]`` as is; ``[B, T, *shape]`` -> the last (current) frame. ``ndim = len(shape)``."""
-    return x[:, -1] if x.ndim == ndim + 2 else x
+__all__ = ["BCPolicy"]
 
 
 def _mlp(in_dim: int, hidden: int, n_layers: int, dropout: float) -> nn.Sequential:
@@ -102,21 +84,20 @@ class BCPolicy(Policy):
     # -- model
     def _features(self, obs: Mapping[str, Any]) -> Tensor:
         feats = []
-        device = self.head.weight.device
+        device = self.device
         if self.state_mlp is not None:
-            state = _current(obs[keys.OBS_STATE], 1).to(device=device, dtype=torch.float32)
+            state = current_frame(obs[keys.OBS_STATE], 1).to(device=device, dtype=torch.float32)
             if state.shape[-1] != self.config.state_dim:
                 raise ValueError(
                     f"bc: {keys.OBS_STATE} has size {state.shape[-1]}, config.state_dim is {self.config.state_dim}"
                 )
             feats.append(self.state_mlp(state))
         for cam, enc in self.vision.items():
-            feats.append(enc(_current(obs[keys.image_key(cam)], 3).to(device)))
+            feats.append(enc(current_frame(obs[keys.image_key(cam)], 3).to(device)))
         if self.text_proj is not None:
             task = obs[keys.TASK]
             batch = feats[0].shape[0] if feats else 1
-            tasks = [task] * batch if isinstance(task, str) else list(task)
-            emb = self._text_encoder().encode(tasks).to(device)
+            emb = self._text_encoder().encode(task_list(task, batch)).to(device)
             feats.append(self.text_proj(emb))
         return torch.cat(feats, dim=-1)
 

@@ -46,9 +46,8 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.bc import masked_regression_loss
 from wamlab.models.baselines.config import BeTConfig
-from wamlab.models.baselines.flow_dit import action_target, obs_history
+from wamlab.models.common import action_target, masked_regression_loss, obs_history
 from wamlab.nn.transformer import TransformerBlock
 from wamlab.nn.vision import ConvEncoder, camera_encoders
 from wamlab.policy import Policy, register_policy
@@ -188,9 +187,6 @@ class BeTPolicy(Policy):
         self.register_buffer("bin_centers", torch.zeros(k, a))
         self.register_buffer("bins_fitted", torch.zeros((), dtype=torch.bool))
 
-    def _device(self) -> torch.device:
-        return self.bin_head.weight.device
-
     def observation_history(self) -> tuple[int, int]:
         """``(window, 1)``: the last ``window`` control steps, consecutive (BeT's context)."""
         return self.config.window, 1
@@ -264,7 +260,7 @@ class BeTPolicy(Policy):
     # -- model
     def _head(self, obs: Mapping[str, Any]) -> tuple[Tensor, Tensor]:
         """``(logits [B, H, k], offsets [B, H, k, A])`` for the current frame."""
-        c, device = self.config, self._device()
+        c, device = self.config, self.device
         feats = []
         if c.state_dim > 0:
             state = obs_history(obs[keys.OBS_STATE], 1, c.window, pad=False).to(device, torch.float32)
@@ -302,7 +298,7 @@ class BeTPolicy(Policy):
         self.check_batch(batch, training=True)
         self._check_fitted()
         c = self.config
-        target, pad = action_target(batch, c, self._device(), "bet")
+        target, pad = action_target(batch, c, self.device, "bet")
         logits, offsets = self._head(batch)
         bins, residual = encode_actions(target, self.bin_centers)
         valid = None if pad is None else ~pad

@@ -43,10 +43,8 @@ from torch import Tensor, nn
 
 from wamlab import keys
 from wamlab.models.baselines.config import DiffusionConfig
-from wamlab.models.baselines.flow_dit import (
-    FlowChunkPolicy,
-    obs_history,
-)
+from wamlab.models.baselines.flow_dit import FlowChunkPolicy
+from wamlab.models.common import obs_history
 from wamlab.nn.embed import TimestepEmbedder
 from wamlab.nn.flow import FlowMatching
 from wamlab.nn.vision import ConvEncoder, camera_encoders
@@ -169,16 +167,13 @@ class DiffusionPolicy(FlowChunkPolicy):
         self.flow = FlowMatching(schedule=c.time_schedule, num_steps=c.num_inference_steps, shift=c.shift,
                                  noise_scale=c.noise_scale)
 
-    def _device(self) -> torch.device:
-        return self.unet.final[1].weight.device
-
     def observation_history(self) -> tuple[int, int]:
         """``(n_obs_steps, 1)``: the last ``n_obs_steps`` control steps, consecutive (``T_o``)."""
         return self.config.n_obs_steps, 1
 
     def encode_observation(self, obs: Mapping[str, Any]) -> Tensor:
         """The global condition ``[B, n_obs_steps * obs_dim]`` (frames oldest first)."""
-        c, device = self.config, self._device()
+        c, device = self.config, self.device
         n = c.n_obs_steps
         feats = []
         if c.state_dim > 0:

@@ -43,9 +43,11 @@ Read top to bottom; each part cites the paper (../shared/papers/being-m0.7_laten
    ``geom_in_posttrain``) with one tau per sample shared by prior and expert (the expert
    reads ``H(tau)`` of the prior's pass at that tau); ``freeze_prior`` detaches it.
 9. **Inference** (§3.4, App. A.5): :meth:`BeingPolicy.prior_rollout` runs N = 10 Euler
-   steps of the prior and keeps, per step n, the expert-side K/V of the connected layers
-   (``H_n``) and the step's clean-motion estimate (the plan); :meth:`BeingPolicy.expert_rollout`
-   integrates the action chunk over the same N times, using ``H_n`` at step n. Refresh
+   steps of the prior (the latent and motion streams of
+   :meth:`~wamlab.nn.flow.FlowMatching.sample_streams`, one time) and keeps, per step n, the
+   expert-side K/V of the connected layers (``H_n``) and the step's clean-motion estimate
+   (the plan); :meth:`BeingPolicy.expert_rollout` integrates the action chunk over the same
+   N times, using ``H_n`` at step n. Refresh
    and query rates and the motion-feedback path live in :mod:`wamlab.models.being.inference`.
 
 Deviations (stated in the notebook): no dropout (Table 2: 0.1); MiniLM / hashing text
@@ -71,9 +73,10 @@ from wamlab import keys
 from wamlab.encoders.text import MINILM_DIM
 from wamlab.models.being import data as bd
 from wamlab.models.being.config import BeingConfig
+from wamlab.models.common import action_target, fill_padded_actions, task_list
 from wamlab.nn.attention import CapturableAttention, chunk_mask_from_flags
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_1d
-from wamlab.nn.flow import FlowMatching, clean_estimate, flow_loss, interpolate, velocity_target
+from wamlab.nn.flow import FlowMatching, clean_estimate, flow_loss
 from wamlab.nn.mot import MoTBlock
 from wamlab.nn.transformer import FeedForward
 from wamlab.policy import Policy, register_policy
@@ -371,8 +374,8 @@ class PriorCache:
     ``kv[n]``: per expert layer the K/V of the connected prior states at step ``n``
     (tau_n); ``plans[n]``: the step's clean-motion estimate ``[B, T, 22]`` (physical units,
     context frames clean); ``key_valid [B, N]``; ``latents [B, T, P, D]`` and ``motion
-    [B, T, 22]``: the final sample (standardised latents, physical motion); ``taus``: the
-    grid (N + 1 values from 1 to 0); ``conditions``: the expert's adaLN vectors per step.
+    [B, T, 22]``: the final sample (standardised latents, physical motion);
+    ``conditions[n]``: the expert's adaLN vectors at tau_n, filled on first use.
     """
 
     kv: list[list[tuple[Tensor, Tensor]]]
@@ -380,8 +383,7 @@ class PriorCache:
     key_valid: Tensor
     latents: Tensor
     motion: Tensor
-    taus: Tensor
-    conditions: list | None = None  # the expert's adaLN vectors per step, filled on first use
+    conditions: list | None = None
 
 
 @register_policy("being")
@@ -428,10 +430,8 @@ class BeingPolicy(Policy):
             from wamlab.encoders.text import get_text_encoder
 
             self._text = get_text_encoder(self.config.text_encoder)
-        tasks = [tasks] * batch if isinstance(tasks, str) else list(tasks)
-        feats, mask = self._text.encode_tokens(tasks)
-        dev = self.latent_mean.device
-        return feats.to(dev), mask.to(dev)
+        feats, mask = self._text.encode_tokens(task_list(tasks, batch))
+        return feats.to(self.device), mask.to(self.device)
 
     def visual_encoder(self) -> nn.Module:
         """The frozen visual tokenizer (loaded on first use; outside inference mode, since
@@ -479,13 +479,10 @@ class BeingPolicy(Policy):
             if key not in batch:
                 raise KeyError(f"being: batch has no key {key!r} (it has: {sorted(batch)})")
 
-    def _device(self) -> torch.device:
-        return self.latent_mean.device
-
     # -- training
     def prior_inputs(self, batch: Mapping[str, Any]) -> dict[str, Tensor]:
         """Standardised, masked window tensors of a batch (missing modalities zeroed)."""
-        dev = self._device()
+        dev = self.device
         z = batch[bd.WINDOW_LATENTS].to(dev, torch.float32)
         m_raw = batch[bd.WINDOW_MOTION].to(dev, torch.float32)
         pad = batch[bd.WINDOW_PAD].to(dev, torch.bool)
@@ -503,18 +500,22 @@ class BeingPolicy(Policy):
         K = c.context
         x = self.prior_inputs(batch)
         z, m, B = x["z"], x["m"], x["z"].shape[0]
-        dev = z.device
-        tau = torch.rand(B, device=dev)  # §3.4: tau ~ U(0, 1)
-        eps_z, eps_m = torch.randn_like(z[:, K:]), torch.randn_like(m[:, K:])
-        z_in = torch.cat([z[:, :K], interpolate(z[:, K:], eps_z, tau)], dim=1)
-        m_in = torch.cat([m[:, :K], interpolate(m[:, K:], eps_m, tau)], dim=1)
-        text = self.text_features(batch[keys.TASK], B)
         posttrain = c.stage == "posttrain"
+        # §3.4: one tau ~ U(0, 1) per sample for the future latents, the motion and (post-
+        # training) the action chunk; the context frames stay clean
+        clean = {"video": z[:, K:], "motion": m[:, K:]}
+        if posttrain:
+            target, pad = action_target(batch, c, self.device, self.name)
+            clean["action"] = fill_padded_actions(target, pad)
+        noisy, tau, _, target_velocity = self.flow.noisy_streams(clean)
+        z_in = torch.cat([z[:, :K], noisy["video"]], dim=1)
+        m_in = torch.cat([m[:, :K], noisy["motion"]], dim=1)
+        text = self.text_features(batch[keys.TASK], B)
         u_v, u_m, hidden, key_valid = self.prior(
             z_in, m_in, tau, video_valid=x["video_valid"], motion_valid=x["motion_valid"], text=text,
             keep=self.layers if posttrain else ())
-        l_v = flow_loss(u_v[:, K:], velocity_target(z[:, K:], eps_z), x["video_valid"][:, K:])
-        l_m = flow_loss(u_m[:, K:], velocity_target(m[:, K:], eps_m), x["motion_valid"][:, K:])
+        l_v = flow_loss(u_v[:, K:], target_velocity["video"], x["video_valid"][:, K:])
+        l_m = flow_loss(u_m[:, K:], target_velocity["motion"], x["motion_valid"][:, K:])
         m_hat = self.raw_motion(clean_estimate(m_in[:, K:], tau, u_m[:, K:]))
         l_traj, l_lv = geometry_losses(m_hat, x["m_raw"], K, x["motion_valid"])
         geom = c.lambda_traj * l_traj + c.lambda_local_vel * l_lv
@@ -526,7 +527,8 @@ class BeingPolicy(Policy):
                    "geom": float(geom.detach())}
         if posttrain:
             plan = torch.cat([x["m_raw"][:, :K], m_hat], dim=1).detach()
-            l_a = self._action_loss(batch, hidden, key_valid, tau, plan)
+            l_a = self._action_loss(batch, hidden, key_valid, tau, plan, noisy["action"], target_velocity["action"],
+                                    pad)
             loss = loss + c.lambda_action * l_a
             metrics["action"] = float(l_a.detach())
         metrics["loss"] = float(loss.detach())
@@ -547,31 +549,27 @@ class BeingPolicy(Policy):
         frac = (self.config.context - 1) + offset.to(plan.dtype) / self.config.decimation
         return torch.cat([feedback, feedback - plan_features(plan, frac)], dim=-1)
 
-    def _action_loss(self, batch, hidden: Mapping[int, Tensor], key_valid: Tensor, tau: Tensor,
-                     plan: Tensor) -> Tensor:
-        from wamlab.models.baselines.flow_dit import action_target, fill_padded_actions
-
-        dev = self._device()
-        target, pad = action_target(batch, self.config, dev, self.name)
-        a0 = fill_padded_actions(target, pad)
-        eps = torch.randn_like(a0)
-        a_tau = interpolate(a0, eps, tau)
+    def _action_loss(self, batch, hidden: Mapping[int, Tensor], key_valid: Tensor, tau: Tensor, plan: Tensor,
+                     a_tau: Tensor, target_velocity: Tensor, pad: Tensor | None) -> Tensor:
+        """``L_A``: the expert's velocity on the noisy chunk ``a_tau`` at the prior's ``tau``,
+        reading the prior's states ``H(tau)`` of the connected layers."""
+        dev = self.device
         states = [hidden[l] for l in self.layers]
         if self.config.freeze_prior:
             states = [h.detach() for h in states]
         obs = self.query_obs(batch[bd.QUERY_LATENT].to(dev, torch.float32),
-                             batch[keys.OBS_STATE].to(dev, torch.float32).reshape(a0.shape[0], -1),
+                             batch[keys.OBS_STATE].to(dev, torch.float32).reshape(a_tau.shape[0], -1),
                              batch[bd.PROGRESS].to(dev, torch.float32),
                              batch[bd.FEEDBACK].to(dev, torch.float32), plan,
                              batch[bd.QUERY_OFFSET].to(dev, torch.float32))
-        mask = self.expert.key_mask(key_valid, a0.shape[1], obs.shape[1])
+        mask = self.expert.key_mask(key_valid, a_tau.shape[1], obs.shape[1])
         u = self.expert(a_tau, tau, self.expert.prior_kv(states), [[kv] for kv in self.expert.obs_kv(obs)],
                         mask)
         amask = None if pad is None else ~pad
         if batch.get(keys.MASK_ACTION) is not None:
             has = batch[keys.MASK_ACTION].to(dev, torch.bool).reshape(-1, 1)
-            amask = has.expand(-1, a0.shape[1]) if amask is None else amask & has
-        return flow_loss(u, velocity_target(a0, eps), amask)
+            amask = has.expand(-1, a_tau.shape[1]) if amask is None else amask & has
+        return flow_loss(u, target_velocity, amask)
 
     # -- inference (App. A.5)
     @torch.inference_mode()
@@ -583,37 +581,37 @@ class BeingPolicy(Policy):
         ``z_ctx [B, K, P, D]`` raw latents, ``m_ctx_raw [B, K, 22]`` physical motion of the
         context (window-canonical).
         """
-        from wamlab.nn.flow import time_grid
-
         c = self.config
         K, F = c.context, c.future
         B = z_ctx.shape[0]
-        dev = self._device()
+        dev = self.device
         z_c, m_c = self.std_latent(z_ctx.to(dev)), self.std_motion(m_ctx_raw.to(dev))
-        if noise is None:
-            zf = self.flow.prior((B, F, *z_c.shape[2:]), device=dev, generator=generator)
-            mf = self.flow.prior((B, F, c.motion_dim), device=dev, generator=generator)
-        else:
-            zf, mf = (n.to(dev) for n in noise)
+        m_ctx = m_ctx_raw.to(dev)
+        shapes = {"video": (B, F, *z_c.shape[2:]), "motion": (B, F, c.motion_dim)}
+        given = None if noise is None else {"video": noise[0].to(dev), "motion": noise[1].to(dev)}
         valid = torch.ones(B, K + F, dtype=torch.bool, device=dev)
         text = self.text_features(tasks, B)
-        grid = time_grid(c.num_inference_steps, device=dev, dtype=z_c.dtype)
         kv, plans = [], []
-        key_valid = None
-        for n in range(c.num_inference_steps):
-            tau = grid[n].repeat(B)
-            z_in, m_in = torch.cat([z_c, zf], 1), torch.cat([m_c, mf], 1)
-            u_v, u_m, hidden, key_valid = self.prior(z_in, m_in, tau, video_valid=valid,
-                                                     motion_valid=valid, text=text, keep=self.layers)
-            kv.append(self.expert.prior_kv([hidden[l] for l in self.layers]))
-            m_hat = self.raw_motion(clean_estimate(mf, tau, u_m[:, K:]))
-            plans.append(torch.cat([m_ctx_raw.to(dev), m_hat], dim=1))
-            dt = grid[n] - grid[n + 1]
-            zf = zf - u_v[:, K:] * dt
-            mf = mf - u_m[:, K:] * dt
-        return PriorCache(kv=kv, plans=plans, key_valid=key_valid,
-                          latents=torch.cat([z_c, zf], 1),
-                          motion=torch.cat([m_ctx_raw.to(dev), self.raw_motion(mf)], 1), taus=grid)
+        prior_pass = {}  # the hidden states and key validity of the current step's prior pass
+
+        def velocity(state: dict[str, Tensor], tau: Tensor, step: int) -> dict[str, Tensor]:
+            u_v, u_m, hidden, key_valid = self.prior(
+                torch.cat([z_c, state["video"]], 1), torch.cat([m_c, state["motion"]], 1), tau,
+                video_valid=valid, motion_valid=valid, text=text, keep=self.layers)
+            prior_pass.update(hidden=hidden, key_valid=key_valid)
+            return {"video": u_v[:, K:], "motion": u_m[:, K:]}
+
+        def keep_step(step: int, tau: Tensor, state: dict[str, Tensor], u_hat: dict[str, Tensor]) -> None:
+            # App. A.5: the expert-side K/V of H_n and the step's clean-motion estimate (the plan)
+            kv.append(self.expert.prior_kv([prior_pass["hidden"][l] for l in self.layers]))
+            plans.append(torch.cat([m_ctx, self.raw_motion(clean_estimate(state["motion"], tau, u_hat["motion"]))],
+                                   dim=1))
+
+        future = self.flow.sample_streams(velocity, shapes, device=dev, generator=generator, noise=given,
+                                          callback=keep_step)
+        return PriorCache(kv=kv, plans=plans, key_valid=prior_pass["key_valid"],
+                          latents=torch.cat([z_c, future["video"]], 1),
+                          motion=torch.cat([m_ctx, self.raw_motion(future["motion"])], 1))
 
     @torch.inference_mode()
     def expert_rollout(self, cache: PriorCache, latent: Tensor, state: Tensor, progress: Tensor,
@@ -627,11 +625,9 @@ class BeingPolicy(Policy):
         times are computed once per cache.
         """
         c = self.config
-        dev = self._device()
+        dev = self.device
         B = latent.shape[0]
         N = c.num_inference_steps
-        a = (self.flow.prior((B, c.chunk_size, c.action_dim), device=dev, generator=generator)
-             if noise is None else noise.to(dev))
         obs = self.expert.obs_tokens(self.std_latent(latent.to(dev)), state.to(dev), progress.to(dev))
         static = self.expert.obs_kv(obs)  # [layer] (k, v)
         n_obs = obs.shape[1]
@@ -643,17 +639,22 @@ class BeingPolicy(Policy):
             fb_kv = self.expert.obs_kv(self.expert.feedback_token(fb))  # [layer] (k, v) of [N*B, 1]
             n_obs += 1
         if cache.conditions is None:
-            cache.conditions = [self.expert.conditions(cache.taus[n].repeat(B)) for n in range(N)]
+            cache.conditions = [None] * N
         mask = self.expert.key_mask(cache.key_valid, c.chunk_size, n_obs)
-        for n in range(N):
+
+        def velocity(state: dict[str, Tensor], tau: Tensor, step: int) -> dict[str, Tensor]:
+            if cache.conditions[step] is None:
+                cache.conditions[step] = self.expert.conditions(tau)
             if fb_kv is None:
                 okv = [[kv] for kv in static]
             else:
-                okv = [[s_kv, (fk[n * B:(n + 1) * B], fv[n * B:(n + 1) * B])]
+                okv = [[s_kv, (fk[step * B:(step + 1) * B], fv[step * B:(step + 1) * B])]
                        for s_kv, (fk, fv) in zip(static, fb_kv)]
-            u = self.expert(a, cache.taus[n].repeat(B), cache.kv[n], okv, mask, cache.conditions[n])
-            a = a - u * (cache.taus[n] - cache.taus[n + 1])
-        return a
+            return {"action": self.expert(state["action"], tau, cache.kv[step], okv, mask, cache.conditions[step])}
+
+        given = None if noise is None else {"action": noise.to(dev)}
+        return self.flow.sample_streams(velocity, {"action": (B, c.chunk_size, c.action_dim)}, device=dev,
+                                        generator=generator, noise=given)["action"]
 
     def predict_action_chunk(self, obs: Mapping[str, Any], *, generator: torch.Generator | None = None
                              ) -> Tensor:

@@ -38,8 +38,9 @@ Paper: ../shared/papers/flomo_scene-flow-wam.md. Read top to bottom:
    denoised: "predict future action chunks from ground-truth future signals".
 
 5. **Inference** (§3.7, App. A.3): scene-flow (and video) and action tokens are drawn
-   jointly from ``N(0, I)`` by ``num_inference_steps = 10`` Euler steps on a grid shifted
-   by ``shift = 5`` (:func:`wamlab.nn.flow.euler_sample`; the paper integrates with UniPC),
+   jointly from ``N(0, I)`` by ``num_inference_steps = 10`` Euler steps of one shared time
+   on a grid shifted by ``shift = 5`` (:func:`wamlab.nn.flow.euler_sample_streams`, one
+   stream per group; the paper integrates with UniPC),
    no classifier-free guidance; the observation prefix and text are encoded once per
    planning cycle, and all ``chunk_size = 16`` actions are executed before re-planning
    (``n_action_steps = 16``).
@@ -66,7 +67,7 @@ from torch import Tensor, nn
 
 from wamlab import keys
 from wamlab.encoders.text import MINILM_DIM
-from wamlab.models.baselines.flow_dit import fill_padded_actions, obs_history
+from wamlab.models.common import current_frame, fill_padded_actions, task_list
 from wamlab.models.flomo.config import (
     FUTURE_FLOW_LATENT,
     FUTURE_VIDEO_LATENT,
@@ -77,7 +78,7 @@ from wamlab.models.flomo.config import (
 from wamlab.models.flomo.tokenize import patchify, unpatchify
 from wamlab.nn.attention import key_padding_mask
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_2d
-from wamlab.nn.flow import FlowMatching, flow_loss, interpolate, velocity_target
+from wamlab.nn.flow import FlowMatching, flow_loss
 from wamlab.nn.transformer import TransformerBlock
 from wamlab.policy import Policy, register_policy
 
@@ -233,7 +234,7 @@ class FlomoPolicy(Policy):
             from wamlab.encoders.registry import get_encoder
 
             self._frozen["reconstruction"] = get_encoder("reconstruction", self.config.encoder_preset,
-                                                         device=self._device(), progress=False)
+                                                         device=self.device, progress=False)
         return self._frozen["reconstruction"]
 
     def text_encoder(self):
@@ -242,9 +243,6 @@ class FlomoPolicy(Policy):
 
             self._text = get_text_encoder(self.config.text_encoder)
         return self._text
-
-    def _device(self) -> torch.device:
-        return self.net.action_out.weight.device
 
     # -- batch contract
     def input_keys(self) -> list[str]:
@@ -271,14 +269,14 @@ class FlomoPolicy(Policy):
         encoding of the current frame of ``observation.images.<cam>``."""
         if not self.net.use_prefix:
             return None
-        dev = self._device()
+        dev = self.device
         out = []
         for cam in self.config.cameras:
             k = obs_latent_key(cam)
             if k in batch:
                 z = batch[k].to(dev, torch.float32)
             else:
-                img = obs_history(batch[keys.image_key(cam)], 3, 1)[:, -1].to(dev)
+                img = current_frame(batch[keys.image_key(cam)], 3).to(dev)
                 with torch.no_grad():
                     z = self.encoder().encode(img).float()
             out.append(z)
@@ -287,33 +285,31 @@ class FlomoPolicy(Policy):
     def _text_tokens(self, batch: Mapping[str, Any], b: int) -> tuple[Tensor, Tensor] | None:
         if self.config.text_encoder is None:
             return None
-        task = batch[keys.TASK]
-        tasks = [task] * b if isinstance(task, str) else list(task)
-        feats, mask = self.text_encoder().encode_tokens(tasks)
-        return feats.to(self._device()), mask.to(self._device())
+        feats, mask = self.text_encoder().encode_tokens(task_list(batch[keys.TASK], b))
+        return feats.to(self.device), mask.to(self.device)
 
     def _prefix_valid(self, batch: Mapping[str, Any], b: int) -> Tensor | None:
         if not self.config.human_single_view or len(self.config.cameras) < 2 or keys.EMBODIMENT not in batch:
             return None
         emb = batch[keys.EMBODIMENT]
         human = torch.tensor([e == "human" for e in ([emb] * b if isinstance(emb, str) else emb)],
-                             device=self._device())
-        valid = torch.ones(b, len(self.config.cameras), dtype=torch.bool, device=self._device())
+                             device=self.device)
+        valid = torch.ones(b, len(self.config.cameras), dtype=torch.bool, device=self.device)
         valid[:, 1:] = ~human[:, None]
         return valid
 
     def _encode(self, batch: Mapping[str, Any], b: int) -> dict[str, Any]:
         ctx: dict[str, Any] = {"obs": self.observation_latents(batch), "text": self._text_tokens(batch, b),
                                "prefix_valid": self._prefix_valid(batch, b)}
-        ctx["conditions"] = {g: batch[FUTURE_KEYS[g]].to(self._device(), torch.float32)
+        ctx["conditions"] = {g: batch[FUTURE_KEYS[g]].to(self.device, torch.float32)
                              for g in self.config.conditions}
         return ctx
 
     def _mask(self, batch: Mapping[str, Any], name: str, b: int) -> Tensor:
         m = batch.get(_MASK_KEYS[name])
         if m is None:
-            return torch.ones(b, device=self._device())
-        return torch.as_tensor(m, device=self._device()).reshape(b).float()
+            return torch.ones(b, device=self.device)
+        return torch.as_tensor(m, device=self.device).reshape(b).float()
 
     # -- training
     def losses(self, batch: Mapping[str, Any], generator: torch.Generator | None = None
@@ -323,7 +319,7 @@ class FlomoPolicy(Policy):
         ``generator`` fixes tau and eps (held-out evaluation); otherwise the global RNG.
         """
         c = self.config
-        dev = self._device()
+        dev = self.device
         target = batch[keys.ACTION].to(dev, torch.float32)
         b = target.shape[0]
         if tuple(target.shape[1:]) != (c.chunk_size, c.action_dim):
@@ -335,11 +331,7 @@ class FlomoPolicy(Policy):
         for g in c.targets:
             clean[g] = batch[FUTURE_KEYS[g]].to(dev, torch.float32)
         ctx = self._encode(batch, b)
-        tau = self.flow.sample_time(b, device=dev, generator=generator)
-        noisy, u = {}, {}
-        for name, x0 in clean.items():
-            eps = torch.randn(x0.shape, device=dev, generator=generator)
-            noisy[name], u[name] = interpolate(x0, eps, tau), velocity_target(x0, eps)
+        noisy, tau, _, u = self.flow.noisy_streams(clean, generator)  # one tau for every modality (§3.5)
         futures = {**ctx["conditions"], **{g: noisy[g] for g in c.targets}}
         pred = self.net(ctx["obs"], futures, noisy["action"], tau, ctx["text"], ctx["prefix_valid"])
         lam = {"flow": c.lambda_flow, "video": c.lambda_video, "action": c.lambda_action}
@@ -370,6 +362,10 @@ class FlomoPolicy(Policy):
                generator: torch.Generator | None = None, callback=None) -> dict[str, Tensor]:
         """One planning cycle: jointly denoise the targets and the action chunk.
 
+        ``noise``: the start of any of the streams (``"action"``, the targets); the others
+        are drawn from the prior, action first. ``callback(step, tau, x, u_hat)`` sees the
+        dicts of every step (:func:`wamlab.nn.flow.euler_sample_streams`).
+
         Returns ``{"action": [B, H, A], "flow"/"video": [B, F, C, h, w]}`` (targets only).
         """
         c = self.config
@@ -381,30 +377,19 @@ class FlomoPolicy(Policy):
             b = int(obs[key].shape[0])
         else:
             b = int(obs[FUTURE_KEYS[c.conditions[0]]].shape[0])
-        dev = self._device()
+        dev = self.device
         ctx = self._encode(obs, b)
         shapes = {"action": (b, c.chunk_size, c.action_dim)}
         for g in c.targets:
             shapes[g] = (b, len(c.flow_frames), c.latent_channels, c.latent_size, c.latent_size)
-        names = list(shapes)
-        sizes = [int(torch.Size(s[1:]).numel()) for s in shapes.values()]
-        if noise is None:
-            x = torch.cat([self.flow.prior(shapes[n], device=dev, generator=generator).reshape(b, -1)
-                           for n in names], 1)
-        else:
-            x = torch.cat([noise[n].to(dev).reshape(b, -1) for n in names], 1)
+        given = None if noise is None else {name: x.to(dev) for name, x in noise.items()}
 
-        def split(flat: Tensor) -> dict[str, Tensor]:
-            return {n: part.reshape(shapes[n]) for n, part in zip(names, flat.split(sizes, dim=1))}
+        def velocity(state: dict[str, Tensor], tau: Tensor, step: int) -> dict[str, Tensor]:
+            futures = {**ctx["conditions"], **{g: state[g] for g in c.targets}}
+            return self.net(ctx["obs"], futures, state["action"], tau, ctx["text"], ctx["prefix_valid"])
 
-        def velocity(flat: Tensor, tau: Tensor) -> Tensor:
-            parts = split(flat)
-            futures = {**ctx["conditions"], **{g: parts[g] for g in c.targets}}
-            out = self.net(ctx["obs"], futures, parts["action"], tau, ctx["text"], ctx["prefix_valid"])
-            return torch.cat([out[n].reshape(b, -1) for n in names], 1)
-
-        x = self.flow.sample(velocity, x.shape, noise=x, callback=callback)
-        return split(x)
+        return self.flow.sample_streams(velocity, shapes, device=dev, generator=generator, noise=given,
+                                        callback=callback)
 
     @torch.no_grad()
     def predict_action_chunk(self, obs: Mapping[str, Any], *, noise: Mapping[str, Tensor] | None = None,

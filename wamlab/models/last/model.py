@@ -64,16 +64,17 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.flow_dit import (
+from wamlab.models.common import (
     action_target,
     batch_size,
+    current_frame,
     fill_padded_actions,
-    obs_history,
+    task_list,
 )
 from wamlab.models.last.config import LaSTConfig
 from wamlab.nn.attention import Attention, branch_decoupled_mask, group_mask
 from wamlab.nn.embed import TimestepEmbedder
-from wamlab.nn.flow import FlowMatching, flow_loss, interpolate, time_grid, velocity_target
+from wamlab.nn.flow import FlowMatching, flow_loss
 from wamlab.nn.moe import TaskRoutedMoE
 from wamlab.nn.rope import LAST_4D_BASES, MultiAxisRoPE, last_4d_split
 from wamlab.nn.transformer import FeedForward
@@ -376,28 +377,24 @@ class LaSTPolicy(Policy):
             out.insert(0, keys.OBS_STATE)
         return out + [keys.TASK]
 
-    def _device(self) -> torch.device:
-        return self.action_in.weight.device
-
     # -- context
     def encode_context(self, obs: Mapping[str, Any]) -> tuple[Tensor, Tensor, Tensor | None]:
         """``(prefix [B, L + state, D], images [B, V*g*g, D], text_valid [B, L])``: the
         context tokens that do not depend on the flow time (the time token goes between)."""
         c = self.config
-        dev = self._device()
+        dev = self.device
         b = batch_size(obs, c)
-        task = obs[keys.TASK]
-        texts = [task] * b if isinstance(task, str) else list(task)
+        texts = task_list(obs[keys.TASK], b)
         if len(texts) != b:
             raise ValueError(f"last: {keys.TASK} has {len(texts)} instructions for a batch of {b}")
         ids, valid = self.tokenizer(texts)
         parts = [self.text_embed(ids.to(dev))]
         if self.state_proj is not None:
-            state = obs_history(obs[keys.OBS_STATE], 1, 1)[:, -1].to(device=dev, dtype=torch.float32)
+            state = current_frame(obs[keys.OBS_STATE], 1).to(device=dev, dtype=torch.float32)
             if state.shape[-1] != c.state_dim:
                 raise ValueError(f"last: {keys.OBS_STATE} has size {state.shape[-1]}, config.state_dim is {c.state_dim}")
             parts.append(self.state_proj(state).unsqueeze(1))
-        views = [obs_history(obs[keys.image_key(cam)], 3, 1)[:, -1] for cam in c.cameras]
+        views = [current_frame(obs[keys.image_key(cam)], 3) for cam in c.cameras]
         imgs = torch.stack(views, 1).to(dev)  # [B, V, 3, H, W]
         tok = self.patch(imgs.flatten(0, 1)).unflatten(0, (b, len(c.cameras))).flatten(1, 2)
         return torch.cat(parts, 1), tok, valid.to(dev)
@@ -485,34 +482,30 @@ class LaSTPolicy(Policy):
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         self.check_batch(batch, training=True)
         c = self.config
-        dev = self._device()
+        dev = self.device
         target, pad = action_target(batch, c, dev, self.name)
-        a0 = fill_padded_actions(target, pad)
         ctx = self.encode_context(batch)
-        b = a0.shape[0]
-        tau = self.flow.sample_time(b, device=dev)
-        eps_a = torch.randn_like(a0)
-        z0 = None
+        b = target.shape[0]
+        clean = {"action": fill_padded_actions(target, pad)}
+        z_valid = None
         if c.has_latent:
             if FUTURE_LATENT in batch:
                 z0 = self.group_latents(batch[FUTURE_LATENT].to(device=dev, dtype=torch.float32))
+                # frames past the episode end carry no target: zero them so that what a dataset
+                # repeats there reaches neither the loss (masked below) nor the network input
+                z_valid = self._latent_valid(batch, b, dev)
+                clean["latent"] = torch.where(z_valid[..., None], z0, torch.zeros_like(z0))
             elif not self._warned:
                 log.warning("last: the batch has no %r; training the action branch only", FUTURE_LATENT)
                 self._warned = True
-        z_u = None
-        if z0 is not None:
-            # frames past the episode end carry no target: zero them so that what a dataset
-            # repeats there reaches neither the loss (masked below) nor the network input
-            z_valid = self._latent_valid(batch, b, dev)
-            z0 = torch.where(z_valid[..., None], z0, torch.zeros_like(z0))
-            eps_z = torch.randn_like(z0)
-            z_u = interpolate(z0, eps_z, tau)
-        v_a, v_z, _ = self.backbone(ctx, tau, interpolate(a0, eps_a, tau), z_u)
-        loss_a = flow_loss(v_a, velocity_target(a0, eps_a), None if pad is None else ~pad)
+        # Eq. 2: one u per sample shared by both branches
+        noisy, tau, _, target_velocity = self.flow.noisy_streams(clean)
+        v_a, v_z, _ = self.backbone(ctx, tau, noisy["action"], noisy.get("latent"))
+        loss_a = flow_loss(v_a, target_velocity["action"], None if pad is None else ~pad)
         metrics = {"action": float(loss_a.detach())}
         loss = loss_a
-        if z0 is not None:
-            loss_z = flow_loss(v_z, velocity_target(z0, eps_z), z_valid)
+        if "latent" in clean:
+            loss_z = flow_loss(v_z, target_velocity["latent"], z_valid)
             loss = loss_a + c.lambda_lat * loss_z
             metrics["latent"] = float(loss_z.detach())
         metrics["loss"] = float(loss.detach())
@@ -539,33 +532,28 @@ class LaSTPolicy(Policy):
         """
         self.check_batch(obs, training=False)
         c = self.config
-        dev = self._device()
+        dev = self.device
         keep = keep_latent or (c.mask == "coupled" and c.has_latent)
         keep = keep and c.has_latent
         ctx = self.encode_context(obs)
         b = ctx[0].shape[0]
-        shape_a = (b, c.chunk_size, c.action_dim)
-        x_a = noise if noise is not None else self.flow.prior(shape_a, generator=generator, device=dev)
-        if tuple(x_a.shape) != shape_a:
-            raise ValueError(f"last: noise must be {shape_a}, got {tuple(x_a.shape)}")
-        x_a = x_a.to(dev)
-        x_z = None
+        shapes = {"action": (b, c.chunk_size, c.action_dim)}
+        given = {}
+        if noise is not None:
+            given["action"] = noise.to(dev)
         if keep:
-            shape_z = (b, c.num_latent_tokens, c.latent_in_dim)
-            x_z = (latent_noise if latent_noise is not None
-                   else self.flow.prior(shape_z, generator=generator, device=dev))
-            x_z = x_z.to(dev)
-        grid = time_grid(c.num_inference_steps, device=dev)
-        h_act = None
-        for k in range(c.num_inference_steps):
-            tau = grid[k].repeat(b)
-            v_a, v_z, h_act = self.backbone(ctx, tau, x_a, x_z)
-            dt = grid[k] - grid[k + 1]
-            x_a = x_a - v_a * dt
-            if x_z is not None:
-                x_z = x_z - v_z * dt
-        out = {"action": x_a, "action_hidden": h_act}
-        if x_z is not None:
-            out["latent"] = self.ungroup_latents(x_z)
-        return out
+            shapes["latent"] = (b, c.num_latent_tokens, c.latent_in_dim)
+            if latent_noise is not None:
+                given["latent"] = latent_noise.to(dev)
+        action_hidden = []  # the final-layer action states of each step
 
+        def velocity(state: dict[str, Tensor], tau: Tensor, step: int) -> dict[str, Tensor]:
+            v_a, v_z, h_act = self.backbone(ctx, tau, state["action"], state.get("latent"))
+            action_hidden.append(h_act)
+            return {"action": v_a, "latent": v_z} if keep else {"action": v_a}
+
+        sample = self.flow.sample_streams(velocity, shapes, device=dev, generator=generator, noise=given)
+        out = {"action": sample["action"], "action_hidden": action_hidden[-1]}
+        if keep:
+            out["latent"] = self.ungroup_latents(sample["latent"])
+        return out

@@ -40,9 +40,13 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.act import gaussian_kl
-from wamlab.models.baselines.bc import masked_regression_loss
-from wamlab.models.baselines.flow_dit import action_target, batch_size, obs_history
+from wamlab.models.common import (
+    action_target,
+    batch_size,
+    current_frame,
+    gaussian_kl,
+    masked_regression_loss,
+)
 from wamlab.models.mimo.config import MIMOConfig
 from wamlab.models.mimo.ecm import ECMEncoder
 from wamlab.models.mimo.mrf import MRFBlock, TokenMap
@@ -100,12 +104,9 @@ class MIMOPolicy(Policy):
         self.dec_norm = nn.LayerNorm(d)
         self.action_head = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, c.action_dim))
 
-    def _device(self) -> torch.device:
-        return self.latent_proj.weight.device
-
     def _state(self, obs: Mapping[str, Any]) -> Tensor:
         w = self.latent_proj.weight
-        return obs_history(obs[keys.OBS_STATE], 1, 1)[:, -1].to(device=w.device, dtype=w.dtype)
+        return current_frame(obs[keys.OBS_STATE], 1).to(device=w.device, dtype=w.dtype)
 
     # -- model
     def encode_latent(self, obs: Mapping[str, Any], actions: Tensor, is_pad: Tensor | None
@@ -118,7 +119,7 @@ class MIMOPolicy(Policy):
         c = self.config
         parts = []
         for i, cam in enumerate(c.cameras):
-            img = obs_history(obs[keys.image_key(cam)], 3, 1)[:, -1].to(self._device())
+            img = current_frame(obs[keys.image_key(cam)], 3).to(self.device)
             fmap = self.vision[cam].feature_map(img)  # [B, C, g, g]
             tok = self.image_proj[cam](fmap.flatten(2).transpose(1, 2))
             parts.append(tok + self.image_pos.to(tok.dtype) + self.type_embed[i])
@@ -154,7 +155,7 @@ class MIMOPolicy(Policy):
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         self.check_batch(batch, training=True)
         c = self.config
-        target, pad = action_target(batch, c, self._device(), "mimo")
+        target, pad = action_target(batch, c, self.device, "mimo")
         mu, logvar = self.encode_latent(batch, target, pad)
         z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
         kl = gaussian_kl(mu, logvar)
@@ -168,7 +169,7 @@ class MIMOPolicy(Policy):
     def predict_action_chunk(self, obs: Mapping[str, Any]) -> Tensor:
         """Alg. 2 line 2: ``z = 0`` (the prior mean), no encoder, deterministic."""
         self.check_batch(obs, training=False)
-        z = torch.zeros(batch_size(obs, self.config), self.config.latent_dim, device=self._device())
+        z = torch.zeros(batch_size(obs, self.config), self.config.latent_dim, device=self.device)
         return self.decode(obs, z)
 
 

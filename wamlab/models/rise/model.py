@@ -14,7 +14,7 @@ Read top to bottom; section / equation numbers are the paper's.
    the batch (``observation.features.semantic.<cam>``, cached once per dataset by
    :mod:`wamlab.models.rise.prepare`), so the frozen ViT runs only at inference.
 2. **M DiT experts** (Eq. 9): ``M`` copies of the GR00T-style
-   :class:`~wamlab.models.baselines.flow_dit.FlowActionHead`; expert ``i`` maps
+   :class:`~wamlab.models.dit.FlowActionHead`; expert ``i`` maps
    ``(z_t, u^tau, q_t, tau)`` to a velocity. ``z_t`` is its cross-attention context and the
    proprioception ``q_t`` (``observation.state``, one token) the sequence prefix.
 3. **Meta-controller** (Eq. 10, :class:`MetaController`): masked mean of ``z_t`` -> MLP
@@ -59,14 +59,8 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.models.baselines.flow_dit import (
-    FlowActionHead,
-    ObservationTokenizer,
-    action_target,
-    batch_size,
-    fill_padded_actions,
-    obs_history,
-)
+from wamlab.models.common import action_target, batch_size, current_frame, fill_padded_actions
+from wamlab.models.dit import FlowActionHead, ObservationTokenizer
 from wamlab.models.rise.config import RISEConfig
 from wamlab.models.rise.losses import (
     EnergyStats,
@@ -150,7 +144,7 @@ class RISEBackbone(nn.Module):
                 feats = (feats[:, -1] if feats.ndim == 4 else feats).to(w.device)
             else:
                 enc = self.frozen_encoder.to(w.device)
-                img = obs_history(obs[keys.image_key(cam)], 3, 1)[:, -1].to(w.device)
+                img = current_frame(obs[keys.image_key(cam)], 3).to(w.device)
                 with torch.no_grad():
                     feats = enc(img)  # [B, 1 + N, D], frozen
             out.append(self.image_proj(feats.to(w.dtype)) + self.image_pos + self.camera_embed[i])
@@ -262,9 +256,6 @@ class RISEPolicy(Policy):
         out = super().input_keys()
         return out + [keys.TASK] if self.config.text_encoder is not None else out
 
-    def _device(self) -> torch.device:
-        return self.meta.net[-1].weight.device
-
     # -- energy statistics (Eq. 17)
     def energy_stats(self) -> EnergyStats:
         return EnergyStats(self.energy_mu_upper, self.energy_mu_lower, self.energy_sigma[1], self.energy_sigma[0],
@@ -329,7 +320,7 @@ class RISEPolicy(Policy):
         ctx: dict[str, Tensor | None] = {"context": z, "context_mask": valid}
         if self.state_proj is not None:
             w = self.state_proj.weight
-            state = obs_history(obs[keys.OBS_STATE], 1, 1)[:, -1].to(device=w.device, dtype=w.dtype)
+            state = current_frame(obs[keys.OBS_STATE], 1).to(device=w.device, dtype=w.dtype)
             if state.shape[-1] != self.config.state_dim:
                 raise ValueError(f"rise: {keys.OBS_STATE} has size {state.shape[-1]}, "
                                  f"config.state_dim is {self.config.state_dim}")
@@ -358,7 +349,7 @@ class RISEPolicy(Policy):
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:
         self.check_batch(batch, training=True)
         c = self.config
-        target, pad = action_target(batch, c, self._device(), self.name)
+        target, pad = action_target(batch, c, self.device, self.name)
         valid = None if pad is None else ~pad
         x0 = fill_padded_actions(target, pad)
         ctx, logits = self.encode(batch)
@@ -410,7 +401,7 @@ class RISEPolicy(Policy):
         gate = torch.softmax(logits.float(), dim=-1)
         self.last_gate = gate.detach()
         shape = (batch_size(obs, self.config), self.config.chunk_size, self.config.action_dim)
-        return self.flow.sample(lambda x, t: self.mixed_velocity(x, t, ctx, gate), shape, device=self._device(),
+        return self.flow.sample(lambda x, t: self.mixed_velocity(x, t, ctx, gate), shape, device=self.device,
                                 dtype=torch.float32, generator=generator, noise=noise)
 
     def pi0_velocities(self, obs_ctx: Mapping[str, Tensor | None]):
