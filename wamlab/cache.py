@@ -361,11 +361,11 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
     return load_json(path / "result.json")
 
 
-POLICY_CODE = ("wamlab.keys", "wamlab.io", "wamlab.nn", "wamlab.policy", "wamlab.train",
-               "wamlab.prepare", "wamlab.encoders", "wamlab.data")
+POLICY_CODE = ("wamlab.keys", "wamlab.io", "wamlab.nn", "wamlab.policy", "wamlab.models.common",
+               "wamlab.models.dit", "wamlab.train", "wamlab.prepare", "wamlab.encoders", "wamlab.data")
 """Modules every trained policy depends on besides its own model package: batch keys,
-checkpoint I/O, the shared blocks, the policy API, training loop and prepare step, the frozen
-image and text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
+checkpoint I/O, the shared blocks, the policy API and the models' shared layer, training
+loop and prepare step, the frozen image and text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
 its model's modules, so an edit to any of them retrains what it can change."""
 
 EVAL_CODE = POLICY_CODE + ("wamlab.evaluate", "wamlab.sim")
@@ -376,7 +376,7 @@ DATA_CODE = (
     "wamlab.sim.assets", "wamlab.sim.camera", "wamlab.sim.embodiment", "wamlab.sim.env",
     "wamlab.sim.experts", "wamlab.sim.human", "wamlab.sim.ik", "wamlab.sim.motion",
     "wamlab.sim.render", "wamlab.sim.robot", "wamlab.sim.scene", "wamlab.sim.sceneflow",
-    "wamlab.sim.tasks", "wamlab.sim.wbc", "wamlab.sim.world",
+    "wamlab.sim.tasks", "wamlab.sim.transforms", "wamlab.sim.wbc", "wamlab.sim.world",
     "wamlab.data.collect", "wamlab.data.features", "wamlab.data.stats", "wamlab.data.writer",
 )
 """The modules whose source keys a collected dataset: what produces the recorded frames

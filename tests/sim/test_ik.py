@@ -10,16 +10,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from wamlab.sim.ik import (  # noqa: E402
-    axis_angle_to_mat,
-    dls_ik_step,
-    ee_delta_to_joint_targets,
-    mat_to_quat,
-    planar_two_link_ik,
-    quat_to_mat,
-    rotation_error,
-    solve_ik,
-)
+from wamlab.sim.ik import dls_ik_step, ee_delta_to_joint_targets, planar_two_link_ik, solve_ik  # noqa: E402
+from wamlab.sim.transforms import axis_angle_to_mat, mat_to_quat, quat_to_mat, rotation_error  # noqa: E402
 
 L1, L2 = 0.4, 0.3
 

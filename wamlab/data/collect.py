@@ -274,7 +274,7 @@ def _env_state_names(world) -> list[str]:
 
 
 def _env_state(world, priv: Mapping[str, Any]) -> np.ndarray:
-    from wamlab.sim.ik import mat_to_quat
+    from wamlab.sim.transforms import mat_to_quat
 
     parts = [np.asarray(priv["objects"][o], np.float64) for o in world.task.scene.objects]
     for i in range(2):

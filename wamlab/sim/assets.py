@@ -268,7 +268,7 @@ def configure_collisions(spec, colliding_roots, hidden_group: int = 3) -> tuple[
     (not drawn by default), so a camera draws each mesh once, from its visual geom.
     Returns (collision geoms disabled, collision geoms kept).
     """
-    import mujoco
+    import mujoco  # lazy on purpose: wamlab.cache imports this module (cache_dir) without mujoco
 
     keep = set()
     for name in colliding_roots:

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 
 from wamlab.bench import suite
+from wamlab.sim.env import WamEnv
 
 BENCH_TASK = "MovePick"
 
@@ -53,8 +54,6 @@ def _walk_action(env) -> np.ndarray:
 @suite("sim")
 def bench_sim(quick: bool) -> dict[str, Any]:
     """Physics steps/s, rendered frames/s, env steps/s and the env's overhead over a bare loop."""
-    from wamlab.sim.env import WamEnv
-
     n_phys = 500 if quick else 3000
     n_render = 20 if quick else 100
     n_env = 20 if quick else 100

@@ -27,6 +27,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from wamlab.sim.transforms import axis_angle_to_quat, quat_mul
+
 __all__ = [
     "MJ_TO_CV",
     "backproject",
@@ -168,21 +170,6 @@ def backproject(
 # ----------------------------------------------------------------------------- jitter
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (w, x, y, z) quaternions."""
-    aw, av = a[0], a[1:]
-    bw, bv = b[0], b[1:]
-    return np.concatenate([[aw * bw - av @ bv], aw * bv + bw * av + np.cross(av, bv)])
-
-
-def _axis_angle_quat(rotvec: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(rotvec))
-    if angle < 1e-12:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    axis = rotvec / angle
-    return np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
-
-
 def jitter_camera(
     model: mujoco.MjModel,
     cam_id: int | str,
@@ -204,8 +191,8 @@ def jitter_camera(
         raise ValueError(f"pos_std and rot_std_deg must be >= 0, got {pos_std}, {rot_std_deg}")
     nominal = (model.cam_pos[cid].copy(), model.cam_quat[cid].copy())
     model.cam_pos[cid] = nominal[0] + rng.normal(0.0, pos_std, size=3)
-    dq = _axis_angle_quat(rng.normal(0.0, np.deg2rad(rot_std_deg), size=3))
-    q = _quat_mul(nominal[1], dq)
+    dq = axis_angle_to_quat(rng.normal(0.0, np.deg2rad(rot_std_deg), size=3))
+    q = quat_mul(nominal[1], dq)
     model.cam_quat[cid] = q / np.linalg.norm(q)
     return nominal
 

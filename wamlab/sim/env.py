@@ -64,7 +64,11 @@ from gymnasium import spaces
 
 from wamlab.errors import ConfigError, SimError, SimStateError
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, EMBODIMENT_ROBOT, Keypoints
+from wamlab.sim.experts import make_expert
 from wamlab.sim.motion import MotionSpec, _rot_z, _wrap, heading_yaw
+from wamlab.sim.render import Renderer
+from wamlab.sim.tasks import task_names
+from wamlab.sim.world import World, WorldConfig
 
 __all__ = [
     "EE_DELTA_LIMITS",
@@ -215,8 +219,6 @@ class WamEnv(gym.Env):
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
             )
         if world is None:
-            from wamlab.sim.world import World, WorldConfig
-
             if config is None:
                 if task is None:
                     raise ConfigError("WamEnv: pass a task name (or a WorldConfig as config=)")
@@ -316,8 +318,6 @@ class WamEnv(gym.Env):
         self._needs_reset = False
         self._warn_counts = self._warnings()
         if self.autopilot:  # a fresh expert: the world may have been rebuilt (distractors)
-            from wamlab.sim.experts import make_expert
-
             self._expert = make_expert(self.world)
             self._expert.reset(self.world)
         raw = self.world.observation()
@@ -373,8 +373,6 @@ class WamEnv(gym.Env):
             self._render_renderer.close()  # the world was rebuilt (distractors axis)
             self._render_renderer = None
         if self._render_renderer is None:
-            from wamlab.sim.render import Renderer
-
             cam = self.world.embodiment.cameras["head"]
             self._render_renderer = Renderer(
                 self.world.model, {"head": cam}, width=self.render_size, height=self.render_size
@@ -531,8 +529,6 @@ def env_id(task: str) -> str:
 
 def register_envs() -> list[str]:
     """Register ``wamlab/<Task>-v0`` for every task of the registry (idempotent); returns the ids."""
-    from wamlab.sim.tasks import task_names
-
     ids = []
     for name in task_names():
         eid = env_id(name)

@@ -22,8 +22,9 @@ hand and a floor-pose target for the base.
 * robot, "ee": the same commanded palm points as EE position deltas (no rotation);
 * human (``act_human``): the same palm points as IK hand targets, closure and command.
 
-``run_episode`` rolls an expert out; segmented recording uses
-``World.set_state_for_subtask`` (the expert runs the earlier subtasks unrecorded).
+``run_episode`` rolls an expert out. ``reach_subtask`` is the world's default subtask
+driver: segment tasks and ``World.set_state_for_subtask`` use it to run the expert
+through the earlier subtasks unrecorded (segmented recording, RISE §V-C).
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from wamlab.sim import scene
-from wamlab.sim.tasks import REGION_FIXTURE, Subtask
+from wamlab.sim.ik import ee_delta_to_joint_targets
+from wamlab.sim.tasks import REGION_FIXTURE, Subtask, get_task
+from wamlab.sim.transforms import rotation_error
 
 SIDES = ("left", "right")
 HAND_SPEED = 0.5  # m/s of the commanded palm point
@@ -187,8 +190,6 @@ class Expert:
 
     def act(self, world) -> np.ndarray:
         """Robot action in ``world.config.action_mode``."""
-        from wamlab.sim.ik import ee_delta_to_joint_targets, rotation_error
-
         self._tick(world)
         self._step_cmd(world)
         robot, m, d = world.embodiment, world.model, world.data
@@ -692,6 +693,33 @@ class Expert:
 def make_expert(world) -> Expert:
     """The scripted expert for ``world``'s task and embodiment."""
     return Expert(world)
+
+
+def expert_step(world, expert: Expert) -> None:
+    """One control step of ``world`` driven by ``expert`` (robot action or human hand targets)."""
+    if world.is_human:
+        world.apply_human(*expert.act_human(world))
+    else:
+        world.apply_action(expert.act(world))
+
+
+def reach_subtask(world, k: int) -> None:
+    """Run a fresh scripted expert from ``world``'s reset state until subtask ``k`` is active.
+
+    The world's default subtask driver (``World(config, subtask_driver=...)``). Raises
+    RuntimeError when the expert does not get there within the (parent) task's step limit.
+    """
+    expert = make_expert(world)
+    expert.reset(world)
+    task = world.task
+    limit = (get_task(task.segment_of) if task.segment_of else task).max_steps
+    while world.subtask_index() < k:
+        if world.steps >= limit or expert.done:
+            raise RuntimeError(
+                f"set_state_for_subtask: the expert did not reach subtask {k} of {task.segment_of!r} "
+                f"(seed {world.seed}, stuck in phase {expert.phase!r})"
+            )
+        expert_step(world, expert)
 
 
 def run_episode(world, expert: Expert | None = None, seed: int | None = None, max_steps: int | None = None,

@@ -48,7 +48,7 @@ import mujoco
 import numpy as np
 
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, Embodiment, Keypoints
-from wamlab.sim.ik import mat_to_quat, rotation_error, yaw_mat
+from wamlab.sim.transforms import camera_quat, mat_to_quat, rotation_error, yaw_mat, yaw_quat
 from wamlab.sim.wbc import GaitGenerator, GaitParams, GaitState, HeadingIntegrator
 
 PREFIX = "human/"
@@ -214,7 +214,7 @@ class HumanBody(Embodiment):
             )
             # wrist camera above the back of the hand, looking along the fingers and down to the palm side
             cam_pos = np.array([0.0, 0.08, 0.08])
-            cam_quat = _camera_quat(
+            cam_quat = camera_quat(
                 forward=np.array([0.0, -1.0, -0.45]), up=np.array([0.0, 0.0, 1.0])
             )
             hand.add_camera(
@@ -234,7 +234,7 @@ class HumanBody(Embodiment):
             name="head_cam",
             pos=[0.0, 0.11, 0.13],
             quat=list(
-                _camera_quat(forward=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]))
+                camera_quat(forward=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0, 0.0]))
             ),
             fovy=80,
         )
@@ -245,7 +245,7 @@ class HumanBody(Embodiment):
             name=f"{PREFIX}mocap",
             mocap=True,
             pos=[float(pos[0]), float(pos[1]), 0.9],
-            quat=list(_yaw_quat(yaw)),
+            quat=list(yaw_quat(yaw)),
         )
         frame = mocap.add_frame(quat=list(mat_to_quat(CMU_TO_WORLD)))
         frame.attach_body(root, PREFIX, "")
@@ -530,7 +530,7 @@ class HumanBody(Embodiment):
             y - s * self.p.pelvis_back,
             self.pelvis_height + bob,
         ]
-        data.mocap_quat[self._mocap] = _yaw_quat(yaw)
+        data.mocap_quat[self._mocap] = yaw_quat(yaw)
         self._feet_targets = gait.feet_pos.copy()
         self._feet_yaw = gait.feet_yaw.copy()
 
@@ -685,19 +685,6 @@ def _align_error(current: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- helpers
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)])
-
-
-def _camera_quat(forward: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Quaternion of a camera (looks along its -z, y up) looking along ``forward`` (parent frame)."""
-    f = forward / np.linalg.norm(forward)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    cam_up = np.cross(right, f)
-    return mat_to_quat(np.stack([right, cam_up, -f], axis=1))
 
 
 def _all_defaults(spec: mujoco.MjSpec):

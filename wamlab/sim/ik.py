@@ -17,65 +17,25 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import mujoco
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from wamlab.sim.robot import G1Robot
-
-# ----------------------------------------------------------------------------- rotations
+from wamlab.sim.transforms import axis_angle_to_mat, rotation_error
 
 
-def quat_to_mat(q) -> np.ndarray:
-    """Rotation matrix of a unit quaternion ``(w, x, y, z)`` (MuJoCo's order)."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+class ArmKinematics(Protocol):
+    """What ``ee_delta_to_joint_targets`` needs from a robot (``G1Robot`` provides it)."""
 
-
-def mat_to_quat(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion ``(w, x, y, z)`` with ``w >= 0`` of a rotation matrix."""
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).reshape(9))
-    return q if q[0] >= 0 else -q
-
-
-def axis_angle_to_mat(v) -> np.ndarray:
-    """Rotation matrix of the axis-angle vector ``v`` (angle = |v|), by Rodrigues' formula."""
-    v = np.asarray(v, dtype=np.float64)
-    angle = float(np.linalg.norm(v))
-    if angle < 1e-12:
-        return np.eye(3)
-    x, y, z = v / angle
-    k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-
-
-def rotation_error(r_target: np.ndarray, r_current: np.ndarray) -> np.ndarray:
-    """Axis-angle ``e`` (angle in [0, pi]) with ``r_target = exp([e]) r_current``.
-
-    Computed from the quaternion of ``r_target r_current^T`` (``2 atan2(|v|, w)``), which
-    stays accurate near 0 and 180 degrees.
-    """
-    q = mat_to_quat(r_target @ r_current.T)
-    s = float(np.linalg.norm(q[1:]))
-    if s < 1e-12:
-        return np.zeros(3)
-    return 2.0 * np.arctan2(s, q[0]) * q[1:] / s
-
-
-def yaw_mat(yaw: float) -> np.ndarray:
-    """Rotation about world z by ``yaw``."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
+    @property
+    def upper_body_joint_names(self) -> list[str]: ...
+    def ee_pose(self, model, data, side: str) -> tuple[np.ndarray, np.ndarray]: ...
+    def heading_rot(self, data) -> np.ndarray: ...
+    def arm_joint_names(self, side: str) -> list[str]: ...
+    def palm_site(self, side: str) -> str: ...
+    def scratch_data(self, model) -> mujoco.MjData: ...
+    def upper_body_targets(self, data) -> np.ndarray: ...
 
 # ----------------------------------------------------------------------------- targets and dofs
 
@@ -255,7 +215,7 @@ def planar_two_link_ik(
 
 
 def ee_delta_to_joint_targets(
-    robot: G1Robot,
+    robot: ArmKinematics,
     model,
     data,
     side: str,

@@ -52,6 +52,7 @@ def ensure_headless_gl() -> str:
     switches its context class to EGL (the same thing ``MUJOCO_GL=egl`` selects).
     Returns the backend in use.
     """
+    # Lazy on purpose: which GL backend module loads is decided here, at run time.
     import platform
 
     from mujoco.rendering.classic import gl_context

@@ -50,7 +50,8 @@ import numpy as np
 
 from wamlab.sim import assets
 from wamlab.sim.embodiment import EMBODIMENT_ROBOT, Embodiment, Keypoints
-from wamlab.sim.ik import ee_delta_to_joint_targets, mat_to_quat, quat_to_mat, yaw_mat
+from wamlab.sim.ik import ee_delta_to_joint_targets
+from wamlab.sim.transforms import look_at_quat, mat_to_quat, quat_to_mat, yaw_mat
 from wamlab.sim.wbc import GaitGenerator, GaitParams, GaitState, HeadingIntegrator, LegIK
 
 SIDES = ("left", "right")
@@ -126,16 +127,6 @@ class G1Config:
     capture_radius: float = 0.08
     contact_distance: float = 0.02
     grasp_threshold: float = 0.5
-
-
-def _look_at_quat(pos, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Quaternion of a MuJoCo camera (looks along -z, image up = +y) at ``pos`` aimed at ``target``."""
-    f = np.asarray(target, dtype=np.float64) - np.asarray(pos, dtype=np.float64)
-    f /= np.linalg.norm(f)
-    x = np.cross(f, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(x, f)
-    return mat_to_quat(np.stack([x, y, -f], axis=1))
 
 
 def _set_joint(joint, damping: float, armature: float, frictionloss: float = 0.0) -> None:
@@ -478,7 +469,7 @@ class G1Robot(Embodiment):
         spec.body("torso_link").add_camera(
             name=CAMERAS["head"],
             pos=head_pos,
-            quat=_look_at_quat(head_pos, head_pos + [np.cos(pitch), 0.0, -np.sin(pitch)]),
+            quat=look_at_quat(head_pos, head_pos + [np.cos(pitch), 0.0, -np.sin(pitch)]),
             fovy=cfg.head_fovy,
         )
         # Wrists: behind and above the palm, looking along the fingers at the grasp centre.
@@ -489,7 +480,7 @@ class G1Robot(Embodiment):
             spec.body(HAND_BODY[side]).add_camera(
                 name=CAMERAS[f"wrist_{side}"],
                 pos=pos,
-                quat=_look_at_quat(pos, target),
+                quat=look_at_quat(pos, target),
                 fovy=cfg.wrist_fovy,
             )
         return spec

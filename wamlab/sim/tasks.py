@@ -42,14 +42,25 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
+from wamlab.errors import ConfigError
 from wamlab.sim import scene
 
-if TYPE_CHECKING:  # pragma: no cover
-    from wamlab.sim.world import World
+
+class TaskWorld(Protocol):
+    """What a subtask check reads from a world (``wamlab.sim.world.World`` provides it)."""
+
+    model: Any  # mujoco.MjModel
+    data: Any  # mujoco.MjData
+    embodiment: Any  # has ``name``: "robot" or "human"
+
+    def held(self) -> dict[str, str | None]: ...
+    def base_pose(self) -> np.ndarray: ...
+    def object_lift(self, name: str) -> float: ...
+
 
 SUBTASK_KINDS = ("move", "pick", "place", "bimanual_grasp", "transfer", "push", "close_door")
 PICK_LIFT = 0.03  # m: a pick counts once the object is this much above its start height
@@ -98,7 +109,7 @@ class Subtask:
     def object(self) -> str | None:
         return self.objects[0] if self.objects else None
 
-    def check(self, world: World) -> bool:
+    def check(self, world: TaskWorld) -> bool:
         """Whether this subtask's goal holds in ``world`` now."""
         m, d = world.model, world.data
         held = world.held()
@@ -232,8 +243,6 @@ def register_task(spec: TaskSpec, overwrite: bool = False) -> TaskSpec:
 def get_task(name: str) -> TaskSpec:
     """The registered task ``name``; ValueError listing the known names otherwise."""
     if name not in TASKS:
-        from wamlab.errors import ConfigError
-
         raise ConfigError(f"unknown task {name!r}; known tasks: {task_names()}")
     return TASKS[name]
 
@@ -315,7 +324,7 @@ register_task(TaskSpec(
 
 # Collision-free placement sampling (MIMO radii) ---------------------------------------
 
-# Footprint half extents (x, y) in the object's frame, handles included (scene._build_object).
+# Footprint half extents (x, y) in the object's frame, handles included (scene.objects.build_object).
 FOOTPRINT: dict[str, tuple[float, float]] = {
     "white_box": (0.04, 0.06), "white_box_2": (0.04, 0.06), "black_box": (0.04, 0.06),
     "storage_bin": (0.12, 0.16), "tote": (0.16, 0.245), "bowl": (0.08, 0.08),

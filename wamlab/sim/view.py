@@ -30,6 +30,10 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from wamlab.sim.experts import make_expert
+from wamlab.sim.world import World, WorldConfig
+from wamlab.viz.meshcat_view import MeshcatView
+
 __all__ = [
     "EpisodeResult",
     "RecordingVisualizer",
@@ -98,7 +102,7 @@ class RecordingVisualizer:
     """
 
     def __init__(self, _tree: _Tree | None = None, _path=None) -> None:
-        from meshcat.path import Path as MeshcatPath
+        from meshcat.path import Path as MeshcatPath  # lazy: viewer-only dependency
 
         self._tree = _tree if _tree is not None else _Tree()
         self.path = _path if _path is not None else MeshcatPath(("meshcat",))
@@ -108,19 +112,19 @@ class RecordingVisualizer:
 
     @staticmethod
     def _pack(command) -> bytes:
-        import umsgpack
+        import umsgpack  # lazy: viewer-only dependency (comes with meshcat)
 
         return umsgpack.packb(command.lower())
 
     def set_object(self, geometry, material=None) -> None:
-        from meshcat.commands import SetObject
+        from meshcat.commands import SetObject  # lazy: viewer-only dependency
 
         node = self._tree.node(self.path.entries)
         node["object"] = self._pack(SetObject(geometry, material, self.path))
         node["properties"] = []
 
     def set_transform(self, matrix=None) -> None:
-        from meshcat.commands import SetTransform
+        from meshcat.commands import SetTransform  # lazy: viewer-only dependency
 
         matrix = np.eye(4) if matrix is None else np.asarray(matrix, dtype=np.float64)
         self._tree.node(self.path.entries)["transform"] = self._pack(
@@ -128,14 +132,14 @@ class RecordingVisualizer:
         )
 
     def set_property(self, key: str, value) -> None:
-        from meshcat.commands import SetProperty
+        from meshcat.commands import SetProperty  # lazy: viewer-only dependency
 
         self._tree.node(self.path.entries)["properties"].append(
             self._pack(SetProperty(key, value, self.path))
         )
 
     def set_animation(self, animation, play: bool = True, repetitions: int = 1) -> None:
-        from meshcat.commands import SetAnimation
+        from meshcat.commands import SetAnimation  # lazy: viewer-only dependency
 
         self._tree.animation = self._pack(
             SetAnimation(animation, play=play, repetitions=repetitions)
@@ -162,7 +166,7 @@ class RecordingVisualizer:
 
     def static_html(self) -> str:
         """A self-contained HTML page (viewer JS inlined) showing the recorded scene."""
-        import meshcat
+        import meshcat  # lazy: viewer-only dependency
 
         js = (Path(meshcat.__file__).parent / "viewer" / "dist" / "main.min.js").read_text(
             encoding="utf-8"
@@ -345,7 +349,7 @@ class _AnimationRecorder:
     """Captures the moving bodies (and markers) of a ``MeshcatView`` into a meshcat Animation."""
 
     def __init__(self, view, data, fps: float, stride: int = 1) -> None:
-        from meshcat.animation import Animation
+        from meshcat.animation import Animation  # lazy: viewer-only dependency
 
         self.view, self.data = view, data
         self.anim = Animation(default_framerate=max(1, round(fps / stride)))
@@ -393,14 +397,9 @@ def view_task(
     or, with ``record``, a ``RecordingVisualizer`` whose static HTML (final frame + an
     animation of all episodes) is written to ``record``.
     """
-    from wamlab.sim.experts import make_expert
-    from wamlab.viz.meshcat_view import MeshcatView
-
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if world is None:
-        from wamlab.sim.world import World, WorldConfig
-
         kw: dict[str, Any] = {"task": task, "embodiment": embodiment, "cameras": ("head",)}
         if randomize is not None:
             kw["randomize"] = tuple(randomize)

@@ -24,9 +24,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 
-from wamlab.sim.ik import quat_to_mat, rotation_error
+from wamlab.sim.transforms import quat_to_mat, rotation_error
 
 # ----------------------------------------------------------------------------- heading
 
@@ -305,8 +306,6 @@ class LegIK:
     """
 
     def __init__(self, model, root_body: str, foot_site: str, q_init=None, rot_weight: float = 0.5):
-        import mujoco
-
         root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root_body)
         site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, foot_site)
         if root < 0:

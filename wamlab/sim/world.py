@@ -34,6 +34,7 @@ object per hand, and released (falls under physics) when the closure drops below
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import mujoco
@@ -42,9 +43,12 @@ import numpy as np
 from wamlab.errors import ConfigError, SimError
 from wamlab.sim import scene
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, EMBODIMENT_ROBOT, Keypoints
-from wamlab.sim.ik import axis_angle_to_mat, mat_to_quat, quat_to_mat
+from wamlab.sim.experts import reach_subtask
+from wamlab.sim.human import HumanBody
 from wamlab.sim.render import Renderer
+from wamlab.sim.robot import G1Robot
 from wamlab.sim.tasks import Subtask, TaskSpec, get_task
+from wamlab.sim.transforms import axis_angle_to_mat, mat_to_quat, quat_to_mat
 
 RANDOMIZATION_AXES = ("object", "background", "position", "camera", "distractors")
 ACTION_MODES = ("joint", "ee")
@@ -52,6 +56,10 @@ CONTROL_DT = 0.05
 SIDES = ("left", "right")
 HUMAN_CAPTURE = 0.06  # m, palm centre to object surface for a human grasp
 MAX_QVEL = 200.0  # |qvel| above this counts as diverged
+
+SubtaskDriver = Callable[["World", int], None]
+"""Brings a freshly reset world to the start of subtask ``k``: steps it until
+``subtask_index() == k``."""
 
 
 @dataclass
@@ -110,12 +118,17 @@ class _Carry:
 
 
 class World:
-    """One task world (see the module docstring)."""
+    """One task world (see the module docstring).
 
-    def __init__(self, config: WorldConfig):
+    ``subtask_driver`` reaches a later subtask's start state for segment tasks and
+    ``set_state_for_subtask``; the default runs the scripted expert (``experts.reach_subtask``).
+    """
+
+    def __init__(self, config: WorldConfig, subtask_driver: SubtaskDriver = reach_subtask):
         if not isinstance(config, WorldConfig):
             raise TypeError(f"World needs a WorldConfig, got {type(config).__name__}")
         self.config = config
+        self.subtask_driver = subtask_driver
         self.task: TaskSpec = get_task(config.task)
         self.control_dt = CONTROL_DT
         self.max_steps = config.max_steps or self.task.max_steps
@@ -148,14 +161,7 @@ class World:
     def _build(self, key) -> None:
         if self.renderer is not None:
             self.renderer.close()
-        if self.is_human:
-            from wamlab.sim.human import HumanBody
-
-            emb = HumanBody()
-        else:
-            from wamlab.sim.robot import G1Robot
-
-            emb = G1Robot()
+        emb = HumanBody() if self.is_human else G1Robot()
         start = self.task.start
         self.model, self.data, self.handles = scene.compile_world(
             self._scene_config(key), emb, robot_pos=start[:2], robot_yaw=start[2]
@@ -292,7 +298,7 @@ class World:
         self.segment: int | None = None
         self._start_subtasks(parent.instantiate(self.params))
         if task.segment_of is not None:
-            self._fast_forward(task.segment)
+            self._reach_subtask(task.segment)
             sub = self.subtasks[task.segment]
             self._start_subtasks(([sub], sub.instruction))
 
@@ -319,35 +325,19 @@ class World:
             self._done_step[k] = self.steps
             self._activate()
 
-    def _fast_forward(self, k: int) -> None:
-        from wamlab.sim.experts import make_expert
-
-        expert = make_expert(self)
-        expert.reset(self)
-        limit = (get_task(self.task.segment_of) if self.task.segment_of else self.task).max_steps
-        while self.subtask_index() < k:
-            if self.steps >= limit or expert.done:
-                raise RuntimeError(
-                    f"set_state_for_subtask: the expert did not reach subtask {k} of {self.task.segment_of!r} "
-                    f"(seed {self.seed}, stuck in phase {expert.phase!r})"
-                )
-            self._expert_step(expert)
+    def _reach_subtask(self, k: int) -> None:
+        """Run the subtask driver through subtasks ``0..k-1``; the step counter restarts at 0."""
+        self.subtask_driver(self, k)
         self.steps = 0
-        self._expert_state = expert
-
-    def _expert_step(self, expert) -> None:
-        if self.is_human:
-            self.apply_human(*expert.act_human(self))
-        else:
-            self.apply_action(expert.act(self))
 
     def set_state_for_subtask(self, k: int, rng=None) -> None:
         """Segmented mode (RISE §V-C): the start state of subtask ``k`` of this task.
 
         Resets (seed drawn from ``rng``: an ``np.random.Generator``, an int seed, or None),
-        then runs the scripted expert through subtasks ``0..k-1`` (not recorded; step
-        counter restarts at 0). Subtasks before ``k`` count as done; ``success()``
-        then means "subtask k done" (``segment`` = k) until the next reset.
+        then runs the subtask driver (the scripted expert by default) through subtasks
+        ``0..k-1`` (not recorded; step counter restarts at 0). Subtasks before ``k`` count
+        as done; ``success()`` then means "subtask k done" (``segment`` = k) until the next
+        reset.
         """
         if self.task.segment_of is not None:
             raise ConfigError(
@@ -360,7 +350,7 @@ class World:
         else:
             seed = rng
         self.reset(seed)
-        self._fast_forward(int(k))
+        self._reach_subtask(int(k))
         self.segment = int(k)
 
     # ------------------------------------------------------------------ stepping
