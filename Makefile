@@ -20,7 +20,8 @@ help:
 	@echo "make lint      - ruff check"
 	@echo "make bench     - run the benchmarks (JSON under figures/bench/)"
 	@echo "make samples   - regenerate the small shipped datasets in data_samples/"
-	@echo "make kill-check - kill -9 collect/train/sweep/figures at random points, resume, compare"
+	@echo "make kill-check - kill -9 collect/train/sweep/figures at random points, resume, compare;"
+	@echo "                  concurrent runs on one folder, viewers stopped by SIGTERM/SIGHUP/kill -9"
 
 venv: $(STAMP)
 
@@ -66,9 +67,11 @@ bench: $(STAMP)
 samples: $(STAMP)
 	$(PY) scripts/make_samples.py $(SAMPLES_ARGS)
 
-# kill -9 at random points during collect, train, a cached sweep and figures; rerun; compare
+# kill -9 at random points during collect, train, a cached sweep and figures; rerun; compare;
+# then two runs at once on one output folder (collect, train) and viewers stopped by SIGTERM,
+# SIGHUP and kill -9 (scripts/reliability_check.py; KILL_ARGS="--small --kills 1" is quicker)
 kill-check: $(STAMP)
-	$(PY) scripts/kill_resume_all.py $(KILL_ARGS)
+	$(PY) scripts/reliability_check.py $(KILL_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

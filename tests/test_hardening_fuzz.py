@@ -347,11 +347,11 @@ def _mutate(batch: dict, mutations, values: list, dims: list) -> dict:
             batch.pop(key, None)
         elif kind == "set":
             batch[key] = values[j % len(values)]
-        elif kind == "batch" and isinstance(batch.get(key), torch.Tensor):
+        elif kind == "batch" and isinstance(batch.get(key), torch.Tensor) and batch[key].ndim > 0:
             batch[key] = torch.cat([batch[key], batch[key][:1]])
         elif kind == "nan" and isinstance(batch.get(key), torch.Tensor) and batch[key].is_floating_point():
             batch[key] = batch[key].clone().view(-1).index_fill(0, torch.tensor([0]), float("nan")).view_as(batch[key])
-        elif kind == "dims" and isinstance(batch.get(key), torch.Tensor):
+        elif kind == "dims" and isinstance(batch.get(key), torch.Tensor) and batch[key].ndim > 0:
             shape = list(batch[key].shape)
             d = dims[j % len(dims)]
             shape[d % len(shape)] = max(1, shape[d % len(shape)] + (1 if d >= 0 else -1))

@@ -148,7 +148,7 @@ def test_checkpoint_directory_round_trip_exact(tmp_path):
     _assert_state_equal(loaded, {k: v.contiguous() for k, v in state.items()})
     assert cfg == config and ext == extra
     assert torch.load(ckpt / "optimizer.pt") == {"lr": 1e-3}
-    # model.safetensors alone is self-contained (config in its metadata)
+    # model.safetensors given alone: its config and extra come from the JSON files beside it
     loaded2, cfg2, ext2 = load_checkpoint(ckpt / "model.safetensors")
     _assert_state_equal(loaded2, loaded)
     assert cfg2 == config and ext2 == extra

@@ -33,7 +33,6 @@ The cache root is ``$WAMLAB_CACHE`` or ``~/.cache/wamlab`` (``wamlab.sim.assets.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import hashlib
 import importlib
 import json
@@ -287,12 +286,12 @@ def _seeded_from(key: str):
 
 @contextlib.contextmanager
 def _locked(path: Path):
-    with open(path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+    """Hold the build lock ``<key>.lock`` (:class:`wamlab.lock.OutputLock`, waiting for
+    another process's build instead of refusing; the file stays, as older versions expect)."""
+    from wamlab.lock import OutputLock
+
+    with OutputLock(path.with_suffix(""), what="the cache", wait=True, remove=False, lock_file=path):
+        yield
 
 
 def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, final: Path,

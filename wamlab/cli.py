@@ -8,10 +8,48 @@ file, key or argument at fault; ``--debug`` shows the traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable, Sequence
 
 Handler = Callable[[argparse.Namespace], int]
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C's KeyboardInterrupt, so that
+    ``finally`` blocks and ``atexit`` handlers stop viewer servers and release locks."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, frame) -> None:
+    raise Terminated(signum)
+
+
+def _install_signal_handlers() -> dict[int, object]:
+    """SIGTERM and SIGHUP handled like SIGINT (main thread only); returns the old handlers."""
+    import signal
+    import threading
+
+    old: dict[int, object] = {}
+    if threading.current_thread() is not threading.main_thread():
+        return old
+    for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None)):
+        if sig is None:
+            continue
+        with contextlib.suppress(ValueError, OSError):
+            old[sig] = signal.signal(sig, _raise_terminated)
+    return old
+
+
+def _restore_signal_handlers(old: dict[int, object]) -> None:
+    import signal
+
+    for sig, handler in old.items():
+        with contextlib.suppress(ValueError, OSError, TypeError):
+            signal.signal(sig, handler)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -77,8 +115,21 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.run(args.suite, out_dir=args.out, quick=args.quick)
 
 
+def _at_least(args: argparse.Namespace, minimum: int, *names: str) -> None:
+    """A ConfigError naming the first of ``names`` (argparse dests) set below ``minimum``."""
+    from wamlab.errors import ConfigError
+
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None and value < minimum:
+            raise ConfigError(f"--{name.replace('_', '-')} {value}: must be >= {minimum}")
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from wamlab.sim import view
+
+    _at_least(args, 1, "max_steps", "episodes")
+    _at_least(args, 0, "seed")
 
     results = _as_wamlab_error(
         view.view_task,
@@ -94,17 +145,39 @@ def _cmd_view(args: argparse.Namespace) -> int:
     if args.record is None and not args.exit:
         import time
 
-        print("meshcat: the server stays up until Ctrl-C (--exit to quit after the episodes)")
+        print("meshcat: the server stays up until Ctrl-C (--exit to quit after the episodes)", flush=True)
         while True:
             time.sleep(3600)
     return 0 if all(r.error is None for r in results) else 1
 
 
-def _cmd_train(args: argparse.Namespace) -> int:
-    from wamlab import train
+def _output_lock(out, what: str):
+    """The output's :class:`~wamlab.lock.OutputLock`, taken before the heavy imports so that a
+    second run on the same folder is refused at once (the library takes it again, re-entrant);
+    nothing when ``out`` is a file (the command reports that itself)."""
+    import os
+    from pathlib import Path
 
-    train.train_cli(args.model, args.data, preset=args.preset, steps=args.steps, out_dir=args.out,
-                    overrides=args.set)
+    from wamlab.lock import OutputLock
+
+    if out is None or (Path(out).exists() and not Path(out).is_dir()) or os.environ.get("RANK", "0") != "0":
+        return contextlib.nullcontext()
+    return OutputLock(out, what=what)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from wamlab.bounds import check_out_outside
+
+    out = args.out if args.out is not None else str(Path("runs") / f"{args.model}-{args.preset}")
+    if Path(args.data).is_dir():
+        check_out_outside(out, {"--data": args.data})
+    with _output_lock(out, "wamlab train"):
+        from wamlab import train
+
+        train.train_cli(args.model, args.data, preset=args.preset, steps=args.steps, out_dir=out,
+                        overrides=args.set)
     return 0
 
 
@@ -131,6 +204,11 @@ def _randomize(values: Sequence[str] | None) -> str | None:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
+    with _output_lock(args.out, "wamlab collect"):
+        return _collect(args)
+
+
+def _collect(args: argparse.Namespace) -> int:
     from wamlab.data.collect import CollectConfig, collect, dataset_size
 
     axes = None
@@ -154,17 +232,22 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from wamlab.evaluate import eval_cli
 
-    eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
+    res = eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
              out=args.out, embodiment=args.embodiment, randomize=_randomize(args.randomize),
              max_steps=args.max_steps, image_size=args.image_size, rerun_save=args.rerun_save, device=args.device,
              progress=not args.no_progress, normalizer="identity" if args.no_normalization else None)
+    errors = [e for e in res.episodes if e.error]
+    failed_all = bool(res.episodes) and len(errors) == len(res.episodes)
+    if failed_all:
+        print(f"wamlab eval: every episode ({len(errors)}) ended with an error, e.g. episode "
+              f"{errors[0].index}: {errors[0].error}", file=sys.stderr)
     if args.live is not None and not args.exit:
         import time
 
         print(f"{args.live}: the viewer stays up until Ctrl-C (--exit to quit after the episodes)")
         while True:
             time.sleep(3600)
-    return 0
+    return 1 if failed_all else 0
 
 
 def _cmd_view_episode(args: argparse.Namespace) -> int:
@@ -175,11 +258,15 @@ def _cmd_view_episode(args: argparse.Namespace) -> int:
         import time
 
         proc = out["viewer"][0]
-        print("rerun: the viewer stays up until Ctrl-C")
+        print("rerun: the viewer stays up until Ctrl-C", flush=True)
         try:
             while proc.poll() is None:
                 time.sleep(1.0)
         finally:
+            rec = out.get("recording")
+            if rec is not None:  # close the gRPC sink while the viewer still answers: no ERROR lines
+                with contextlib.suppress(Exception):
+                    rec.disconnect()
             stop_viewer(proc)
     return 0
 
@@ -304,7 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--randomize", action="append", default=None, metavar="AXES",
                    help="comma-separated axes (object,background,position,camera,distractors) or "
                    "'none' (default: the task's; repeatable, the axes add up)")
-    p.add_argument("--workers", type=int, default=1, help="processes (the bytes do not depend on it)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes (the bytes do not depend on it; at most the CPU cores)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
     p.add_argument("--image-size", type=int, default=64, help="square image size (default 64)")
     p.add_argument("--depth", action="store_true", help="also record the cameras' depth")
@@ -346,7 +434,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("ckpt", metavar="CKPT", help="train output folder, checkpoint dir, or 'expert'")
     p.add_argument("--task", required=True, help="task name (see wamlab.sim.tasks.task_names())")
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="number of rollouts")
-    p.add_argument("--workers", type=int, default=1, metavar="W", help="processes (results do not depend on it)")
+    p.add_argument("--workers", type=int, default=1, metavar="W",
+                   help="processes (results do not depend on it; at most the CPU cores)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
     p.add_argument("--live", choices=["meshcat", "rerun"], default=None, help="live view (needs --workers 1)")
     p.add_argument("--out", default=None, metavar="FILE.json", help="save the results as JSON")
@@ -354,7 +443,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--randomize", action="append", default=None, metavar="AXES",
                    help="comma-separated axes or 'none' (default: the task's; repeatable, the axes add up)")
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
-    p.add_argument("--image-size", type=int, default=64, help="rendered image size (default 64, as collected)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="rendered image size (default: the checkpoint's training images, else 64); "
+                   "a size other than the checkpoint's is refused")
     p.add_argument("--rerun-save", default=None, metavar="FILE.rrd", help="also log the rollouts to a file")
     p.add_argument("--device", default=None, help="policy device (default: CUDA when available)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -382,7 +473,11 @@ def _report_error(command: str | None, exc: BaseException) -> None:
     from wamlab.errors import WamlabError
 
     where = f"wamlab {command}" if command else "wamlab"
-    if isinstance(exc, WamlabError | ValueError | OSError | KeyError):
+    if isinstance(exc, OSError) and not isinstance(exc, WamlabError):
+        from wamlab.bounds import describe_os_error
+
+        print(f"{where}: error: {describe_os_error(exc)}", file=sys.stderr)
+    elif isinstance(exc, WamlabError | ValueError | OSError | KeyError):
         print(f"{where}: error: {_one_line(exc)}", file=sys.stderr)
     else:  # not an input problem: probably a bug, say so
         print(f"{where}: error: {type(exc).__name__}: {_one_line(exc)} "
@@ -396,15 +491,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     (:class:`wamlab.errors.WamlabError`, and the builtin errors wamlab raises), printed
     as one line ``wamlab COMMAND: error: ...`` on stderr without a traceback;
     ``--debug`` (before or after the subcommand) re-raises to show the traceback;
-    130 on Ctrl-C.
+    130 on Ctrl-C; 128 + the signal's number on SIGTERM / SIGHUP, which are handled like
+    Ctrl-C (viewer servers are stopped, output locks released) rather than killing the
+    process on the spot.
     """
     parser = build_parser()
     args = parser.parse_args(_alias_view_episode(sys.argv[1:] if argv is None else argv))
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
+    old_handlers = _install_signal_handlers()
     try:
         return int(args.func(args) or 0)
+    except Terminated as exc:
+        import signal
+
+        print(f"wamlab: stopped by {signal.Signals(exc.signum).name}", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("wamlab: interrupted", file=sys.stderr)
         return 130
@@ -413,6 +516,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         _report_error(args.command, exc)
         return 2
+    finally:
+        _restore_signal_handlers(old_handlers)
 
 
 if __name__ == "__main__":  # pragma: no cover

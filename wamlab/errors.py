@@ -11,19 +11,31 @@
     ├── CheckpointError (ValueError)       a checkpoint or JSON file
     │   ├── CheckpointNotFoundError (FileNotFoundError)
     │   └── CorruptFileError               exists but cannot be parsed / is not what it claims
+    │       └── ConfigFileError (ConfigError)  a config file holds an unknown or invalid field
     ├── ConfigError (ValueError)           a config value, command-line argument or override
     ├── SimError (ValueError)              an action or request the simulator cannot take
     │   └── SimStateError (RuntimeError)   the env is in the wrong state (step before reset,
     │                                      after a divergence)
     ├── PolicyInputError (ValueError)      a batch / observation given to a policy
     │   └── MissingKeyError (KeyError)     ... lacks a key the policy needs
-    └── ViewerError (RuntimeError)         a live viewer (meshcat, Rerun) failed
+    ├── ViewerError (RuntimeError)         a live viewer (meshcat, Rerun) failed
+    ├── OutputBusyError (RuntimeError)     another run holds the output folder's lock
+    │                                      (wamlab.lock; names its PID and command)
+    └── TrainingError (RuntimeError)       training diverged (non-finite loss; names the data)
 
 Each subclass also derives from the builtin exception that wamlab raised before the
 hierarchy existed (in brackets), so ``except ValueError`` / ``pytest.raises(KeyError)``
 keep working. Messages name the file, episode, feature, key or argument at fault, first.
 ``wamlab`` (the CLI) prints a ``WamlabError`` as one line without a traceback (``--debug``
 shows it) and exits with status 2.
+
+Through ``gymnasium.make`` the env is wrapped by gymnasium's own checkers, which run before
+wamlab's and raise gymnasium's errors instead: a ``step`` before ``reset`` raises
+``gymnasium.error.ResetNeeded`` from the ``OrderEnforcing`` wrapper (the env itself raises
+:class:`SimStateError`; ``gymnasium.make(..., disable_env_checker=True,
+order_enforce=False)`` leaves only wamlab's checks). An unknown ``reset`` option is a
+:class:`ConfigError`, but a ``world_seed`` option that is not an integer still reaches
+``int()`` and raises the builtin ``ValueError`` (not yet mapped).
 """
 
 from __future__ import annotations
@@ -34,12 +46,15 @@ __all__ = [
     "CheckpointError",
     "CheckpointNotFoundError",
     "ConfigError",
+    "ConfigFileError",
     "CorruptFileError",
     "DatasetError",
     "MissingKeyError",
+    "OutputBusyError",
     "PolicyInputError",
     "SimError",
     "SimStateError",
+    "TrainingError",
     "ViewerError",
     "WamlabError",
 ]
@@ -119,6 +134,11 @@ class ConfigError(WamlabError, ValueError):
     """A config field, command-line argument or ``--set`` override is invalid (named first)."""
 
 
+class ConfigFileError(CorruptFileError, ConfigError):
+    """A config file (e.g. a checkpoint's ``config.json``, named first) holds an unknown or
+    invalid field."""
+
+
 class SimError(WamlabError, ValueError):
     """The simulator cannot take this action / request (wrong shape, NaN, unknown name)."""
 
@@ -137,3 +157,11 @@ class MissingKeyError(PolicyInputError, KeyError):
 
 class ViewerError(WamlabError, RuntimeError):
     """A live viewer (meshcat server, Rerun viewer) could not be started or reached."""
+
+
+class OutputBusyError(WamlabError, RuntimeError):
+    """Another run holds the lock of the output folder or file (its PID and command named)."""
+
+
+class TrainingError(WamlabError, RuntimeError):
+    """Training cannot go on (a non-finite loss or metric); names the step and the dataset."""

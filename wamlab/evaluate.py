@@ -92,6 +92,7 @@ import hashlib
 import logging
 import os
 import random
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
@@ -1139,6 +1140,10 @@ def evaluate(
     if max_steps is not None and (isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1):
         raise ConfigError(f"max_steps must be a positive int or None, got {max_steps!r}")
     axes = _task_axes(task, randomize)
+    if device is not None and not isinstance(device, torch.device):
+        from wamlab.bounds import check_device
+
+        check_device(device, "device")
 
     from wamlab.policy import Policy
     from wamlab.sim.tasks import get_task
@@ -1232,9 +1237,66 @@ def evaluate(
 
 def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int = 0, live: str | None = None,
              out: str | os.PathLike | None = None, embodiment: str = "robot", randomize: str | None = None,
-             max_steps: int | None = None, image_size: int = 64, rerun_save: str | None = None,
+             max_steps: int | None = None, image_size: int | None = None, rerun_save: str | None = None,
              device: str | None = None, progress: bool = True, normalizer: Any = None) -> EvalResult:
-    """What ``wamlab eval CKPT --task T --episodes N`` does: evaluate, print, save JSON."""
+    """What ``wamlab eval CKPT --task T --episodes N`` does: evaluate, print, save JSON.
+
+    ``device`` is checked first (:func:`wamlab.bounds.check_device`); ``workers`` is capped
+    at the CPU cores (with a note); ``image_size`` None takes the size of the checkpoint's
+    training images (recorded by ``wamlab train``; 64 for the expert and older checkpoints),
+    and another size is refused. The ``out`` file is locked for the run
+    (:class:`wamlab.lock.OutputLock`): a second eval writing it at the same time is refused.
+    """
+    from wamlab.bounds import check_device, cpu_cores
+
+    check_device(device)
+    if isinstance(workers, int) and not isinstance(workers, bool) and workers > cpu_cores():
+        print(f"wamlab eval: --workers {workers} lowered to {cpu_cores()} (the CPU cores)", file=sys.stderr)
+        workers = cpu_cores()
+    if ckpt != EXPERT:
+        image_size = _checked_image_size(ckpt, image_size)
+    image_size = 64 if image_size is None else image_size
+    if out is None:
+        return _eval_cli(ckpt, task, episodes, workers, seed, live, None, embodiment, randomize, max_steps,
+                         image_size, rerun_save, device, progress, normalizer)
+    from wamlab.bounds import path_errors
+    from wamlab.lock import OutputLock
+
+    with path_errors("--out"), OutputLock(out, what="wamlab eval", is_file=True):
+        return _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, randomize, max_steps,
+                         image_size, rerun_save, device, progress, normalizer)
+
+
+def _checked_image_size(ckpt: str | os.PathLike, image_size: int | None) -> int | None:
+    """The image size to render for ``ckpt``: its training images' (``extra.json`` "data"
+    "image_hw", written by ``wamlab train``) when ``image_size`` is None; a ConfigError when
+    ``image_size`` differs from it. Unknown (older checkpoints): ``image_size`` as given."""
+    from wamlab.io import load_json
+
+    try:
+        extra = load_json(_checkpoint_dir(ckpt) / "extra.json")
+    except CheckpointError:
+        return image_size
+    data = extra.get("data") if isinstance(extra, Mapping) else None
+    hw = data.get("image_hw") if isinstance(data, Mapping) else None
+    if not isinstance(hw, Mapping) or not hw:
+        return image_size
+    sizes = {(int(v[0]), int(v[1])) for v in hw.values() if isinstance(v, list | tuple) and len(v) == 2}
+    if len(sizes) != 1:
+        return image_size
+    h, w = sizes.pop()
+    if h != w:  # not square: rendering cannot match it anyway
+        return image_size
+    if image_size is None:
+        return h
+    if int(image_size) != h:
+        raise ConfigError(f"--image-size {image_size}: {ckpt} was trained on {h}x{w} images "
+                          f"({data.get('root', 'its dataset')}); evaluate with --image-size {h}")
+    return int(image_size)
+
+
+def _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, randomize, max_steps, image_size,
+              rerun_save, device, progress, normalizer) -> EvalResult:
     axes = None
     if randomize is not None:
         axes = () if randomize.strip().lower() in ("", "none") else tuple(

@@ -219,6 +219,15 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
         fig_dir = fig_dir / "_quick"
     notebooks = discover(nb_dir, only)
     missing = missing_studies(discover(nb_dir))
+    from wamlab.lock import OutputLock
+
+    with OutputLock(fig_dir, what="wamlab figures"):
+        return _run_locked(notebooks, missing, quick=quick, only=only, jobs=jobs, seed=seed, nb_dir=nb_dir,
+                           fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh)
+
+
+def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir, timeout_s, fresh) -> int:
+    """:func:`run` while holding the figures folder's lock (one ``wamlab figures`` per folder)."""
     fig_dir.mkdir(parents=True, exist_ok=True)
     t_run = time.perf_counter()
     print(f"wamlab figures: {len(notebooks)} notebook(s) in {nb_dir}/ "

@@ -11,9 +11,10 @@ layouts, chosen by the path given to :func:`save_checkpoint`:
 
 * **directory** (any path not ending in ``.safetensors``)::
 
-      <dir>/model.safetensors   tensors (config and extra also in its metadata)
-      <dir>/config.json         the model config
-      <dir>/extra.json          JSON-able extras (step, metrics, ...), if given
+      <dir>/model.safetensors   tensors only (metadata ``{"format": "pt"}``): the file is a
+                                function of the weights, byte for byte
+      <dir>/config.json         the model config (sorted keys)
+      <dir>/extra.json          JSON-able extras (step, metrics, ...), if given (sorted keys)
       <dir>/<name>              any ``extra_files`` (e.g. optimizer.pt), if given
 
   Everything is written into a temp directory beside ``<dir>``, which is then renamed
@@ -21,7 +22,11 @@ layouts, chosen by the path given to :func:`save_checkpoint`:
   one is in place (if the final rename fails, the old one is moved back).
 
 * **single file** (``<name>.safetensors``): one self-contained file, config and extra
-  stored as JSON strings in the safetensors header metadata; written atomically.
+  stored as JSON strings (sorted keys) in the safetensors header metadata, the metadata
+  entries in sorted order (safetensors itself writes them in hash order); written atomically.
+
+Checkpoints written before the directory layout dropped its header metadata still load:
+a directory's config and extra are always read from its JSON files.
 
 :func:`load_checkpoint` reads either layout and raises :class:`CheckpointNotFoundError`
 (a ``FileNotFoundError``) or :class:`CorruptFileError` (a ``ValueError``) naming the
@@ -157,9 +162,10 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
 
 
-def _dumps(obj: Any, what: str, allow_nan: bool = False) -> str:
+def _dumps(obj: Any, what: str, allow_nan: bool = False, sort_keys: bool = False) -> str:
     try:
-        return json.dumps(obj, indent=2, default=_json_default, allow_nan=allow_nan) + "\n"
+        return json.dumps(obj, indent=2, default=_json_default, allow_nan=allow_nan,
+                          sort_keys=sort_keys) + "\n"
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{what} is not JSON serializable: {exc}") from exc
 
@@ -234,15 +240,29 @@ def _checkpoint_payload(
         raise CheckpointError(f"config must be a dict, got {type(config).__name__}")
     if extra is not None and not isinstance(extra, dict):
         raise CheckpointError(f"extra must be a dict or None, got {type(extra).__name__}")
-    config_text = _dumps(config, "config")
-    extra_text = _dumps(extra, "extra") if extra is not None else None
+    config_text = _dumps(config, "config", sort_keys=True)
+    extra_text = _dumps(extra, "extra", sort_keys=True) if extra is not None else None
     return _prepare_tensors(state_dict), config_text, extra_text
+
+
+def _sorted_header(data: bytes) -> bytes:
+    """The safetensors bytes ``data`` with its ``__metadata__`` entries in sorted key order
+    (safetensors serialises them from a hash map, in an order that varies between runs)."""
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    meta = header.get("__metadata__")
+    if not isinstance(meta, dict) or len(meta) < 2:
+        return data
+    header["__metadata__"] = dict(sorted(meta.items()))
+    text = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    text += b" " * (-len(text) % 8)  # keep the tensor data 8-byte aligned, as safetensors does
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
 
 
 def _write_safetensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict) -> None:
     from safetensors.torch import save
 
-    data = save(tensors, metadata=metadata)
+    data = _sorted_header(save(tensors, metadata=metadata))
     with atomic_write(path, "wb") as f:
         f.write(data)
 
@@ -274,11 +294,11 @@ def save_checkpoint(
     """
     path = Path(dir_or_path)
     tensors, config_text, extra_text = _checkpoint_payload(state_dict, config, extra)
-    metadata = {_META_CONFIG: config_text}
-    if extra_text is not None:
-        metadata[_META_EXTRA] = extra_text
 
     if path.suffix == ".safetensors":
+        metadata = {_META_CONFIG: config_text}
+        if extra_text is not None:
+            metadata[_META_EXTRA] = extra_text
         if extra_files:
             raise CheckpointError("extra_files needs the directory layout, not a .safetensors path")
         _write_safetensors(path, tensors, metadata)
@@ -304,7 +324,7 @@ def save_checkpoint(
     tmp_dir = _temp_name(path, "tmpdir")
     tmp_dir.mkdir()
     try:
-        _write_safetensors(tmp_dir / MODEL_FILE, tensors, metadata)
+        _write_safetensors(tmp_dir / MODEL_FILE, tensors, {"format": "pt"})
         with atomic_write(tmp_dir / CONFIG_FILE, "w") as f:
             f.write(config_text)
         if extra_text is not None:

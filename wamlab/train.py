@@ -112,8 +112,10 @@ from wamlab.errors import (
     CheckpointError,
     CheckpointNotFoundError,
     ConfigError,
+    ConfigFileError,
     CorruptFileError,
     DatasetError,
+    TrainingError,
 )
 from wamlab.io import atomic_write, load_checkpoint, save_checkpoint
 from wamlab.policy import Policy, make_policy, policy_class, resolve_device
@@ -270,10 +272,9 @@ class TrainConfig:
         if self.out_dir is not None and not isinstance(self.out_dir, str):
             raise bad("out_dir", "must be a path or None")
         if self.device is not None:
-            try:
-                resolve_device(self.device)
-            except (RuntimeError, TypeError):
-                raise bad("device", "is not a device") from None
+            from wamlab.bounds import check_device
+
+            check_device(self.device, "TrainConfig.device")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -747,7 +748,10 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
     rec = config["policy"]
     if not isinstance(rec, Mapping) or not isinstance(rec.get("name"), str) or not isinstance(rec.get("config"), Mapping):
         raise CorruptFileError(f"{path / 'config.json'}: 'policy' must be {{'name': str, 'config': {{...}}}}")
-    cfg = policy_class(rec["name"]).config_class.from_dict(rec["config"])
+    try:
+        cfg = policy_class(rec["name"]).config_class.from_dict(rec["config"])
+    except ConfigError as exc:
+        raise ConfigFileError(f"{path / 'config.json'}: 'policy' config: {exc}") from None
     changes = dict(config_overrides or {})
     if device is not None:
         changes["device"] = str(device)
@@ -985,6 +989,7 @@ def train(
     *,
     collate_fn: Any = None,
     val_dataset: torch.utils.data.Dataset | None = None,
+    data_record: Mapping[str, Any] | None = None,
 ) -> TrainResult:
     """Train ``policy`` on ``dataset`` (see the module docstring).
 
@@ -1003,6 +1008,13 @@ def train(
         val_dataset: held-out samples in the format of ``dataset`` (same collate_fn and
             normalizer); with ``config.eval_every > 0`` the held-out loss decides the
             best checkpoint and the plateau stop. None: no validation.
+        data_record: JSON-able facts about the training data (``train_cli`` records the
+            dataset folder and its image sizes), kept in every checkpoint's ``extra.json``
+            under ``"data"``; ``wamlab eval`` checks its ``--image-size`` against it.
+
+    While it runs, ``config.out_dir`` is locked (:class:`wamlab.lock.OutputLock`): a second
+    run into the same folder is refused. Temp folders left there by a killed checkpoint
+    write are removed first.
     """
     t_call = time.perf_counter()
     config = config or TrainConfig()
@@ -1013,8 +1025,11 @@ def train(
     device = resolve_device(config.device if config.device is not None else policy.config.device)
     d, device = _setup_distributed(device)
     try:
-        return _train(policy, dataset, config, normalizer, sampler, resume, device, d, t_call,
-                      collate_fn or _collate, val_dataset)
+        with _run_folder_lock(config.out_dir, main=d.main):
+            if config.out_dir and d.main:
+                remove_checkpoint_leftovers(config.out_dir)
+            return _train(policy, dataset, config, normalizer, sampler, resume, device, d, t_call,
+                          collate_fn or _collate, val_dataset, data_record)
     finally:
         if d.created:
             import torch.distributed as dist
@@ -1022,8 +1037,73 @@ def train(
             dist.destroy_process_group()
 
 
+def _batch_source(dataset: Any, batch: Any) -> str:
+    """Where a batch came from, for messages: the dataset folder (found through the
+    ``dataset`` / ``root`` attributes of the wrappers) and the batch's episodes."""
+    root, obj = None, dataset
+    for _ in range(6):
+        if obj is None:
+            break
+        if getattr(obj, "root", None) is not None:
+            root = obj.root
+            break
+        obj = getattr(obj, "dataset", None) or getattr(obj, "base", None)
+    text = f"dataset {root}" if root is not None else f"dataset {type(dataset).__name__}"
+    from wamlab import keys
+
+    ep = batch.get(keys.EPISODE_INDEX) if isinstance(batch, Mapping) else None
+    if isinstance(ep, torch.Tensor) and ep.numel():
+        eps = sorted({int(e) for e in ep.reshape(-1).tolist()})
+        text += f", episodes {eps[:8]}{' ...' if len(eps) > 8 else ''} in this batch"
+    return text
+
+
+def _run_folder_lock(out_dir: str | os.PathLike | None, *, main: bool = True):
+    """The run folder's :class:`~wamlab.lock.OutputLock` (nothing without a folder, or off
+    the main rank: only rank 0 writes)."""
+    if not out_dir or not main:
+        return contextlib.nullcontext()
+    from wamlab.lock import OutputLock
+
+    return OutputLock(out_dir, what="wamlab train")
+
+
+def remove_checkpoint_leftovers(out_dir: str | os.PathLike) -> list[Path]:
+    """Remove what a kill during a checkpoint write leaves in ``<out_dir>/checkpoints``:
+    ``.<name>.<hex>.tmpdir`` folders (never renamed into place) and ``.<name>.<hex>.old``
+    folders (moved aside before their replacement; put back when the replacement is
+    missing), and ``.<file>.<hex>.tmp`` files of interrupted atomic writes in ``out_dir``.
+    Call it only while holding the run folder's lock. Returns what was removed."""
+    import re
+    import shutil
+
+    out, removed = Path(out_dir), []
+    ckdir = out / CHECKPOINTS
+    pattern = re.compile(r"^\.(?P<name>.+)\.[0-9a-f]{8}\.(?P<kind>tmpdir|old|tmp)$")
+    for folder in (ckdir, out):
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            m = pattern.match(p.name)
+            if m is None or (folder is out and m["kind"] != "tmp"):
+                continue
+            target = folder / m["name"]
+            if m["kind"] == "old" and p.is_dir() and not target.exists():
+                os.replace(p, target)  # killed between the two renames of a replacement
+                continue
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                with contextlib.suppress(FileNotFoundError):
+                    p.unlink()
+            removed.append(p)
+    if removed:
+        log.info("removed %d leftover(s) of interrupted checkpoint writes in %s", len(removed), out)
+    return removed
+
+
 def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dist, t_call,
-           collate_fn, val_dataset) -> TrainResult:
+           collate_fn, val_dataset, data_record=None) -> TrainResult:
     norm_fn = None
     if normalizer is not None:
         norm_fn = getattr(normalizer, "normalize", None)
@@ -1143,7 +1223,9 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             for k, v in metrics.items():
                 v = float(v)
                 if not math.isfinite(v):
-                    raise RuntimeError(f"non-finite metric {k!r} = {v} at step {step} (metrics: {metrics})")
+                    raise TrainingError(f"non-finite metric {k!r} = {v} at step {step} "
+                                        f"({_batch_source(dataset, batch)}; metrics: {metrics}); check the "
+                                        "data with WamDataset(root).check(), or lower lr")
                 sums[k] = sums.get(k, 0.0) + v
             if val_on:
                 t_sum += float(metrics["loss"]) if "loss" in metrics else float(loss.detach())
@@ -1158,13 +1240,14 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 ranks = _gather((value, t_sum, t_count), d)
                 value = ranks[0][0]  # rank 0 decides, so every rank stops at the same step
                 if not math.isfinite(value):
-                    raise RuntimeError(f"non-finite held-out loss {value} at step {step}")
+                    raise TrainingError(f"non-finite held-out loss {value} at step {step} "
+                                        f"(held-out data: {_batch_source(val_dataset, None)})")
                 n_train = sum(r[2] for r in ranks)
                 train_loss = sum(r[1] for r in ranks) / n_train if n_train else None
                 t_sum, t_count = 0.0, 0
                 if plateau.update(step, value, train_loss, config.min_delta) and out is not None:
                     t1 = time.perf_counter()
-                    _save_best(out, step, value, policy, ema, normalizer, config, d)
+                    _save_best(out, step, value, policy, ema, normalizer, config, d, data_record)
                     t_save += time.perf_counter() - t1
                 stopping = plateau.exhausted(config.patience)
                 val_row = {"val_loss": value} if train_loss is None else {"val_loss": value, "train_loss": train_loss}
@@ -1199,7 +1282,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             ):
                 t1, c1 = time.perf_counter(), time.process_time()
                 last_ckpt = _save(out, step, policy, optimizer, scheduler, scaler, ema, sampler,
-                                  normalizer, config, last_row, d, device, plateau, (t_sum, t_count))
+                                  normalizer, config, last_row, d, device, plateau, (t_sum, t_count),
+                                  data_record)
                 t_save += time.perf_counter() - t1
                 t_window += time.perf_counter() - t1
                 cpu_aside += time.process_time() - c1
@@ -1236,20 +1320,23 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
 
 
 def _save_best(out: Path, step: int, value: float, policy: Policy, ema, normalizer, config: TrainConfig,
-               d: _Dist) -> Path | None:
+               d: _Dist, data_record: Mapping[str, Any] | None = None) -> Path | None:
     """Write the new best checkpoint ``checkpoints/best_<step>`` (rank 0)."""
     if not d.main:
         return None
     files = {EMA_FILE: _safetensors_bytes(ema.state_dict())} if ema is not None else None
     norm = normalizer.state_dict() if normalizer is not None else None
     extra = {"step": step, "world_size": d.world, "best_step": step, "best_val_loss": value, "normalization": norm}
+    if data_record is not None:
+        extra["data"] = dict(data_record)
     cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
     return save_checkpoint(out / CHECKPOINTS / _best_name(step), policy.state_dict(), cfg, extra, extra_files=files)
 
 
 def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, ema, sampler, normalizer,
           config: TrainConfig, metrics: Mapping[str, float], d: _Dist, device: torch.device,
-          plateau: _Plateau, train_window: tuple[float, int]) -> Path | None:
+          plateau: _Plateau, train_window: tuple[float, int],
+          data_record: Mapping[str, Any] | None = None) -> Path | None:
     # every rank's RNG and training-loss window, so each resumes its own stream
     ranks = _gather((_rng_state(device), train_window), d)
     if not d.main:
@@ -1273,6 +1360,8 @@ def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, em
     norm = normalizer.state_dict() if normalizer is not None else None
     extra = {"step": step, "world_size": d.world, "metrics": dict(metrics), "normalization": norm,
              "best_step": plateau.best_step, "best_val_loss": plateau.best_val}
+    if data_record is not None:
+        extra["data"] = dict(data_record)
     cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
     path = save_checkpoint(out / CHECKPOINTS / _ckpt_name(step), policy.state_dict(), cfg, extra,
                            extra_files=files)
@@ -1448,24 +1537,55 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
        next run.
     4. :func:`train` runs on the training dataset with the held-out one as ``val_dataset``.
     """
+    from wamlab.bounds import check_device, check_out_outside, path_errors
+
     data = Path(data)
     if not data.exists():
         raise _DatasetNotFound("dataset folder not found", file=data)
+    if not data.is_dir():
+        raise DatasetError("is a file, not a dataset folder (--data takes the folder that holds "
+                           "meta/info.json)", file=data)
     cls = policy_class(model)
     base = cls.config_class.from_preset(preset)
     pol_over, trn_over = parse_overrides(
         overrides, {f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
         {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)},
     )
+    for over in (pol_over, trn_over):
+        if "device" in over:
+            check_device(over["device"], "--set device")
     reader, _windows, _normalize = _data_module()
     from wamlab import prepare
 
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{model}-{preset}"
+    check_out_outside(out, {"--data": data})
     tc = {"out_dir": os.fspath(out), **trn_over}
     if steps is not None:
         tc["steps"] = steps
     config = TrainConfig(**tc)
+    with path_errors(""), _run_folder_lock(out, main=_main_rank()):
+        return _train_cli_locked(model, data, preset, cls, pol_over, config, out, reader, prepare)
+
+
+def _main_rank() -> bool:
+    """Whether this process is rank 0 of a ``torchrun`` launch (or not launched by it)."""
+    try:
+        return int(os.environ.get("RANK", "0")) == 0
+    except ValueError:
+        return True
+
+
+def _train_cli_locked(model: str, data: Path, preset: str, cls: Any, pol_over: dict[str, Any],
+                      config: TrainConfig, out: Path, reader: Any, prepare: Any) -> TrainResult:
     ds = reader.WamDataset(data)
+    chunk = pol_over.get("chunk_size")
+    if isinstance(chunk, int) and not isinstance(chunk, bool) and ds.num_episodes:
+        longest = int(np.max(ds.episode_lengths))
+        if chunk > longest:
+            raise ConfigError(f"--set chunk_size={chunk}: longer than the longest episode of {data} "
+                              f"({longest} frames); at most {longest}")
+    data_record = {"root": os.fspath(data), "image_hw": {
+        k: [int(s.shape[0]), int(s.shape[1])] for k, s in ds.features.items() if s.is_image or s.is_video}}
     train_eps, val_eps = prepare.split_episodes(ds.num_episodes, config.val_fraction, config.seed)
 
     def build_policy(cfg: Any) -> Policy:
@@ -1484,7 +1604,7 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
           f"({len(prep.train)} windows of {len(train_eps)} episode(s), {held}; cameras {list(cfg.cameras)}, "
           f"state {cfg.state_dim}, action {cfg.action_dim}) -> {out}")
     result = train(policy, prep.train, config, normalizer=prep.normalizer, collate_fn=prep.collate_fn,
-                   val_dataset=prep.val)
+                   val_dataset=prep.val, data_record=data_record)
     loss = result.metrics.get("loss")
     print(f"wamlab train: step {result.step}/{config.steps}"
           + (f", loss {loss:.4g}" if loss is not None else "")

@@ -758,7 +758,9 @@ def _check_out_folder(root: Path) -> None:
         return
     if not root.is_dir():
         raise ConfigError(f"--out {root}: exists and is not a folder")
-    names = {p.name for p in root.iterdir()}
+    from wamlab.lock import LOCK_NAME
+
+    names = {p.name for p in root.iterdir()} - {LOCK_NAME}
     if not names or names & {WORK_DIR, STAGING} or (root / COLLECTION_FILE).is_file():
         return  # empty, a collection in progress, or a finished one
     what = ("a dataset that wamlab did not collect" if (root / "meta" / "info.json").is_file()
@@ -771,17 +773,21 @@ def _complete(root: Path, cfg: CollectConfig) -> dict[str, Any] | None:
     done = _load(root / COLLECTION_FILE)
     if done is None or not (root / "meta/info.json").is_file():
         return None
-    if done.get("settings") != cfg.identity():
+    old = done.get("settings") if isinstance(done.get("settings"), dict) else {}
+    if old != cfg.identity():
+        diff = {k: (old.get(k), v) for k, v in cfg.identity().items() if old.get(k) != v}
         raise StagingError(
-            f"{root} holds a collection made with other settings ({done.get('settings')}); "
-            "use another --out")
+            f"{root} holds a finished dataset of {done['summary']['episodes']} episodes collected with "
+            f"other settings (theirs, yours: {diff}); it is kept as it is: collect these settings "
+            "into another --out")
     if int(done["summary"]["episodes"]) != int(cfg.episodes):
         if (root / STAGING).is_dir():
             return None  # extend it (kept staging)
         raise StagingError(
-            f"{root} already holds {done['summary']['episodes']} episodes of this collection and "
-            f"its staging area is gone (collect with keep_staging / --keep-staging to extend); "
-            "use another --out")
+            f"{root} holds a finished dataset of {done['summary']['episodes']} episodes of this "
+            f"collection, not {cfg.episodes}; it is kept as it is (rerun with --episodes "
+            f"{done['summary']['episodes']} to use it). Its staging area is gone, so it cannot be "
+            "extended: collect into another --out (with --keep-staging to allow extending later)")
     return done
 
 
@@ -792,17 +798,45 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
 
     Resumes an interrupted run of the same settings; a complete one is left as it is.
     """
+    from wamlab.lock import OutputLock
+
+    t0 = time.perf_counter()
+    if isinstance(workers, bool) or int(workers) != workers or workers < 1:
+        raise ConfigError(f"workers must be a positive int, got {workers!r}")
+    workers = cap_workers(int(workers), cfg.episodes, log=log)
+    root = Path(out)
+    _check_out_folder(root)
+    with OutputLock(root, what="wamlab collect"):
+        return _collect_locked(cfg, root, workers, progress, keep_staging, log, t0)
+
+
+def cap_workers(workers: int, episodes: int, *, log: Callable[[str], None] | None = None) -> int:
+    """``workers`` bounded by the episodes and the CPU cores (more only slow the run down);
+    a note says so when the request is lowered."""
+    from wamlab.bounds import cpu_cores
+
+    limit = max(1, min(int(episodes), cpu_cores()))
+    if workers > limit:
+        note = (f"wamlab collect: --workers {workers} lowered to {limit} "
+                f"({cpu_cores()} CPU core(s), {episodes} episode(s))")
+        (log or _note)(note)
+        return limit
+    return workers
+
+
+def _note(text: str) -> None:
+    import sys
+
+    print(text, file=sys.stderr)
+
+
+def _collect_locked(cfg: CollectConfig, root: Path, workers: int, progress: bool, keep_staging: bool,
+                    log: Callable[[str], None] | None, t0: float) -> CollectResult:
     from tqdm.auto import tqdm
 
     from wamlab.data.writer import DatasetWriter
     from wamlab.sim.world import CONTROL_DT
 
-    t0 = time.perf_counter()
-    if int(workers) != workers or workers < 1:
-        raise ConfigError(f"workers must be a positive int, got {workers!r}")
-    root = Path(out)
-    _check_out_folder(root)
-    root.mkdir(parents=True, exist_ok=True)
     done = _complete(root, cfg)
     if done is not None:
         _cleanup(root, staging=not keep_staging)
@@ -844,10 +878,15 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
 
     records = []
     for i in range(cfg.episodes):
-        rec = _load(root / WORK_DIR / "episodes" / _name("episode", i))
+        path = root / WORK_DIR / "episodes" / _name("episode", i)
+        rec = _load(path)
         if rec is None or rec["attempt"] != plan[i][0]:
-            raise StagingError(f"{root}: episode {i} is staged but its record is missing; "
-                               f"delete {root} and collect again")
+            found = ("no record" if rec is None else
+                     f"a record of attempt {rec['attempt']} (seed {rec.get('seed')}), not attempt {plan[i][0]}")
+            raise StagingError(
+                f"{root}: staged episode {i} has {found} in {path.parent}; it was staged by another "
+                f"collection. Nothing was finalized: remove {root / STAGING / f'episode_{i:06d}.json'} "
+                "(that one staged episode) and rerun the same command to record it again")
         records.append(rec)
     writer.finalize()
     frames = sum(int(r["length"]) for r in records)

@@ -52,6 +52,7 @@ from wamlab.data.errors import (
     InfoError,
     NonFiniteError,
     OutOfRangeError,
+    StatsError,
     TimestampError,
     UnsafePathError,
     UnsupportedFeatureError,
@@ -162,9 +163,22 @@ class WamDataset:
                 stats = stats_from_json(raw)
             except (ValueError, TypeError) as exc:
                 raise DatasetFileError(f"invalid stats: {exc}", file=stats_path) from None
+            self._check_stats_finite(stats, stats_path)
             self.stats = {self._from_stored.get(k, k): v for k, v in stats.items()}
         else:
             self.stats = {}
+
+    def _check_stats_finite(self, stats: Mapping[str, Any], path: Path) -> None:
+        """Stats of features that must be finite are finite (NaN is stored as null)."""
+        for k, spec in self._stored.items():
+            if k not in stats or spec.is_string or (spec.is_float and spec.allow_nan):
+                continue
+            for name, value in stats[k].items():
+                arr = np.asarray(value)
+                if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                    raise StatsError(f"stat {name!r} is not finite (NaN, null or infinite): the statistics "
+                                     "are corrupt; recompute them (wamlab.data.stats) or restore the file",
+                                     file=path, feature=self._from_stored.get(k, k))
 
     # ------------------------------------------------------------------ metadata
 
@@ -350,8 +364,10 @@ class WamDataset:
         if not path.is_file():
             raise DatasetFileNotFoundError("file not found", file=path)
         try:
-            return pq.read_table(path, columns=columns)
-        except (OSError, pa.ArrowException) as exc:
+            table = pq.read_table(path, columns=columns, page_checksum_verification=True)
+            table.column_names  # noqa: B018 - a corrupt footer can hold names that are not UTF-8
+            return table
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
             raise DatasetFileError(f"cannot read parquet (missing, truncated or corrupt): {exc}",
                                    file=path) from None
 
@@ -374,7 +390,7 @@ class WamDataset:
 
     def _check_episode(self, i: int) -> int:
         if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < self.num_episodes:
-            raise OutOfRangeError(f"episode {i!r} out of range 0..{self.num_episodes - 1}")
+            raise OutOfRangeError(f"episode {i!r} out of range 0..{self.num_episodes - 1}", file=self.root)
         return int(i)
 
     def episode_range(self, i: int) -> range:
@@ -396,7 +412,7 @@ class WamDataset:
         """Episode holding global frame ``index`` (vectorised)."""
         idx = np.asarray(index)
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_frames):
-            raise OutOfRangeError(f"frame index out of range 0..{self.num_frames - 1}")
+            raise OutOfRangeError(f"frame index out of range 0..{self.num_frames - 1}", file=self.root)
         ep = np.searchsorted(self._ep["dataset_to_index"], idx, side="right")
         return int(ep) if np.ndim(index) == 0 else ep
 
@@ -431,7 +447,7 @@ class WamDataset:
         if not path.is_file():
             raise DatasetFileNotFoundError("data file not found", file=path, episode=i)
         try:
-            pf = pq.ParquetFile(path)
+            pf = pq.ParquetFile(path, page_checksum_verification=True)
             with pf:
                 names = pf.schema_arrow.names
                 for c in stored_cols:
@@ -449,13 +465,31 @@ class WamDataset:
                         f"{start}..{start + length - 1} (truncated?)", file=path, episode=i)
                 groups = [g for g in range(len(sizes))
                           if bounds[g] < start + length and bounds[g + 1] > start]
-                table = pf.read_row_groups(groups, columns=stored_cols)
+                try:
+                    table = pf.read_row_groups(groups, columns=stored_cols)
+                except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
+                    bad = self._corrupt_column(pf, groups, stored_cols)
+                    raise DatasetFileError(
+                        f"cannot read parquet (a page fails its checksum, or is truncated or corrupt): {exc}",
+                        file=path, episode=i, feature=None if bad is None else self._from_stored.get(bad, bad),
+                    ) from None
         except DatasetError:
             raise
-        except (OSError, pa.ArrowException) as exc:
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
             raise DatasetFileError(f"cannot read parquet (truncated or corrupt): {exc}",
                                    file=path, episode=i) from None
         return table.slice(start - int(bounds[groups[0]]), length)
+
+    @staticmethod
+    def _corrupt_column(pf: pq.ParquetFile, groups: list[int], columns: list[str]) -> str | None:
+        """The first of ``columns`` whose pages in ``groups`` cannot be read (None if each
+        reads on its own)."""
+        for c in columns:
+            try:
+                pf.read_row_groups(groups, columns=[c])
+            except (OSError, pa.ArrowException, UnicodeDecodeError):
+                return c
+        return None
 
     def _validate_rows(self, i: int, table: pa.Table) -> None:
         path = self.data_file(i)
@@ -588,7 +622,7 @@ class WamDataset:
         local = np.asarray(local, dtype=np.int64).reshape(-1)
         length = self.episode_length(i)
         if local.size and (local.min() < 0 or local.max() >= length):
-            raise OutOfRangeError(f"frame index out of range 0..{length - 1} of episode {i}")
+            raise OutOfRangeError(f"frame index out of range 0..{length - 1}", file=self.root, episode=i)
         want = self._resolve_keys(keys_, i)
         stored = [self._to_stored[k] for k in want if k != keys.TASK]
         if keys.TASK in want:
@@ -663,12 +697,42 @@ class WamDataset:
         return {k: (v[0] if v.dtype == object else v[0]) for k, v in d.items()}
 
     def check(self) -> WamDataset:
-        """Load and validate every episode and feature (decoding images); returns self."""
+        """Load and validate every episode and feature (decoding images); returns self.
+
+        First every column of every row group of every data file is read with its page
+        checksums verified (columns no feature declares too), so a flipped bit anywhere is a
+        :class:`DatasetFileError` naming the file, episode and feature; then every episode
+        is decoded and validated as :meth:`episode` does."""
+        for fk in sorted(self._file_start):
+            self._check_file(fk)
         visual = [k for k, s in self.features.items() if s.is_video]
         ks = [k for k in self.features if k not in visual] + [keys.TASK]
         for i in range(self.num_episodes):
             self.episode(i, ks)
         return self
+
+    def _check_file(self, fk: tuple[int, int]) -> None:
+        """Read every column of data file ``fk`` row group by row group, checksums verified."""
+        path = self._safe(self.data_path.format(chunk_index=fk[0], file_index=fk[1]), "data file")
+        try:
+            pf = pq.ParquetFile(path, page_checksum_verification=True)
+        except (OSError, pa.ArrowException, UnicodeDecodeError):
+            return  # missing or unreadable as a whole: the episode pass reports it, naming the episode
+        with pf:
+            names = pf.schema_arrow.names
+            row = self._file_start[fk]
+            for g in range(pf.metadata.num_row_groups):
+                n = pf.metadata.row_group(g).num_rows
+                try:
+                    pf.read_row_group(g, columns=names)
+                except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
+                    bad = self._corrupt_column(pf, [g], names)
+                    ep = int(self.episode_of(row)) if 0 <= row < self.num_frames else None
+                    raise DatasetFileError(
+                        f"cannot read parquet (a page fails its checksum, or is truncated or corrupt): {exc}",
+                        file=path, episode=ep, feature=None if bad is None else self._from_stored.get(bad, bad),
+                    ) from None
+                row += n
 
     # ------------------------------------------------------------------ pickling (workers)
 

@@ -34,7 +34,9 @@ Finalize builds everything in ``root/.build-<random>/`` and then swaps it in: th
 ``meta/`` is moved aside first and the new ``meta/`` (holding ``info.json``) moved in
 last, so a reader finds either a complete dataset or none, never a mix. It always
 rebuilds from the staging area (which it keeps), so finalizing again after more episodes
-were staged gives exactly what one finalize of all of them gives. Output bytes depend
+were staged gives exactly what one finalize of all of them gives. Every data page carries a CRC-32 checksum (parquet's
+``write_page_checksum``), which the reader verifies, so a flipped bit on disk is an error
+naming the file, episode and feature rather than a silently wrong value. Output bytes depend
 only on the input (no timestamps, random names or dict-order effects), for a given
 pyarrow/pillow version. Task indices are assigned in order of first appearance (episode
 order, then frame order).
@@ -128,7 +130,7 @@ def _check_features(features: Mapping[str, Any]) -> dict[str, FeatureSpec]:
 
 def _parquet_write(path: Path, table: pa.Table, *, row_group_size: int | None = None) -> None:
     with atomic_write(path, "wb") as f:
-        pq.write_table(table, f, compression="snappy", use_dictionary=False,
+        pq.write_table(table, f, compression="snappy", use_dictionary=False, write_page_checksum=True,
                        row_group_size=row_group_size or max(1, table.num_rows))
 
 
@@ -387,7 +389,7 @@ class DatasetWriter:
                     path.parent.mkdir(parents=True, exist_ok=True)
                     sink = open(path, "wb")
                     writer = pq.ParquetWriter(sink, schema, compression="snappy",
-                                              use_dictionary=False)
+                                              use_dictionary=False, write_page_checksum=True)
                     current_bytes = 0
                 table = self._read_staged(ppath, ep, int(m["length"]))
                 n = table.num_rows
@@ -489,8 +491,8 @@ class DatasetWriter:
 
     def _read_staged(self, path: Path, ep: int, length: int) -> pa.Table:
         try:
-            table = pq.read_table(path)
-        except (OSError, pa.ArrowException) as exc:
+            table = pq.read_table(path, page_checksum_verification=True)
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
             raise DatasetFileError(f"cannot read staged episode: {exc}", file=path, episode=ep) from None
         if table.num_rows != length:
             raise DatasetFileError(f"staged episode has {table.num_rows} frames, its json says {length}",

@@ -123,13 +123,17 @@ def start_server(host: str = "127.0.0.1", *, wait_s: float = 30.0) -> tuple[subp
 
     Both the ZeroMQ socket and the web server listen on ``host`` (meshcat's own server
     exposes the web page on every interface). The process runs in its own session; it is
-    stopped at interpreter exit, or earlier with :meth:`MeshcatView.close`.
+    stopped at interpreter exit, or earlier with :meth:`MeshcatView.close`, and it exits by
+    itself within a second when this process dies, even by ``kill -9``
+    (:mod:`wamlab.viz.process`: parent-death signal and a watchdog on this PID).
     """
     if not isinstance(host, str) or not host or any(c.isspace() for c in host):
         raise ViewerError(f"meshcat host must be an address such as '127.0.0.1', got {host!r}")
-    cmd = [sys.executable, "-u", "-m", "wamlab.viz.meshcat_view", "--host", host]
+    from wamlab.viz.process import popen_kwargs
+
+    cmd = [sys.executable, "-u", "-m", "wamlab.viz.meshcat_view", "--host", host, "--parent", str(os.getpid())]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            stdin=subprocess.DEVNULL, start_new_session=True)
+                            stdin=subprocess.DEVNULL, **popen_kwargs())
     urls: dict[str, str] = {}
     deadline = time.monotonic() + wait_s
     buf = b""
@@ -389,8 +393,15 @@ class MeshcatView:
 # the server process (python -m wamlab.viz.meshcat_view --host H)
 
 
-def _serve(host: str) -> None:
-    """Run meshcat's ZeroMQ/websocket bridge with its web server bound to ``host`` only."""
+def _serve(host: str, parent: int | None = None) -> None:
+    """Run meshcat's ZeroMQ/websocket bridge with its web server bound to ``host`` only;
+    exit when process ``parent`` (the one that started this server) is gone."""
+    if parent is not None:
+        from wamlab.viz.process import watch_parent
+
+        if os.getppid() != parent:  # it died while this process started
+            return
+        watch_parent(parent, lambda: os._exit(0))
     from meshcat.servers import zmqserver
 
     class LoopbackBridge(zmqserver.ZMQWebSocketBridge):
@@ -419,4 +430,6 @@ if __name__ == "__main__":  # pragma: no cover - exercised through start_server
 
     ap = argparse.ArgumentParser(description="meshcat server bound to one address")
     ap.add_argument("--host", default="127.0.0.1")
-    _serve(ap.parse_args().host)
+    ap.add_argument("--parent", type=int, default=None, help="exit when this PID is no longer the parent")
+    args = ap.parse_args()
+    _serve(args.host, args.parent)

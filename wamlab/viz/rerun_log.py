@@ -28,6 +28,7 @@ in a recording of their own (unguarded): a failure to write the user's file is a
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -136,24 +137,44 @@ class _ViewerMissing(ViewerError, FileNotFoundError):
     """The ``rerun`` executable is not installed."""
 
 
-def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_port: int | None = None,
-                 wait_s: float = 20.0) -> tuple[subprocess.Popen, str, str]:
-    """Start ``rerun --serve-web --bind BIND`` and return ``(process, grpc_url, web_url)``.
+def _rerun_executable() -> str:
+    """The viewer binary of the ``rerun-cli`` package (so no Python wrapper stands between the
+    supervisor and the server), else the ``rerun`` command beside this interpreter or on PATH."""
+    import importlib.util
 
-    Loopback by default; pass another ``bind`` explicitly to expose it.
-    """
-    if not isinstance(bind, str) or not bind or any(c.isspace() for c in bind):
-        raise ConfigError(f"serve_viewer: bind must be an address such as '127.0.0.1', got {bind!r}")
+    spec = importlib.util.find_spec("rerun_cli")
+    for folder in (spec.submodule_search_locations or []) if spec is not None else []:
+        binary = Path(folder) / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
     beside = Path(sys.executable).parent / "rerun"  # the venv's own, even when not on PATH
     exe = str(beside) if beside.exists() else shutil.which("rerun")
     if exe is None:
         raise _ViewerMissing("the `rerun` command (from rerun-sdk) is not on PATH")
+    return exe
+
+
+def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_port: int | None = None,
+                 wait_s: float = 20.0) -> tuple[subprocess.Popen, str, str]:
+    """Start ``rerun --serve-web --bind BIND`` and return ``(process, grpc_url, web_url)``.
+
+    Loopback by default; pass another ``bind`` explicitly to expose it. The viewer stops
+    with :func:`stop_viewer`, and by itself within a second when this process dies
+    (:mod:`wamlab.viz.process`).
+    """
+    if not isinstance(bind, str) or not bind or any(c.isspace() for c in bind):
+        raise ConfigError(f"serve_viewer: bind must be an address such as '127.0.0.1', got {bind!r}")
+    from wamlab.viz.process import popen_kwargs, supervised
+
+    exe = _rerun_executable()
     grpc_port = grpc_port or _free_port(bind)
     web_port = web_port or _free_port(bind)
+    # its own process group (stop_viewer ends everything in it), under a supervisor that
+    # stops it when this process dies, even by kill -9
     proc = subprocess.Popen(
-        [exe, "--serve-web", "--bind", bind, "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True,  # its own process group: stop_viewer ends the real binary too
+        supervised([exe, "--serve-web", "--bind", bind, "--port", str(grpc_port),
+                    "--web-viewer-port", str(web_port)]),
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, **popen_kwargs(),
     )
     deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline:
