@@ -14,8 +14,8 @@ class FakeRec:
     def set_time(self, timeline, **kw):
         self.times.append((timeline, kw))
 
-    def log(self, path, archetype):
-        self.logs.append((self.times[-1], path, archetype))
+    def log(self, path, archetype, static=False):
+        self.logs.append((None if static else self.times[-1], path, archetype))
 
 
 def _episode(T=6, N=5):
@@ -49,7 +49,7 @@ def test_log_episode_logs_every_stream_on_the_timeline():
     assert rerun_log.log_episode(rec, ep, fps=10) == 6
     paths = {p for _, p, _ in rec.logs}
     assert {"cameras/head/rgb", "cameras/head/depth", "scene/tracks", "scene/flow", "motion/keypoints",
-            "action/0", "action/2", "events"} <= paths
+            "motion", "action", "subtask", "events"} <= paths
     assert ("time", {"duration": 0.5}) in rec.times and ("frame", {"sequence": 5}) in rec.times
     events = [a for _, p, a in rec.logs if p == "events"]
     assert len(events) == 2  # logged only when the subtask changes
@@ -108,3 +108,70 @@ def test_live_viewer_binds_loopback_only():
     finally:
         rerun_log.stop_viewer(proc)
     assert _listening_addresses(port) == set()  # the real viewer binary is gone too
+
+
+def test_scalars_are_one_entity_per_signal_with_named_series():
+    import rerun as rr
+
+    rec, ep = FakeRec(), _episode()
+    rerun_log.log_episode(rec, ep, fps=10, names={keys.ACTION: ["vx", "vy", "yaw_rate"]})
+    static = {p: a for when, p, a in rec.logs if when is None and isinstance(a, rr.SeriesLines)}
+    names = static["action"].names.as_arrow_array().to_pylist()
+    assert names == ["vx", "vy", "yaw_rate"]
+    assert len(static["motion"].names.as_arrow_array().to_pylist()) == 22
+    per_frame = [a for when, p, a in rec.logs if when is not None and p == "action"]
+    assert len(per_frame) == 6 and all(isinstance(a, rr.Scalars) for a in per_frame)
+    boundary = [a for _, p, a in rec.logs if p == "events"][1]
+    assert "boundary" in boundary.text.as_arrow_array().to_pylist()[0]
+
+
+def _rrd_entities(path) -> dict[str, set[str]]:
+    from rerun.chunk import RrdReader
+
+    entities: dict[str, set[str]] = {}
+    for chunk in RrdReader(str(path)).stream():
+        entities.setdefault(chunk.entity_path, set()).update(chunk.to_record_batch().schema.names)
+    return entities
+
+
+def test_rollout_recording_holds_the_3d_scene(tmp_path):
+    """A recorded rollout has per-step transforms of the robot's and the objects' bodies, their
+    shapes, camera frusta, named multi-series scalars and a blueprint (read back from the .rrd)."""
+    from rerun.chunk import RrdReader
+
+    from wamlab.sim import env as wenv
+
+    env = wenv.make("PushToMark", autopilot=True)
+    try:
+        obs, _ = env.reset(seed=0)
+        streams = rerun_log.RolloutStreams(env)
+        streams.frame(env, obs)
+        for _ in range(3):
+            obs, _, _, _, info = env.step(None)
+            streams.action(info["action"])
+            streams.frame(env, obs)
+        objects = [b for b in streams.scene.body_names if b in ("block", "apple", "cup", "bowl")]
+        path = tmp_path / "rollout.rrd"
+        rec = rerun_log.open_recording("wamlab-test", save=path)
+        assert streams.log(rec, fps=20, prefix="episode_000") == 4
+        rec.flush()
+        rec.disconnect()
+    finally:
+        env.close()
+    ents = _rrd_entities(path)
+    root = "/episode_000/scene"
+    pelvis = f"{root}/bodies/g1_pelvis"
+    assert "Transform3D:translation" in ents[pelvis] and "Transform3D:quaternion" in ents[pelvis]
+    assert objects and all("Transform3D:translation" in ents[f"{root}/bodies/{o}"] for o in objects)
+    shapes = {c.split(":")[0] for e, cols in ents.items() if e.startswith(f"{root}/bodies/") for c in cols}
+    assert {"Mesh3D", "Boxes3D"} <= shapes
+    for cam in keys.CAMERAS:
+        assert {"Pinhole:image_from_camera", "Transform3D:translation", "Image:buffer"} <= ents[f"{root}/cameras/{cam}"]
+    assert {"Scalars:scalars", "SeriesLines:names"} <= ents["/episode_000/action"]
+    assert {"Scalars:scalars", "SeriesLines:names"} <= ents["/episode_000/state"]
+    assert "TextLog:text" in ents["/episode_000/events"]
+    # the pelvis moves: one transform per step on the frame timeline
+    rows = sum(c.num_rows for c in RrdReader(str(path)).stream()
+               if c.entity_path == pelvis and not c.is_static)
+    assert rows == 4
+    assert RrdReader(str(path)).blueprints()  # the layout travels with the file

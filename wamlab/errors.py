@@ -29,13 +29,10 @@ keep working. Messages name the file, episode, feature, key or argument at fault
 ``wamlab`` (the CLI) prints a ``WamlabError`` as one line without a traceback (``--debug``
 shows it) and exits with status 2.
 
-Through ``gymnasium.make`` the env is wrapped by gymnasium's own checkers, which run before
-wamlab's and raise gymnasium's errors instead: a ``step`` before ``reset`` raises
-``gymnasium.error.ResetNeeded`` from the ``OrderEnforcing`` wrapper (the env itself raises
-:class:`SimStateError`; ``gymnasium.make(..., disable_env_checker=True,
-order_enforce=False)`` leaves only wamlab's checks). An unknown ``reset`` option is a
-:class:`ConfigError`, but a ``world_seed`` option that is not an integer still reaches
-``int()`` and raises the builtin ``ValueError`` (not yet mapped).
+Through ``gymnasium.make`` wamlab's errors come through: the ``wamlab/<Task>-v0`` ids are
+registered with ``order_enforce=False`` (the env enforces the order itself), so a ``step``
+before ``reset`` raises :class:`SimStateError`, not gymnasium's ``ResetNeeded``. An unknown
+``reset`` option, or a ``world_seed`` option that is not an integer, is a :class:`ConfigError`.
 """
 
 from __future__ import annotations

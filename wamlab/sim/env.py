@@ -46,9 +46,38 @@ terminates with ``info["error"]`` naming the cause, and the observation is the l
 finite one: a NaN never leaves the env. Stepping before ``reset`` or after a divergence
 raises ``wamlab.errors.SimStateError`` (a ``RuntimeError``).
 
-Every task of the registry is registered as ``wamlab/<Task>-v0`` (``<Task>`` is the
-task name in CamelCase, e.g. ``move_pick`` -> ``wamlab/MovePick-v0``) when this module
-is imported; ``env_id(task)`` gives the id.
+Observation layouts (``obs_layout=``): ``"wamlab"`` (the default, above) or
+``"lerobot"``, a flat ``spaces.Dict`` with LeRobot's dataset / batch keys
+(``wamlab.keys``), the layout LeRobot's policies read::
+
+    observation.images.<camera>   uint8 [H, W, 3]
+    observation.depth.<camera>    float32 [H, W] (when depth is on)
+    observation.segmentation.<camera>  int32 [H, W] (when segmentation is on)
+    observation.state             float32 [D] (robot only)
+    observation.motion            float32 [22]
+    task                          the instruction (``spaces.Text``)
+
+``gymnasium.make("wamlab/PushToMark-v0", obs_layout="lerobot")`` passes it through.
+:func:`lerobot_observation` converts one ``"wamlab"`` observation.
+
+Registration: every task of the registry is registered as ``wamlab/<Task>-v0``
+(``<Task>`` is the task name in CamelCase, e.g. ``move_pick`` -> ``wamlab/MovePick-v0``)
+by :func:`register_envs`, which runs when this module is imported and is also declared
+as wamlab's ``gymnasium.envs`` entry point in ``pyproject.toml`` (the plugin group that
+gymnasium < 1.0 loads by itself). Gymnasium >= 1.0 loads no plugins, so in an
+interpreter that has imported nothing of wamlab, name the module in the id, which
+gymnasium imports first::
+
+    gymnasium.make("wamlab.sim.env:wamlab/PushToMark-v0")
+
+(after ``import wamlab.sim.env``, or :func:`load_gymnasium_entry_points`, the bare
+``"wamlab/PushToMark-v0"`` works). ``env_id(task)`` gives the id.
+
+Errors through ``gymnasium.make``: the ids are registered with ``order_enforce=False``,
+because the env enforces the order itself: ``step`` before ``reset`` raises
+:class:`wamlab.errors.SimStateError` (not gymnasium's ``ResetNeeded``). A ``reset``
+option that is unknown, or a ``world_seed`` that is not an integer, raises
+:class:`wamlab.errors.ConfigError`.
 """
 
 from __future__ import annotations
@@ -62,6 +91,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from wamlab import keys
 from wamlab.errors import ConfigError, SimError, SimStateError
 from wamlab.sim.embodiment import EMBODIMENT_HUMAN, EMBODIMENT_ROBOT, Keypoints
 from wamlab.sim.experts import make_expert
@@ -72,9 +102,12 @@ from wamlab.sim.world import World, WorldConfig
 
 __all__ = [
     "EE_DELTA_LIMITS",
+    "OBS_LAYOUTS",
     "MotionTracker",
     "WamEnv",
     "env_id",
+    "lerobot_observation",
+    "load_gymnasium_entry_points",
     "make",
     "register_envs",
 ]
@@ -82,6 +115,10 @@ __all__ = [
 # Bounds of one end-effector delta per control step: |dpos| (m) per axis, |drot| (rad).
 EE_DELTA_LIMITS = (0.05, 0.25)
 RENDER_SIZE = 256  # render() image size (head camera)
+OBS_LAYOUT_WAMLAB = "wamlab"
+OBS_LAYOUT_LEROBOT = "lerobot"
+OBS_LAYOUTS = (OBS_LAYOUT_WAMLAB, OBS_LAYOUT_LEROBOT)
+GYMNASIUM_ENTRY_POINT_GROUP = "gymnasium.envs"
 INSTRUCTION_MAX_LEN = 512
 _CHARSET = frozenset(string.printable)
 # MuJoCo warnings that mean the simulation blew up (it resets MjData on bad qacc).
@@ -157,6 +194,29 @@ def _per_camera_space(frames: dict[str, np.ndarray], low: float, high: float) ->
     return spaces.Dict({cam: _box_like(a, low, high) for cam, a in frames.items()})
 
 
+_LEROBOT_CAMERA_GROUPS = {
+    "images": keys.OBS_IMAGES,
+    "depth": keys.OBS_DEPTH,
+    "segmentation": "observation.segmentation",
+}
+_LEROBOT_VECTORS = {"state": keys.OBS_STATE, "motion": keys.OBS_MOTION, "instruction": keys.TASK}
+
+
+def lerobot_observation(obs: dict[str, Any]) -> dict[str, Any]:
+    """One ``"wamlab"``-layout observation (or observation space's ``spaces``) in the
+    ``"lerobot"`` layout: ``images[cam]`` -> ``observation.images.<cam>``, ``state`` ->
+    ``observation.state``, ``motion`` -> ``observation.motion``, ``instruction`` -> ``task``
+    (depth and segmentation likewise, per camera). The values are not copied."""
+    out: dict[str, Any] = {}
+    for group, prefix in _LEROBOT_CAMERA_GROUPS.items():
+        for cam, value in (obs.get(group) or {}).items():
+            out[f"{prefix}.{cam}"] = value
+    for name, key in _LEROBOT_VECTORS.items():
+        if name in obs:
+            out[key] = obs[name]
+    return out
+
+
 def _robot_action_bounds(world) -> tuple[np.ndarray, np.ndarray]:
     robot = world.embodiment
     mode = world.config.action_mode
@@ -192,6 +252,8 @@ class WamEnv(gym.Env):
         autopilot: step the task's scripted expert instead of the given action (required
             for the human embodiment to move).
         world: an existing ``World`` to wrap (tests, benchmarks); overrides the rest.
+        obs_layout: ``"wamlab"`` (nested: ``images`` / ``state`` / ``motion`` /
+            ``instruction``) or ``"lerobot"`` (flat, LeRobot's keys; module docstring).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -213,7 +275,11 @@ class WamEnv(gym.Env):
         render_size: int = RENDER_SIZE,
         autopilot: bool = False,
         world=None,
+        obs_layout: str = OBS_LAYOUT_WAMLAB,
     ) -> None:
+        if obs_layout not in OBS_LAYOUTS:
+            raise ConfigError(f"obs_layout must be one of {list(OBS_LAYOUTS)}, got {obs_layout!r}")
+        self.obs_layout = obs_layout
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
@@ -277,6 +343,8 @@ class WamEnv(gym.Env):
         obs_spaces["instruction"] = spaces.Text(
             max_length=INSTRUCTION_MAX_LEN, min_length=0, charset=string.printable
         )
+        if obs_layout == OBS_LAYOUT_LEROBOT:
+            obs_spaces = lerobot_observation(obs_spaces)
         self.observation_space = spaces.Dict(obs_spaces)
         if self.is_human:
             self.action_space = spaces.Box(0.0, 0.0, (0,), np.float32)
@@ -308,6 +376,9 @@ class WamEnv(gym.Env):
         if unknown:
             raise ConfigError(f"reset: unknown options {sorted(unknown)}; known: ['world_seed']")
         world_seed = options.get("world_seed")
+        if world_seed is not None and (isinstance(world_seed, bool)
+                                       or not isinstance(world_seed, int | np.integer)):
+            raise ConfigError(f"reset: options['world_seed'] must be an integer, got {world_seed!r}")
         if world_seed is None:
             world_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         self.world.reset(seed=int(world_seed))
@@ -326,6 +397,7 @@ class WamEnv(gym.Env):
         error = self._check_obs(obs)
         if error is not None:
             raise SimStateError(f"reset produced an invalid observation: {error}")
+        obs = self._present(obs)
         self._last_obs = obs
         info = self._info()
         info["world_seed"] = self._world_seed
@@ -350,6 +422,7 @@ class WamEnv(gym.Env):
             info = {"error": error, "success": False, "progress": 0.0}
             # the last finite observation, as fresh arrays (never a NaN observation)
             return _copy_obs(self._last_obs), 0.0, True, False, info
+        obs = self._present(obs)
         self._last_obs = obs
         success = bool(self.world.success())
         reward = 1.0 if success and not self._succeeded else 0.0
@@ -478,6 +551,10 @@ class WamEnv(gym.Env):
         obs["instruction"] = self.world.instruction
         return obs
 
+    def _present(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """A checked observation in the env's ``obs_layout``."""
+        return lerobot_observation(obs) if self.obs_layout == OBS_LAYOUT_LEROBOT else obs
+
     @staticmethod
     def _check_obs(obs: dict[str, Any]) -> str | None:
         for key in ("state", "motion"):
@@ -528,14 +605,36 @@ def env_id(task: str) -> str:
 
 
 def register_envs() -> list[str]:
-    """Register ``wamlab/<Task>-v0`` for every task of the registry (idempotent); returns the ids."""
+    """Register ``wamlab/<Task>-v0`` for every task of the registry (idempotent); returns the ids.
+
+    Also wamlab's ``gymnasium.envs`` entry point. Registered with ``order_enforce=False``:
+    the env raises :class:`~wamlab.errors.SimStateError` on a step before reset itself.
+    """
     ids = []
     for name in task_names():
         eid = env_id(name)
         if eid not in gym.registry:
-            gym.register(id=eid, entry_point="wamlab.sim.env:WamEnv", kwargs={"task": name})
+            gym.register(id=eid, entry_point="wamlab.sim.env:WamEnv", kwargs={"task": name},
+                         order_enforce=False)
         ids.append(eid)
     return ids
+
+
+def load_gymnasium_entry_points(group: str = GYMNASIUM_ENTRY_POINT_GROUP) -> list[str]:
+    """Call every installed ``gymnasium.envs`` entry point (wamlab's and other packages'),
+    as gymnasium < 1.0 did at import; returns the names of those that loaded.
+
+    An entry point that names a module is imported; one that names a function is called.
+    """
+    from importlib.metadata import entry_points
+
+    loaded = []
+    for ep in entry_points(group=group):
+        target = ep.load()
+        if callable(target):
+            target()
+        loaded.append(ep.name)
+    return loaded
 
 
 def make(task: str, **kwargs) -> WamEnv:

@@ -67,7 +67,7 @@ def episode_streams(ds, episode: int) -> dict[str, Any]:
 
     feats = ds.features
     want = [k for k in feats if k.startswith(keys.OBS_IMAGES + ".") or k.startswith(keys.OBS_DEPTH + ".")]
-    want += [k for k in (keys.OBS_MOTION, keys.ACTION, keys.ACTION_AVAILABLE, keys.SUBTASK_INDEX,
+    want += [k for k in (keys.OBS_MOTION, keys.OBS_STATE, keys.ACTION, keys.ACTION_AVAILABLE, keys.SUBTASK_INDEX,
                          keys.SUBTASK, keys.OBS_TRACKS, keys.OBS_TRACKS_VISIBLE) if k in feats]
     ep = ds.episode(episode, want)
     out: dict[str, Any] = {}
@@ -104,7 +104,13 @@ def log_dataset_episode(rec, ds, episode: int, prefix: str = "") -> int:
 
     from wamlab.viz import rerun_log
 
-    n = rerun_log.log_episode(rec, episode_streams(ds, episode), fps=float(ds.fps), prefix=prefix)
+    names = {}
+    for k in (keys.ACTION, keys.OBS_STATE):
+        spec_names = getattr(ds.features.get(k), "names", None) if k in ds.features else None
+        if isinstance(spec_names, list | tuple) and all(isinstance(x, str) for x in spec_names):
+            names[k] = list(spec_names)
+    n = rerun_log.log_episode(rec, episode_streams(ds, episode), fps=float(ds.fps), prefix=prefix,
+                              names=names)
     pose_k, k_k = keys.camera_pose_key("head"), keys.intrinsics_key("head")
     if pose_k in ds.features and k_k in ds.features:
         cam = ds.episode(episode, [pose_k, k_k, keys.image_key("head")])

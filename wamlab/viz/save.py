@@ -1,8 +1,10 @@
 """Saving what a notebook shows: figures as PNG (+ HTML for plotly) and numbers as JSON/CSV.
 
-Notebooks receive ``FIGURE_DIR`` from ``wamlab figures`` and pass it here; run
-interactively, they default to ``figures/<notebook>/`` as well. Every file is written
-atomically, so an interrupted regeneration never leaves half a figure.
+Notebooks receive ``FIGURE_DIR`` from ``wamlab figures`` and pass it here. Run any other
+way (JupyterLab, nbconvert, papermill without ``FIGURE_DIR``) they fall back to
+:func:`default_figure_dir`: a git-ignored scratch folder ``runs/notebooks/<notebook>/``
+(``figures/_quick/<notebook>/`` for a ``QUICK`` run), never the committed ``figures/``.
+Every file is written atomically, so an interrupted regeneration never leaves half a figure.
 """
 
 from __future__ import annotations
@@ -154,8 +156,40 @@ def save_numbers(
     return path
 
 
-def default_figure_dir(notebook_stem: str) -> Path:
-    """``figures/<stem>`` relative to the repository root (notebooks run from notebooks/)."""
-    here = Path.cwd()
-    root = here.parent if here.name == "notebooks" else here
-    return root / "figures" / _check_name(notebook_stem)
+SCRATCH_DIR = Path("runs") / "notebooks"  # notebooks run outside `wamlab figures`
+QUICK_DIR = Path("figures") / "_quick"  # QUICK runs (git-ignored, like `wamlab figures --quick`)
+
+
+def repository_root(start: str | os.PathLike | None = None) -> Path:
+    """The wamlab checkout: the first of ``start`` (default: the working directory) and its
+    parents that holds ``pyproject.toml`` and ``notebooks/``; else the checkout this package
+    was installed from (editable install); else ``start`` itself."""
+    here = Path.cwd() if start is None else Path(start)
+    here = here.resolve()
+    for folder in (here, *here.parents):
+        if (folder / "pyproject.toml").is_file() and (folder / "notebooks").is_dir():
+            return folder
+    source = Path(__file__).resolve().parents[2]
+    if (source / "pyproject.toml").is_file() and (source / "notebooks").is_dir():
+        return source
+    return here
+
+
+def default_figure_dir(notebook_stem: str, quick: bool | None = None, *,
+                       root: str | os.PathLike | None = None) -> Path:
+    """Where a notebook run outside ``wamlab figures`` (no ``FIGURE_DIR``) saves its files.
+
+    ``runs/notebooks/<stem>/`` under the repository root (:func:`repository_root`), a
+    git-ignored scratch folder, so JupyterLab, nbconvert or papermill runs never overwrite
+    the committed ``figures/``; ``figures/_quick/<stem>/`` when ``quick`` (also git-ignored,
+    where ``wamlab figures --quick`` writes). ``quick=None`` reads the notebook's ``QUICK``
+    parameter: the global ``QUICK`` of the calling namespace (the notebook's, where the
+    parameters cell and papermill's ``-p QUICK 1`` set it), False if it has none.
+    """
+    _check_name(notebook_stem)
+    if quick is None:
+        import sys
+
+        quick = bool(sys._getframe(1).f_globals.get("QUICK", False))
+    base = repository_root(root)
+    return base / (QUICK_DIR if quick else SCRATCH_DIR) / notebook_stem
