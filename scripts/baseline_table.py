@@ -79,7 +79,8 @@ def collect_data(task: str, episodes: int, root: Path, workers: int) -> dict[str
 
 
 def train_policy(name: str, data: Path, run: Path, steps: int, overrides: list[str]) -> dict[str, Any]:
-    from wamlab.train import latest_checkpoint, train_cli
+    from wamlab.cli import train_cli
+    from wamlab.train import latest_checkpoint
 
     wall_file = run / "train_wall.json"
     wall = _read_json(wall_file) or {"calls": []}

@@ -182,7 +182,7 @@ def train_cmd(out: Path, steps: int, save_every: int) -> list[str]:
 def inspect_train(out: Path) -> list[str]:
     import torch
 
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     problems = []
     ckdir = out / "checkpoints"
@@ -211,7 +211,7 @@ def inspect_train(out: Path) -> list[str]:
 def compare_train(ref: Path, got: Path) -> dict[str, Any]:
     import torch
 
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     names = lambda r: sorted(p.name for p in (r / "checkpoints").glob("step_*"))  # noqa: E731
     out: dict[str, Any] = {"checkpoints_ref": names(ref), "checkpoints_resumed": names(got)}

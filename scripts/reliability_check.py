@@ -172,7 +172,7 @@ def check_concurrent_collect(out: Path, small: bool, log=print) -> dict[str, Any
 def check_concurrent_train(out: Path, small: bool, log=print) -> dict[str, Any]:
     import torch
 
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     shutil.rmtree(out, ignore_errors=True)
     steps = "6" if small else "20"

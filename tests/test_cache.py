@@ -26,10 +26,14 @@ def test_key_depends_on_config_and_code_not_order():
 def test_code_version_changes_with_source(tmp_path, monkeypatch):
     pkg = tmp_path / "src" / "fakepkg_cache"
     pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text("X = 1\n")
+    (pkg / "__init__.py").write_text("def load():\n    from fakepkg_cache import mod\n")
+    (pkg / "mod.py").write_text("Y = 2\n")
+    (pkg / "unused.py").write_text("Z = 3\n")
     monkeypatch.syspath_prepend(str(tmp_path / "src"))
     v1 = cache.code_version(["fakepkg_cache"])
-    (pkg / "mod.py").write_text("Y = 2\n")
+    (pkg / "unused.py").write_text("Z = 4\n")
+    assert cache.code_version(["fakepkg_cache"]) == v1
+    (pkg / "mod.py").write_text("Y = 3\n")
     assert cache.code_version(["fakepkg_cache"]) != v1
 
 
@@ -148,13 +152,17 @@ def test_keys_survive_moving_the_cache_root(tmp_path, monkeypatch):
 
 
 def test_every_study_keys_its_checkpoints_and_rollouts_by_the_shared_code():
-    from wamlab import cache
-    from wamlab.models.flomo import pipeline
-    from wamlab.studies import being, gating, probes, sensitivity
-
-    for name, code in {"flomo": pipeline.CODE, "being": being.CODE, "rise": gating.TRAIN_CODE,
-                       "mimo": sensitivity.TRAIN_CODE, "last": probes.POLICY_CODE}.items():
-        assert set(cache.POLICY_CODE) <= set(code), f"{name} checkpoints ignore edits to shared code"
-    for name, code in {"flomo": pipeline.EVAL_CODE, "being": being.EVAL_CODE, "rise": gating.ROLLOUT_CODE,
-                       "mimo": sensitivity.CELL_CODE}.items():
-        assert set(cache.EVAL_CODE) <= set(code), f"{name} rollouts ignore edits to the sim or harness"
+    shared = {"wamlab.train", "wamlab.checkpoint", "wamlab.policy", "wamlab.nn.flow", "wamlab.data.windows"}
+    harness = {"wamlab.sim.world", "wamlab.sim.tasks", "wamlab.sim.env"}
+    builds = {  # the roots each study's checkpoints / closed-loop cells are keyed by
+        "flomo": ["wamlab.models.flomo.pipeline", "wamlab.studies.flomo_ood"],
+        "being": ["wamlab.studies.being", cache.policy_module("being"), cache.policy_module("flow_dit")],
+        "rise": ["wamlab.studies.gating.training", "wamlab.studies.gating.rollouts",
+                 cache.policy_module("rise")],
+        "mimo": ["wamlab.studies.sensitivity", cache.policy_module("mimo")],
+        "last": ["wamlab.studies.probes", cache.policy_module("last")],
+    }
+    for name, roots in builds.items():
+        closure = set(cache.code_modules(roots))
+        assert shared <= closure, f"{name} checkpoints ignore edits to shared code: {shared - closure}"
+        assert harness <= closure, f"{name} rollouts ignore edits to the sim or harness: {harness - closure}"

@@ -154,12 +154,12 @@ def test_scripted_expert_solves_a_short_task(expert_result, tmp_path):
     assert lat["calls"] == sum(e.steps for e in res.episodes)
     assert 0 < lat["min"] <= lat["avg"] <= lat["max"] < math.inf
     assert res.num_parameters is None and res.policy == "expert"
-    from wamlab.data.collect import CollectConfig, rollout, start_attempt
+    from wamlab.data.collect import CollectConfig, expert_rollout, start_attempt
 
     cfg = CollectConfig(task=SHORT_TASK, episodes=3)
     for e in res.episodes:  # the expert row is the data collection's expert, seed for seed
         world, expert = start_attempt(cfg, e.index, render=False)
-        ref = rollout(world, expert, cfg.step_limit())
+        ref = expert_rollout(world, expert, cfg.step_limit())
         world.close()
         assert (e.success, e.steps, e.subtask_done_steps) == (ref.success, ref.steps, ref.subtask_done_steps)
     path = res.save(tmp_path / "expert.json")
@@ -226,7 +226,7 @@ def test_random_bc_policy_runs_closed_loop():
 
 
 def _save(dirpath, name="bc", normalization="ok"):
-    from wamlab.io import save_checkpoint
+    from wamlab.checkpoint import save_checkpoint
 
     policy = _tiny_bc()
     cfg = {"policy": {"name": name, "config": policy.config.to_dict()}, "train": {}}

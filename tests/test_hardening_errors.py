@@ -15,8 +15,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from wamlab import cli, errors
+from wamlab.checkpoint import load_checkpoint
 from wamlab.data import errors as data_errors
-from wamlab.io import CheckpointNotFoundError, CorruptFileError, load_checkpoint, load_json
+from wamlab.io import CheckpointNotFoundError, CorruptFileError, load_json
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data_samples" / "PutInBowl-robot"

@@ -1,4 +1,4 @@
-"""Tests for wamlab.io: atomic writes, JSON, checkpoints."""
+"""Tests for wamlab.io (atomic writes, JSON) and the checkpoint file format of wamlab.checkpoint."""
 
 from __future__ import annotations
 
@@ -10,13 +10,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from wamlab.checkpoint import load_checkpoint, save_checkpoint
 from wamlab.io import (
     CheckpointNotFoundError,
     CorruptFileError,
     atomic_write,
-    load_checkpoint,
     load_json,
-    save_checkpoint,
     save_json,
 )
 

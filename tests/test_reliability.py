@@ -326,7 +326,7 @@ def _tiny_data(n: int = 8):
 
 
 def test_checkpoint_weights_file_is_byte_reproducible_and_keeps_no_paths(tmp_path):
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
     from wamlab.train import TrainConfig, train
 
     digests = []
@@ -344,7 +344,7 @@ def test_checkpoint_weights_file_is_byte_reproducible_and_keeps_no_paths(tmp_pat
 
 
 def test_single_file_checkpoint_metadata_sorted(tmp_path):
-    from wamlab.io import load_checkpoint, save_checkpoint
+    from wamlab.checkpoint import load_checkpoint, save_checkpoint
 
     blobs = set()
     for i in range(4):
@@ -358,7 +358,7 @@ def test_checkpoints_with_header_metadata_still_load(tmp_path):
     """A checkpoint folder in the earlier layout (config and extra also in the header)."""
     from safetensors.torch import save
 
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     ck = tmp_path / "old"
     ck.mkdir()

@@ -146,7 +146,9 @@ def replay(dataset, tmp_path_factory) -> Callable[[str], Replay]:
     """``replay(name)``: train ``name`` for one step through ``train_cli`` and replay the
     episode through the evaluation path (memoised per policy)."""
     import wamlab.train as wt
-    from wamlab.evaluate import _PolicyActor, _run_episode, _RunConfig, _task_axes, load_for_eval
+    from wamlab import cli
+    from wamlab.actors import PolicyActor as _PolicyActor
+    from wamlab.evaluate import _run_episode, _RunConfig, _task_axes, load_for_eval
 
     class ReplayActor(_PolicyActor):
         """The evaluation actor, with the task's expert driving the env (autopilot)."""
@@ -168,7 +170,7 @@ def replay(dataset, tmp_path_factory) -> Callable[[str], Replay]:
 
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(wt, "train", train)
-            wt.train_cli(name, dataset, steps=1, out_dir=out, overrides=["batch_size=1", "progress=false"])
+            cli.train_cli(name, dataset, steps=1, out_dir=out, overrides=["batch_size=1", "progress=false"])
         assert seen["collate_fn"] is not None, "train_cli gave train() no collate function"
 
         policy, normalizer, _ = load_for_eval(out, device="cpu")

@@ -12,7 +12,8 @@ from safetensors.torch import load_file
 from torch import nn
 
 from wamlab import cli, keys, train_bench
-from wamlab.io import load_checkpoint
+from wamlab.checkpoint import load_checkpoint
+from wamlab.cli import parse_overrides
 from wamlab.policy import Policy, PolicyConfig, make_policy, register_policy
 from wamlab.train import (
     EMA,
@@ -21,7 +22,6 @@ from wamlab.train import (
     latest_checkpoint,
     load_policy,
     lr_factor,
-    parse_overrides,
     train,
 )
 
@@ -273,7 +273,8 @@ def _reference_val_loss(policy, val, batch_size, max_batches, seed):
 
     import numpy as np
 
-    from wamlab.train import _VAL_SEED_TAG, mix_seed
+    from wamlab.train import mix_seed
+    from wamlab.validation import VAL_SEED_TAG as _VAL_SEED_TAG
 
     s = mix_seed(seed, _VAL_SEED_TAG)
     random.seed(s)

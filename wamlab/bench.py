@@ -9,6 +9,7 @@ confused. Suites from later modules register themselves on import (see ``_SUITE_
 from __future__ import annotations
 
 import importlib
+import inspect
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -99,8 +100,11 @@ def bench_nn(quick: bool) -> dict[str, Any]:
     return out
 
 
-def run(name: str, *, out_dir: str | Path = "figures/bench", quick: bool = False) -> int:
-    """Run one suite (or ``"all"``), print the measurements and save ``<out_dir>/<suite>.json``."""
+def run(name: str, *, out_dir: str | Path = "figures/bench", quick: bool = False, progress: bool = True) -> int:
+    """Run one suite (or ``"all"``), print the measurements and save ``<out_dir>/<suite>.json``.
+
+    ``progress`` goes to the suites that take it (a ``progress`` parameter); with
+    ``progress=False`` a suite that does not take it is named, as its bars stay on."""
     from wamlab.info import environment_report
 
     names = sorted(_SUITE_MODULES) if name == "all" else [name]
@@ -116,7 +120,10 @@ def run(name: str, *, out_dir: str | Path = "figures/bench", quick: bool = False
             print(f"bench {n}: module {_SUITE_MODULES[n]} defines no suite {n!r}")
             continue
         t0 = time.perf_counter()
-        result = SUITES[n](quick)
+        takes_progress = "progress" in inspect.signature(SUITES[n]).parameters
+        if not progress and not takes_progress:
+            print(f"bench {n}: this suite's progress bars cannot be turned off")
+        result = SUITES[n](quick, progress=progress) if takes_progress else SUITES[n](quick)
         record = {"suite": n, "quick": quick, "wall_s": time.perf_counter() - t0,
                   "environment": environment_report(), "results": result}
         print(f"== bench {n} ({record['wall_s']:.1f} s)")

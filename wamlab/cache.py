@@ -3,10 +3,13 @@
 One home for "build it once, reuse it on the next ``make figures``":
 
 * :func:`artifact_key` -- the first 16 hex digits of SHA-256 over ``kind``, the
-  canonical JSON of ``config`` and the *code version*: a hash of the source files of
-  the modules named in ``code`` (plus ``wamlab.__version__``). Editing one of those
-  modules, or changing the config, gives a new key; editing an unrelated module does not.
-* :func:`cached` -- ``cached(kind, config, build, code=[...]) -> Path``. If
+  canonical JSON of ``config`` and the *code version*: a hash of ``wamlab.__version__``
+  and the source files of every module the *roots* named in ``code`` depend on. A build
+  names as roots the module that defines it (and any module it reaches only by name,
+  e.g. a policy through the registry: :func:`policy_module`); :mod:`wamlab.codekey`
+  follows their imports -- in function bodies too -- to the full set. Editing any module
+  of that set, or changing the config, gives a new key; editing an unrelated module does not.
+* :func:`cached` -- ``cached(kind, config, build, code=[__name__]) -> Path``. If
   ``<cache>/artifacts/<kind>/<key>/`` holds a finished artifact (``_artifact.json``
   written last) it is returned (a *hit*). Otherwise ``build(work_dir)`` is called with
   the persistent folder ``<key>.partial/`` -- a builder that checkpoints into it (e.g.
@@ -34,7 +37,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import importlib
 import json
 import os
 import shutil
@@ -113,29 +115,35 @@ def config_json(config: Any) -> str:
     return json.dumps(_canonical(config, root), sort_keys=True, separators=(",", ":"))
 
 
-def _module_files(mod: ModuleType) -> list[Path]:
-    f = getattr(mod, "__file__", None)
-    if f is None:
-        raise ValueError(f"cache code: module {mod.__name__} has no source file")
-    p = Path(f)
-    if p.name == "__init__.py":  # a package: every .py below it
-        return sorted(q for q in p.parent.rglob("*.py") if "__pycache__" not in q.parts)
-    return [p]
-
-
 def code_version(code: Iterable[str | ModuleType] = ()) -> str:
-    """SHA-256 (16 hex) of the source of the named modules/packages and wamlab's version."""
+    """SHA-256 (16 hex) of wamlab's version and the source of every module the *root*
+    modules ``code`` depend on (:func:`wamlab.codekey.module_closure`: the roots, their parent
+    packages and everything they import, inside functions too). ``code=()`` hashes the
+    version only."""
     import wamlab
+    from wamlab.codekey import code_digest
 
     h = hashlib.sha256(f"wamlab {wamlab.__version__}".encode())
-    mods = [importlib.import_module(m) if isinstance(m, str) else m for m in code]
-    for mod in sorted(mods, key=lambda m: m.__name__):
-        root = Path(mod.__file__).parent if Path(mod.__file__).name == "__init__.py" else None
-        for path in _module_files(mod):
-            rel = path.relative_to(root).as_posix() if root else path.name
-            h.update(f"\0{mod.__name__}:{rel}\0".encode())
-            h.update(path.read_bytes())
+    roots = [m if isinstance(m, str) else m.__name__ for m in code]
+    if roots:
+        h.update(b"\0" + code_digest(roots).encode())
     return h.hexdigest()[:16]
+
+
+def code_modules(code: Iterable[str | ModuleType] = ()) -> list[str]:
+    """The modules whose source :func:`code_version` hashes for the roots ``code``."""
+    from wamlab.codekey import module_closure
+
+    roots = [m if isinstance(m, str) else m.__name__ for m in code]
+    return module_closure(roots) if roots else []
+
+
+def policy_module(name: str) -> str:
+    """The module that defines the policy registered as ``name``: a root for a build that
+    reaches its model only by name (through the policy registry or a checkpoint)."""
+    from wamlab.policy import policy_class
+
+    return policy_class(name).__module__
 
 
 def artifact_key(kind: str, config: Any, code: Iterable[str | ModuleType] = ()) -> str:
@@ -313,6 +321,7 @@ def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, fin
     meta = {"kind": kind, "key": final.name, "config": json.loads(config_json(config)),
             "code_version": code_version(code), "code": sorted(
                 m if isinstance(m, str) else m.__name__ for m in code),
+            "code_modules": code_modules(code),
             "build_s": dt, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     try:
         json.dumps(result)
@@ -360,34 +369,17 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
     return load_json(path / "result.json")
 
 
-POLICY_CODE = ("wamlab.keys", "wamlab.io", "wamlab.nn", "wamlab.policy", "wamlab.models.common",
-               "wamlab.models.dit", "wamlab.train", "wamlab.prepare", "wamlab.encoders", "wamlab.data")
-"""Modules every trained policy depends on besides its own model package: batch keys,
-checkpoint I/O, the shared blocks, the policy API and the models' shared layer, training
-loop and prepare step, the frozen image and text encoders, and data windows / normalisation. A study keys its checkpoints by these plus
-its model's modules, so an edit to any of them retrains what it can change."""
-
-EVAL_CODE = POLICY_CODE + ("wamlab.evaluate", "wamlab.sim")
-"""What a closed-loop evaluation depends on besides the policy: the harness and the simulator."""
-
-DATA_CODE = (
-    "wamlab.keys",
-    "wamlab.sim.assets", "wamlab.sim.camera", "wamlab.sim.embodiment", "wamlab.sim.env",
-    "wamlab.sim.experts", "wamlab.sim.human", "wamlab.sim.ik", "wamlab.sim.motion",
-    "wamlab.sim.render", "wamlab.sim.robot", "wamlab.sim.scene", "wamlab.sim.sceneflow",
-    "wamlab.sim.tasks", "wamlab.sim.transforms", "wamlab.sim.wbc", "wamlab.sim.world",
-    "wamlab.data.collect", "wamlab.data.features", "wamlab.data.stats", "wamlab.data.writer",
-)
-"""The modules whose source keys a collected dataset: what produces the recorded frames
-(physics, tasks, experts, rendering, motion, scene flow) and writes them. Viewers, benches,
-the reader, windows and normalisation do not change a dataset's bytes and are left out."""
+DATASET_CODE = ("wamlab.data.collect",)
+"""The root of a collected dataset's key: the collector, and through its imports the
+simulator, tasks, experts, rendering and writers that produce the recorded frames."""
 
 
 def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
                    fresh: bool | None = None) -> Path:
     """A collected dataset for ``cfg`` (a :class:`wamlab.data.collect.CollectConfig`).
 
-    Keyed by all of ``cfg`` (episodes included) and the source of :data:`DATA_CODE`; built with ``wamlab.data.collect.collect`` into the artifact folder
+    Keyed by all of ``cfg`` (episodes included) and the source :data:`DATASET_CODE` depends on;
+    built with ``wamlab.data.collect.collect`` into the artifact folder
     (``<artifact>/data``), which resumes an interrupted collection.
     """
     from wamlab.data.collect import collect
@@ -397,10 +389,11 @@ def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
         return {"episodes": int(getattr(res, "episodes", cfg.episodes))}
 
     return cached(f"datasets/{cfg.task}-{cfg.embodiment}", cfg, build,
-                  code=DATA_CODE, fresh=fresh) / "data"
+                  code=DATASET_CODE, fresh=fresh) / "data"
 
 
-__all__ = ["cache_root", "fresh_mode", "fresh_since", "is_stale", "config_json", "code_version", "artifact_key",
+__all__ = ["cache_root", "fresh_mode", "fresh_since", "is_stale", "config_json", "code_version", "code_modules",
+           "policy_module", "artifact_key",
            "artifact_path", "is_cached", "cached", "manifest", "cached_json", "cached_dataset",
-           "STATS", "CacheStats", "report", "collected_stats", "EVENTS_ENV", "DATA_CODE", "POLICY_CODE",
-           "EVAL_CODE", "CACHE_PLACEHOLDER", "MANIFEST"]
+           "STATS", "CacheStats", "report", "collected_stats", "EVENTS_ENV", "DATASET_CODE",
+           "CACHE_PLACEHOLDER", "MANIFEST"]

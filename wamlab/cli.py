@@ -9,8 +9,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from wamlab.errors import ConfigError, DatasetError
+from wamlab.seeds import COLLECT_SEED, HELD_OUT_SEED
+
+if TYPE_CHECKING:
+    from wamlab.policy import Policy
+    from wamlab.train import TrainConfig, TrainResult
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -52,6 +62,167 @@ def _restore_signal_handlers(old: dict[int, object]) -> None:
             signal.signal(sig, handler)
 
 
+# ----------------------------------------------------------------------------------
+# names: "did you mean" suggestions, ``wamlab list``
+
+
+def nearest_names(word: str, choices: Sequence[str], n: int = 3) -> list[str]:
+    """Up to ``n`` of ``choices`` closest to ``word`` (:func:`difflib.get_close_matches`,
+    case-insensitive; an empty list when none is reasonably close)."""
+    import difflib
+
+    by_lower: dict[str, str] = {}
+    for choice in choices:
+        by_lower.setdefault(choice.lower(), choice)
+    return [by_lower[c] for c in difflib.get_close_matches(word.lower(), list(by_lower), n=n, cutoff=0.6)]
+
+
+def summarise_choices(word: str, choices: Sequence[str], what: str, listing: str | None = None) -> str:
+    """One short clause for an unknown ``word``: the nearest of ``choices`` and how many there are,
+    e.g. ``did you mean 'lr'? (one of 31 train fields; `wamlab list ...` lists them)``."""
+    close = nearest_names(word, choices)
+    where = f"; {listing} lists them" if listing else ""
+    if close:
+        return f"did you mean {' or '.join(repr(c) for c in close)}? (one of {len(choices)} {what}{where})"
+    if len(choices) <= 4:
+        return f"{what}: {', '.join(choices) or 'none'}"
+    return f"none of the {len(choices)} {what} is close ({', '.join(choices[:3])}, ...{where})"
+
+
+def check_task_name(name: str) -> None:
+    """A ConfigError with the nearest task names when ``name`` is not a registered task."""
+    from wamlab.sim.tasks import TASKS, task_names
+
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; "
+                          + summarise_choices(name, task_names(), "tasks", "`wamlab list tasks`"))
+
+
+def check_policy_name(name: str) -> None:
+    """A ConfigError with the nearest policy names when ``name`` is not a known policy."""
+    from wamlab.policy import policy_class, policy_names
+
+    try:
+        policy_class(name)
+    except ConfigError:
+        raise ConfigError(f"unknown policy {name!r}; "
+                          + summarise_choices(name, policy_names(), "policies", "`wamlab list policies`")
+                          ) from None
+
+
+def _doc_summary(module_doc: str | None, name: str, limit: int = 96) -> str:
+    """The first sentence of a model module's docstring, without its registration note."""
+    import re
+
+    paragraph = (module_doc or "").strip().split("\n\n")[0]
+    text = " ".join(paragraph.split())
+    text = re.sub(r',?\s*\(?registered(?: as)?\s*(?:``)?"?' + re.escape(name) + r'"?(?:``)?\)?', "", text)
+    sentence = re.split(r"\.\s+(?=[A-Z])", text, maxsplit=1)[0].rstrip(".").replace("``", "")
+    return sentence if len(sentence) <= limit else sentence[: limit - 3].rstrip() + "..."
+
+
+def _list_tasks() -> None:
+    from wamlab.sim.tasks import get_task, task_names
+
+    names = task_names()
+    width = max(len(n) for n in names)
+    print(f"{'task':<{width}}  subtasks  max steps  description")
+    for name in names:
+        spec = get_task(name)
+        what = spec.description if spec.segment_of is None else f"[segment of {spec.segment_of}] {spec.description}"
+        print(f"{name:<{width}}  {len(spec.subtasks):>8}  {spec.max_steps:>9}  {what}")
+    print(f"{len(names)} tasks; every task runs with --embodiment robot (default) or human "
+          "(video + motion, scripted expert only)")
+
+
+def _list_policies() -> None:
+    from wamlab.policy import policy_class, policy_names
+
+    names = policy_names()
+    width = max(len(n) for n in names)
+    print(f"{'policy':<{width}}  presets           description")
+    for name in names:
+        cls = policy_class(name)
+        presets = ", ".join(cls.config_class.PRESETS) or "-"
+        print(f"{name:<{width}}  {presets:<16}  {_doc_summary(sys.modules[cls.__module__].__doc__, name)}")
+    print(f"{len(names)} policies; train one with `wamlab train NAME --data DIR --preset P`")
+
+
+def _list_presets(policies: Sequence[str]) -> None:
+    import dataclasses
+
+    from wamlab.policy import policy_class, policy_names
+
+    for name in policies:
+        check_policy_name(name)
+    names = list(policies) or policy_names()
+    for name in names:
+        cc = policy_class(name).config_class
+        print(f"{name} ({cc.__name__}):")
+        for preset, values in cc.PRESETS.items():
+            shown = ", ".join(f"{k}={v!r}" for k, v in values.items())
+            if not policies and len(shown) > 100:
+                shown = shown[:97].rstrip() + "..."
+            print(f"  {preset:<6} {shown or '(the config defaults)'}")
+        if not cc.PRESETS:
+            print(f"  (no presets: the defaults of its {len(dataclasses.fields(cc))} fields)")
+    if not policies:
+        print("`wamlab list presets POLICY` shows every value of that policy's presets")
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    if args.what != "presets" and args.names:
+        raise ConfigError(f"list {args.what}: takes no names (only `list presets POLICY...` does)")
+    if args.what == "tasks":
+        _list_tasks()
+    elif args.what == "policies":
+        _list_policies()
+    else:
+        _list_presets(args.names)
+    return 0
+
+
+def _cmd_encoders_build(args: argparse.Namespace) -> int:
+    import time
+
+    from wamlab.encoders import registry
+
+    names = list(registry.ENCODERS)
+    todo = names if args.name == "all" else [args.name]
+    if args.name != "all" and args.name not in registry.ENCODERS:
+        raise ConfigError(f"unknown encoder {args.name!r}; "
+                          + summarise_choices(args.name, names + ["all"], "encoders"))
+    presets = list(registry.CORPUS_PRESETS)
+    if args.preset not in presets:
+        raise ConfigError(f"--preset {args.preset!r}: not an encoder preset; "
+                          + summarise_choices(args.preset, presets, "presets"))
+    from wamlab.cache import is_stale
+
+    for name in todo:
+        preset = _as_wamlab_error(registry.effective_preset, args.preset)
+        model_file = registry.checkpoint_path(name, preset) / "model.safetensors"
+        cached = model_file.is_file() and not is_stale(model_file)
+        t0 = time.perf_counter()
+        path = _as_wamlab_error(registry.build_encoder, name, args.preset, progress=not args.no_progress)
+        if path is None:
+            print(f"wamlab encoders build: {name}: user weights replace the stand-in "
+                  f"(${registry.ENV_WEIGHTS[name]}); nothing to build")
+            continue
+        how = "already built" if cached else f"built in {time.perf_counter() - t0:.1f} s"
+        print(f"wamlab encoders build: {name} (preset {preset}) -> {path} ({how})")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from wamlab.export import LEROBOT_CONFIG, LEROBOT_WEIGHTS, export_lerobot
+
+    res = export_lerobot(args.run, args.out, use_ema=not args.no_ema)
+    print(f"wamlab export: {res.policy} weights of {res.checkpoint}{' (EMA)' if res.ema else ''} -> "
+          f"{res.out}/ ({LEROBOT_CONFIG}, {LEROBOT_WEIGHTS}: {res.tensors} tensors; weights only, not "
+          "loadable by LeRobot's policy classes)")
+    return 0
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     from wamlab import info
 
@@ -86,6 +257,7 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         figures_dir=args.out,
         timeout_s=args.timeout,
         fresh=args.fresh,
+        progress=not args.no_progress,
     )
 
 
@@ -93,8 +265,6 @@ def _cmd_compare_figures(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from wamlab import figures
-    from wamlab.errors import ConfigError
-
     for d in (args.a, args.b):
         if not Path(d).is_dir():
             raise ConfigError(f"compare-figures: {d} is not a folder")
@@ -112,13 +282,11 @@ def _cmd_compare_figures(args: argparse.Namespace) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from wamlab import bench
 
-    return bench.run(args.suite, out_dir=args.out, quick=args.quick)
+    return bench.run(args.suite, out_dir=args.out, quick=args.quick, progress=not args.no_progress)
 
 
 def _at_least(args: argparse.Namespace, minimum: int, *names: str) -> None:
     """A ConfigError naming the first of ``names`` (argparse dests) set below ``minimum``."""
-    from wamlab.errors import ConfigError
-
     for name in names:
         value = getattr(args, name, None)
         if value is not None and value < minimum:
@@ -128,6 +296,7 @@ def _at_least(args: argparse.Namespace, minimum: int, *names: str) -> None:
 def _cmd_view(args: argparse.Namespace) -> int:
     from wamlab.sim import view
 
+    check_task_name(args.task)
     _at_least(args, 1, "max_steps", "episodes")
     _at_least(args, 0, "seed")
 
@@ -165,19 +334,216 @@ def _output_lock(out, what: str):
     return OutputLock(out, what=what)
 
 
+# ----------------------------------------------------------------------------------
+# ``wamlab train``: the imports of wamlab's training stack are inside the functions, so
+# that ``wamlab --help`` and the other subcommands start without torch
+
+
+def _parse_value(text: str) -> Any:
+    import json
+
+    if text.lower() in ("none", "null"):
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def _coerce(value: Any, current: Any, field: str) -> Any:
+    """Turn a --set value into the type of the field it replaces (tuples from lists / "a,b")."""
+    if isinstance(current, tuple):
+        if isinstance(value, str):
+            return tuple(v for v in value.split(",") if v)
+        if isinstance(value, list):
+            return tuple(value)
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(current, bool) and isinstance(value, str):
+        raise ConfigError(f"--set {field}: expected true/false, got {value!r}")
+    return value
+
+
+def parse_overrides(items: Sequence[str], policy_fields: Mapping[str, Any], train_fields: Mapping[str, Any],
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``["lr=3e-4", "policy.hidden_dim=512", "train.seed=1"]`` -> (policy changes, train changes).
+
+    A bare key goes to the policy config if it has that field, else to the train config
+    (``device`` goes to both); values are JSON (``none`` = None) or plain strings.
+    """
+    pol: dict[str, Any] = {}
+    trn: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        value = _parse_value(text.strip())
+        scope, _, name = key.rpartition(".")
+        if scope not in ("", "policy", "train"):
+            raise ConfigError(f"--set {key}: prefix must be 'policy.' or 'train.'")
+        targets = []
+        if scope in ("", "policy") and name in policy_fields:
+            targets.append((pol, policy_fields))
+        if (scope == "train" or (scope == "" and (not targets or name == "device"))) and name in train_fields:
+            targets.append((trn, train_fields))
+        if not targets:
+            scoped = {"policy": (policy_fields, "policy fields"), "train": (train_fields, "train fields")}
+            fields, what = scoped.get(scope, ({**policy_fields, **train_fields}, "policy and train fields"))
+            raise ConfigError(f"--set {key}: no such field; " + summarise_choices(name, sorted(fields), what))
+        for out, fields in targets:
+            out[name] = _coerce(value, fields[name], key)
+    return pol, trn
+
+
+class _DatasetNotFound(DatasetError, FileNotFoundError):
+    """The ``--data`` folder does not exist (raised before ``wamlab.data`` is imported)."""
+
+
+def _data_module() -> Any:
+    try:
+        from wamlab.data import normalize, reader, windows
+
+        windows.WindowDataset  # noqa: B018 - fail here if it is not there yet
+    except (ImportError, AttributeError) as exc:
+        raise RuntimeError(
+            f"the dataset module is not available: cannot import wamlab.data.windows.WindowDataset ({exc}); "
+            "`wamlab train` reads datasets through it"
+        ) from None
+    return reader, windows, normalize
+
+
+def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps: int | None = None,
+              out_dir: str | os.PathLike | None = None, overrides: Sequence[str] = (), progress: bool = True,
+              tensorboard: bool = False) -> TrainResult:
+    """What ``wamlab train MODEL --data DIR`` does, for every policy.
+
+    1. The ``--set`` overrides are split into policy and train fields
+       (:func:`parse_overrides`); the train config is ``wamlab.train.TrainConfig`` with the train fields,
+       ``steps`` and ``out_dir`` (default ``runs/<model>-<preset>``; an existing run there
+       is resumed).
+    2. The dataset's episodes are split into training and held-out episodes
+       (``wamlab.prepare.split_episodes``: ``val_fraction`` of them, at least one when
+       ``val_fraction > 0`` and there are two or more, drawn from ``seed``).
+    3. The policy's prepare hook (``wamlab.prepare.prepare_data``: its ``prepare_data``
+       classmethod, else ``wamlab.prepare.default_prepare``) builds the config (the preset,
+       the fields the model takes from the data and from its cached artifacts, then the
+       overrides), the policy (initial weights drawn from the run's seed, so that two runs
+       of the same command, or a run killed before its first checkpoint and restarted, are
+       the same run), the training and held-out datasets, the normalizer (saved with every
+       checkpoint) and the collate function; what it derives from the data (frozen-encoder
+       features, latent targets, statistics) is cached by ``wamlab.cache`` and reused by the
+       next run.
+    4. :func:`wamlab.train.train` runs on the training dataset with the held-out one as
+       ``val_dataset``.
+
+    ``progress=False`` (``--no-progress``) turns off every progress bar of the run (the
+    prepare hook's builds and the training loop); ``tensorboard=True`` (``--tensorboard``)
+    also writes the curves to ``<out>/tensorboard/`` (``TrainConfig.tensorboard``).
+    """
+    import dataclasses
+
+    from wamlab.bounds import check_device, check_out_outside, path_errors
+    from wamlab.policy import policy_class
+    from wamlab.train import TrainConfig, run_folder_lock, tensorboard_writer_class
+
+    data = Path(data)
+    if not data.exists():
+        raise _DatasetNotFound("dataset folder not found", file=data)
+    if not data.is_dir():
+        raise DatasetError("is a file, not a dataset folder (--data takes the folder that holds "
+                           "meta/info.json)", file=data)
+    cls = policy_class(model)
+    base = cls.config_class.from_preset(preset)
+    pol_over, trn_over = parse_overrides(
+        overrides, {f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
+        {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)},
+    )
+    for over in (pol_over, trn_over):
+        if "device" in over:
+            check_device(over["device"], "--set device")
+    reader, _windows, _normalize = _data_module()
+    from wamlab import prepare
+
+    out = Path(out_dir) if out_dir is not None else Path("runs") / f"{model}-{preset}"
+    check_out_outside(out, {"--data": data})
+    tc = {"out_dir": os.fspath(out), **trn_over}
+    if steps is not None:
+        tc["steps"] = steps
+    if not progress:
+        tc["progress"] = False
+    if tensorboard:
+        tc["tensorboard"] = True
+    config = TrainConfig(**tc)
+    if config.tensorboard:
+        tensorboard_writer_class()  # not installed: say so before the data is prepared
+    with path_errors(""), run_folder_lock(out, main=_main_rank()):
+        return _train_cli_locked(model, data, preset, cls, pol_over, config, out, reader, prepare)
+
+
+def _main_rank() -> bool:
+    """Whether this process is rank 0 of a ``torchrun`` launch (or not launched by it)."""
+    try:
+        return int(os.environ.get("RANK", "0")) == 0
+    except ValueError:
+        return True
+
+
+def _train_cli_locked(model: str, data: Path, preset: str, cls: Any, pol_over: dict[str, Any],
+                      config: TrainConfig, out: Path, reader: Any, prepare: Any) -> TrainResult:
+    import numpy as np
+
+    from wamlab import train as training
+    from wamlab.policy import make_policy
+    from wamlab.rng import mix_seed, seed_all
+
+    ds = reader.WamDataset(data)
+    chunk = pol_over.get("chunk_size")
+    if isinstance(chunk, int) and not isinstance(chunk, bool) and ds.num_episodes:
+        longest = int(np.max(ds.episode_lengths))
+        if chunk > longest:
+            raise ConfigError(f"--set chunk_size={chunk}: longer than the longest episode of {data} "
+                              f"({longest} frames); at most {longest}")
+    data_record = {"root": os.fspath(data), "image_hw": {
+        k: [int(s.shape[0]), int(s.shape[1])] for k, s in ds.features.items() if s.is_image or s.is_video}}
+    train_eps, val_eps = prepare.split_episodes(ds.num_episodes, config.val_fraction, config.seed)
+
+    def build_policy(cfg: Any) -> Policy:
+        seed_all(mix_seed(config.seed, 0xC0FFEE))
+        return make_policy(model, cfg)
+
+    request = prepare.PrepareRequest(policy_class=cls, root=data, dataset=ds, preset=preset, overrides=pol_over,
+                                     train_episodes=train_eps, val_episodes=val_eps, build_policy=build_policy,
+                                     progress=config.progress)
+    prep = prepare.prepare_data(request)
+    policy, cfg = prep.policy, prep.policy.config
+    if len(prep.train) == 0:
+        raise DatasetError("the dataset has no training windows", file=data)
+    held = f"{len(prep.val)} held-out windows of {len(val_eps)} episode(s)" if prep.val is not None else "none held out"
+    print(f"wamlab train: {model} ({preset}, {policy.num_parameters():,} parameters) on {data} "
+          f"({len(prep.train)} windows of {len(train_eps)} episode(s), {held}; cameras {list(cfg.cameras)}, "
+          f"state {cfg.state_dim}, action {cfg.action_dim}) -> {out}")
+    result = training.train(policy, prep.train, config, normalizer=prep.normalizer, collate_fn=prep.collate_fn,
+                   val_dataset=prep.val, data_record=data_record)
+    loss = result.metrics.get("loss")
+    print(f"wamlab train: step {result.step}/{config.steps}"
+          + (f", loss {loss:.4g}" if loss is not None else "")
+          + (f", checkpoint {result.checkpoint}" if result.checkpoint else ""))
+    return result
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from wamlab.bounds import check_out_outside
 
+    check_policy_name(args.model)
     out = args.out if args.out is not None else str(Path("runs") / f"{args.model}-{args.preset}")
     if Path(args.data).is_dir():
         check_out_outside(out, {"--data": args.data})
     with _output_lock(out, "wamlab train"):
-        from wamlab import train
-
-        train.train_cli(args.model, args.data, preset=args.preset, steps=args.steps, out_dir=out,
-                        overrides=args.set)
+        train_cli(args.model, args.data, preset=args.preset, steps=args.steps, out_dir=out,
+                  overrides=args.set, progress=not args.no_progress, tensorboard=args.tensorboard)
     return 0
 
 
@@ -185,8 +551,6 @@ def _randomize(values: Sequence[str] | None) -> str | None:
     """The ``--randomize`` occurrences as one comma-separated list (each may itself be a
     comma-separated list): None when the flag was not given, ``"none"`` when every
     occurrence is ``none`` (or empty); ``none`` next to an axis is an error."""
-    from wamlab.errors import ConfigError
-
     if values is None:
         return None
     axes, none = [], False
@@ -204,6 +568,7 @@ def _randomize(values: Sequence[str] | None) -> str | None:
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
+    check_task_name(args.task)
     with _output_lock(args.out, "wamlab collect"):
         return _collect(args)
 
@@ -230,6 +595,7 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    check_task_name(args.task)
     from wamlab.evaluate import eval_cli
 
     res = eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
@@ -296,6 +662,48 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_info)
 
     p = sub.add_parser(
+        "list",
+        help="list the tasks, policies or policy presets wamlab knows",
+        description="tasks: every registered task with its subtask count, step limit and description; "
+        "policies: every policy with its presets and a one-line description; presets [POLICY...]: "
+        "each policy's presets and the config values they set.",
+    )
+    p.add_argument("what", choices=["tasks", "policies", "presets"], help="what to list")
+    p.add_argument("names", nargs="*", metavar="POLICY", help="presets: only these policies (every value)")
+    p.set_defaults(func=_cmd_list)
+
+    p = sub.add_parser(
+        "export",
+        help="export a checkpoint's weights to LeRobot's pretrained_model/ layout",
+        description="Write config.json (the policy's wamlab config plus \"type\": \"wamlab_<policy>\") and "
+        "model.safetensors (the weights wamlab eval runs: EMA when saved) into OUT, LeRobot's "
+        "pretrained_model/ layout. Weights only: LeRobot's policy classes cannot load them, and the "
+        "normalization stats are not exported (see wamlab.export).",
+    )
+    p.add_argument("format", choices=["lerobot"], help="target layout")
+    p.add_argument("run", metavar="RUN_DIR", help="train output folder (its best checkpoint) or checkpoint dir")
+    p.add_argument("out", metavar="OUT", help="folder for config.json and model.safetensors")
+    p.add_argument("--no-ema", action="store_true", help="the raw weights even when EMA weights were saved")
+    p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser(
+        "encoders",
+        help="build the frozen visual encoders the models load",
+        description="The frozen encoders (semantic, reconstruction, geometry) are trained here on "
+        "simulator frames and cached; models only load them (a missing one is an "
+        "EncoderNotTrainedError naming the build command).",
+    )
+    enc = p.add_subparsers(dest="encoders_command", metavar="ACTION", required=True)
+    q = enc.add_parser("build", help="train and cache an encoder unless it is already built",
+                       description="Train and cache encoder NAME of PRESET "
+                       "(wamlab.encoders.registry.build_encoder); a cached one is kept.")
+    q.add_argument("name", metavar="NAME", help="semantic, reconstruction, geometry, or all")
+    q.add_argument("--preset", default="cpu", help="encoder preset: test, cpu or paper (default cpu)")
+    q.add_argument("--no-progress", action="store_true", help="no progress bars")
+    q.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help="show tracebacks on errors")
+    q.set_defaults(func=_cmd_encoders_build)
+
+    p = sub.add_parser(
         "figures",
         help="regenerate every figure by executing the notebooks in notebooks/",
         description="Execute every study notebook (papermill), writing the executed copy "
@@ -312,6 +720,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=int, default=None, help="per-cell timeout in seconds")
     p.add_argument("--fresh", action="store_true",
                    help="rebuild cached datasets, encoders and checkpoints instead of reusing them")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bars (papermill's, and tqdm's inside the notebooks)")
     p.set_defaults(func=_cmd_figures)
 
     p = sub.add_parser(
@@ -333,6 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("suite", choices=sorted(bench._SUITE_MODULES) + ["all"], help="which benchmark")
     p.add_argument("--out", default="figures/bench", help="folder for the JSON (default: figures/bench)")
     p.add_argument("--quick", action="store_true", help="fewer repetitions")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser(
@@ -371,6 +782,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="override config fields: policy.FIELD=V, train.FIELD=V, or a bare FIELD=V "
                    "(repeatable; a later value of the same field wins)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (training, feature builds)")
+    p.add_argument("--tensorboard", action="store_true",
+                   help="also log train loss, lr and held-out loss to OUT/tensorboard/ (needs tensorboard)")
     p.set_defaults(func=_cmd_train)
     p = sub.add_parser(
         "collect",
@@ -393,7 +807,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "'none' (default: the task's; repeatable, the axes add up)")
     p.add_argument("--workers", type=int, default=1,
                    help="processes (the bytes do not depend on it; at most the CPU cores)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
+    p.add_argument("--seed", type=int, default=COLLECT_SEED, metavar="S",
+                   help=f"seed of episode 0 (default {COLLECT_SEED}; `wamlab eval` defaults to the "
+                   f"held-out seeds from {HELD_OUT_SEED})")
     p.add_argument("--image-size", type=int, default=64, help="square image size (default 64)")
     p.add_argument("--depth", action="store_true", help="also record the cameras' depth")
     p.add_argument("--tracks", action="store_true",
@@ -436,7 +852,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, required=True, metavar="N", help="number of rollouts")
     p.add_argument("--workers", type=int, default=1, metavar="W",
                    help="processes (results do not depend on it; at most the CPU cores)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of episode 0")
+    p.add_argument("--seed", type=int, default=HELD_OUT_SEED, metavar="S",
+                   help=f"seed of episode 0 (default {HELD_OUT_SEED}: held-out seeds, disjoint from the "
+                   f"seeds `wamlab collect` records from {COLLECT_SEED})")
     p.add_argument("--live", choices=["meshcat", "rerun"], default=None, help="live view (needs --workers 1)")
     p.add_argument("--out", default=None, metavar="FILE.json", help="save the results as JSON")
     p.add_argument("--embodiment", choices=["robot", "human"], default="robot", help="human: expert only")

@@ -21,6 +21,7 @@
     ├── ViewerError (RuntimeError)         a live viewer (meshcat, Rerun) failed
     ├── OutputBusyError (RuntimeError)     another run holds the output folder's lock
     │                                      (wamlab.lock; names its PID and command)
+    ├── EncoderNotTrainedError (FileNotFoundError)  a frozen encoder is not built (wamlab.encoders.registry)
     └── TrainingError (RuntimeError)       training diverged (non-finite loss; names the data)
 
 Each subclass also derives from the builtin exception that wamlab raised before the

@@ -1,29 +1,27 @@
 """Closed-loop evaluation: rollouts of a policy in :class:`~wamlab.sim.env.WamEnv`.
 
-``evaluate(policy, task, episodes=N)`` runs ``N`` episodes of ``task`` and reports
+``evaluate(policy, task, episodes=N)`` runs ``N`` episodes of ``task`` and reports SR, TP
+and the per-subtask success table (:mod:`wamlab.metrics`), steps per episode, the
+**inference latency** of ``policy.select_action`` per control step, min / avg / max in ms
+over every call of every episode (MIMO Table III; with an action queue most calls only pop
+a queued action, the calls that predict a chunk are the max), and the policy's trainable
+**parameter count**.
 
-* **SR**, success rate: the fraction of episodes in which every subtask was done;
-* **TP**, task progress (FLOMO §4.1): per episode the fraction of the *ordered* subtasks
-  completed before failure, averaged over episodes; an episode that fails at subtask
-  ``k`` of ``S`` (1-based: subtasks ``1..k-1`` done) scores ``(k - 1) / S``, a success 1
-  (:func:`task_progress`);
-* the **per-subtask success table** (MIMO Table I, LaST Table V): for each subtask ``k``
-  the fraction of episodes in which it was completed. Subtasks are latched in order
-  (``wamlab.sim.tasks``), so the column for ``k`` counts episodes that got at least that
-  far and the last column equals SR;
-* steps per episode, the **inference latency** of ``policy.select_action`` per control
-  step, min / avg / max in ms over every call of every episode (MIMO Table III; with an
-  action queue most calls only pop a queued action, the calls that predict a chunk are
-  the max), and the policy's trainable **parameter count**.
+Its parts: the metrics and records (:mod:`wamlab.metrics`), the processor from observation
+to batch (:class:`wamlab.processor.ObservationAdapter`), the actors
+(:mod:`wamlab.actors`) and the episode loop (:func:`wamlab.sim.rollout.rollout`); this
+module holds checkpoint loading for evaluation, the live-view hooks, the process pool and
+``wamlab eval``.
 
 Episodes and seeds
 ------------------
 Episode ``i`` builds a fresh env (as ``wamlab collect`` builds a fresh ``World`` per
 attempt), resets it with ``seed + i`` and seeds Python's, NumPy's and torch's global
-RNGs with ``wamlab.train.mix_seed(seed, i)`` (for policies that sample, e.g. flow
+RNGs with ``wamlab.rng.mix_seed(seed, i)`` (for policies that sample, e.g. flow
 noise). Nothing carries over between episodes, so each episode's result depends only on
 ``(policy, task, settings, seed + i)``, not on ``workers`` or on which process ran it.
-With ``workers > 1`` episodes run in ``spawn`` processes (one torch thread each); the
+:func:`eval_cli` (``wamlab eval``) starts at ``wamlab.seeds.HELD_OUT_SEED`` unless told
+otherwise: seeds that ``wamlab collect`` does not record by default. With ``workers > 1`` episodes run in ``spawn`` processes (one torch thread each); the
 policy travels as its checkpoint path, or as ``(name, config, state_dict)`` for a policy
 object, and the normalizer as its ``state_dict()``. Latency is measured in whichever
 process ran the episode (the only field that differs between runs).
@@ -31,37 +29,16 @@ process ran the episode (the only field that differs between runs).
 An episode ends at success (``terminated``), at the step limit (``max_steps``, default
 the task's), at a divergence of the simulation (``error``), at a non-finite action
 (``error``), or, for the scripted expert, ``SETTLE_STEPS`` steps after its plan finished
-(as in ``wamlab.data.collect.rollout``).
+(as in ``wamlab.data.collect.expert_rollout``).
 
-Inputs the policy sees (:class:`ObservationAdapter`)
-----------------------------------------------------
+Inputs the policy sees
+----------------------
 The batch is built exactly as :class:`wamlab.data.windows.WindowDataset` +
-:func:`wamlab.data.windows.collate` build a training batch from a dataset that
-``wamlab collect`` recorded (frame ``t`` is the observation before action ``t``):
-
-* ``observation.images.<cam>``: float32 ``[1, K, 3, H, W]`` in [0, 1] (``uint8 / 255``),
-  from the env's uint8 ``[H, W, 3]`` render (the same renderer ``collect`` records);
-* ``observation.depth.<cam>``: float32 metres ``[1, K, 1, H, W]``, rounded to mm first
-  as the dataset's 16-bit PNGs store it;
-* ``observation.state`` ``[1, K, S]`` (``World.state_vector``), ``observation.motion``
-  ``[1, K, 22]`` (``MotionTracker``, canonical frame fixed at reset, as recorded),
-  ``observation.environment_state`` (``wamlab.data.collect``'s privileged vector);
-* ``<key>_is_pad`` ``[1, K]`` for each of them: context frames before the episode start
-  repeat frame 0 and are True; ``task`` (the instruction, a list of one string),
-  ``embodiment``, ``mask.video`` / ``mask.motion`` / ``mask.action`` and
-  ``frame_index`` (the dataset bookkeeping ``episode_index`` / ``index`` are left out).
-
-``K`` (context) and the stride ``d`` come from the policy config's ``context`` /
-``decimation`` fields when it has them (default 1, as ``wamlab train`` builds its
-windows). The checkpoint's normalizer is applied to the batch (``normalize``) and the
-predicted action is mapped back with ``unnormalize``. The env is built with the
-policy's cameras at ``image_size`` (default 64, ``wamlab collect``'s default: a
-checkpoint does not record the image size of its data) and the action mode its
-``action_dim`` implies (16: ``"joint"``, 17: ``"ee"``).
-
-The per-frame conversion is written here (``_context_tensor``): ``WindowDataset`` has
-it only as a method tied to a dataset's feature specs; the test suite checks that both
-give identical tensors.
+:func:`wamlab.data.windows.collate` build a training batch from a dataset that ``wamlab
+collect`` recorded (:mod:`wamlab.processor`). The env is built with the policy's cameras
+at ``image_size`` (default 64, ``wamlab collect``'s default: a checkpoint does not record
+the image size of its data) and the action mode its ``action_dim`` implies (16:
+``"joint"``, 17: ``"ee"``).
 
 The scripted expert
 -------------------
@@ -91,10 +68,8 @@ import dataclasses
 import hashlib
 import logging
 import os
-import random
 import sys
 import time
-from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -102,17 +77,25 @@ from typing import Any
 import numpy as np
 import torch
 
-from wamlab import keys
-from wamlab.errors import (
-    CheckpointError,
-    CheckpointNotFoundError,
-    ConfigError,
-    MissingKeyError,
-    PolicyInputError,
+from wamlab.actors import EXPERT, ExpertActor, PolicyActor
+from wamlab.errors import CheckpointError, CheckpointNotFoundError, ConfigError
+from wamlab.metrics import (
+    EpisodeRecord,
+    EvalResult,
+    format_table,
+    subtask_success,
+    task_progress,
+    wilson_interval,
+    within_noise,
 )
+from wamlab.processor import IDENTITY, ObservationAdapter, as_normalizer
+from wamlab.rng import mix_seed, seed_all
+from wamlab.seeds import COLLECT_SEED, HELD_OUT_SEED, seed_range
+from wamlab.sim.rollout import SETTLE_STEPS, RolloutHooks, rollout
 
 __all__ = [
     "EXPERT",
+    "IDENTITY",
     "SETTLE_STEPS",
     "EpisodeRecord",
     "EvalResult",
@@ -129,303 +112,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-EXPERT = "expert"
-SETTLE_STEPS = 5  # steps after the expert's plan finishes (= wamlab.data.collect.SETTLE_STEPS)
-IDENTITY = ("identity", "none")  # normalizer= spellings for "no normalization"
-_ACTION_MODES = {16: "joint", 17: "ee"}  # action_dim -> WamEnv action mode
-
-
-# ----------------------------------------------------------------------------------
-# metrics
-
-
-def task_progress(subtasks_done: Sequence[bool]) -> float:
-    """Task progress TP of one episode (FLOMO §4.1): completed ordered subtasks / S.
-
-    Only the ordered prefix counts (subtasks completed *before failure*): an episode that
-    fails at subtask ``k`` of ``S`` (``k`` 1-based, ``done = [True] * (k-1) + [False] *
-    (S-k+1)``) scores ``(k - 1) / S``; a success (all done) scores 1.
-    """
-    done = [bool(x) for x in subtasks_done]
-    if not done:
-        raise ValueError("task_progress: the task has no subtasks")
-    k = 0
-    while k < len(done) and done[k]:
-        k += 1
-    return k / len(done)
-
-
-def subtask_success(episodes_done: Sequence[Sequence[bool]]) -> list[float]:
-    """Per-subtask success: for each subtask, the fraction of episodes that completed it."""
-    rows = [[bool(x) for x in d] for d in episodes_done]
-    if not rows:
-        return []
-    n = len(rows[0])
-    if any(len(r) != n for r in rows):
-        raise ValueError(f"subtask_success: episodes have different numbers of subtasks: "
-                         f"{sorted({len(r) for r in rows})}")
-    return [sum(r[k] for r in rows) / len(rows) for k in range(n)]
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval ``(lo, hi)`` of a success rate of ``successes`` out of ``n`` trials.
-
-    The bounds are the two solutions ``p`` of ``|k/n - p| = z * sqrt(p (1 - p) / n)``
-    (``z = 1.96``: 95 %), in closed form ``(p_hat + z^2/2n -+ z sqrt(p_hat (1 - p_hat)/n +
-    z^2/4n^2)) / (1 + z^2/n)``. Unlike the normal approximation it stays inside [0, 1]
-    and is not empty at 0 or n successes (0 of 10: ``(0, 0.2775)``).
-    """
-    for name, v in (("successes", successes), ("n", n)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer):
-            raise ConfigError(f"wilson_interval: {name} must be an int, got {v!r}")
-    if n < 1 or not 0 <= successes <= n:
-        raise ConfigError(f"wilson_interval: need n >= 1 and 0 <= successes <= n, got successes={successes}, n={n}")
-    if not (isinstance(z, int | float) and not isinstance(z, bool) and z > 0 and np.isfinite(z)):
-        raise ConfigError(f"wilson_interval: z must be a positive finite number, got {z!r}")
-    p = successes / n
-    z2 = z * z
-    denom = 1.0 + z2 / n
-    center = (p + z2 / (2 * n)) / denom
-    half = z * np.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denom
-    lo = 0.0 if successes == 0 else max(0.0, float(center - half))
-    hi = 1.0 if successes == n else min(1.0, float(center + half))
-    return lo, hi
-
-
-def within_noise(a: Sequence[float], b: Sequence[float]) -> bool:
-    """Whether two intervals ``(lo, hi)`` overlap (closed intervals; touching counts).
-
-    A comparison of two rates whose intervals overlap is reported as "within noise", never
-    as a difference; a rate against a fixed threshold ``t`` is the interval ``(t, t)``.
-    """
-    (alo, ahi), (blo, bhi) = (tuple(map(float, x)) for x in (a, b))
-    for lo, hi in ((alo, ahi), (blo, bhi)):
-        if not lo <= hi:
-            raise ConfigError(f"within_noise: an interval needs lo <= hi, got ({lo}, {hi})")
-    return alo <= bhi and blo <= ahi
-
-
-# ----------------------------------------------------------------------------------
-# observation adapter
-
-
-def _context_tensor(kind: str, frames: np.ndarray, image_dtype: str) -> torch.Tensor:
-    """``[K, ...]`` dataset-layout frames -> the tensor ``WindowDataset`` yields for them.
-
-    ``kind``: ``"rgb"`` (uint8 ``[K, H, W, 3]`` -> float32 ``[K, 3, H, W]`` in [0, 1], or
-    uint8 with ``image_dtype="uint8"``), ``"depth"`` (uint16 mm ``[K, H, W]`` -> float32
-    metres ``[K, 1, H, W]``) or ``"array"`` (as is).
-    """
-    if kind == "depth":
-        return torch.from_numpy(frames[:, None].astype(np.float32) / np.float32(1000.0))
-    if kind == "rgb":
-        chw = frames.transpose(0, 3, 1, 2)
-        if image_dtype == "float32":
-            out = np.ascontiguousarray(chw, dtype=np.float32)
-            out /= np.float32(255.0)
-            return torch.from_numpy(out)
-        return torch.from_numpy(np.ascontiguousarray(chw))
-    return torch.from_numpy(np.ascontiguousarray(frames))
-
-
-def _as_normalizer(normalizer: Any) -> Any:
-    """A ``Normalizer`` (or None for identity) from a Normalizer, its state dict, or "identity"."""
-    if normalizer is None or (isinstance(normalizer, str) and normalizer.lower() in IDENTITY):
-        return None
-    if isinstance(normalizer, Mapping):
-        from wamlab.data.normalize import Normalizer
-
-        try:
-            return Normalizer.from_state_dict(normalizer)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise CheckpointError(f"normalization state is incomplete or invalid: {exc}") from None
-    if hasattr(normalizer, "normalize") and hasattr(normalizer, "unnormalize"):
-        return normalizer
-    raise TypeError(f"normalizer must be a Normalizer, its state_dict(), 'identity' or None, "
-                    f"got {type(normalizer).__name__}")
-
-
-class ObservationAdapter:
-    """Env observations -> the policy's training batch; predicted action -> env action.
-
-    Args:
-        input_keys: the observation keys the policy reads (``policy.input_keys()``;
-            ``task`` is always provided).
-        normalizer: a :class:`wamlab.data.Normalizer`, its ``state_dict()``, or None /
-            ``"identity"``; applied to the batch and, inverted, to the action.
-        context: ``K`` context frames; ``decimation``: their stride ``d`` (control steps).
-        device: where the batch tensors go.
-        image_dtype: ``"float32"`` ([0, 1], ``wamlab train``'s) or ``"uint8"``.
-        embodiment: the ``embodiment`` entry of the batch.
-        shapes: optional ``{key: per-frame shape}`` to check the env's frames against.
-
-    Call :meth:`reset` at every episode start, then per control step ``batch =
-    adapter(obs)`` (``extra``: per-frame arrays for keys the env observation lacks, e.g.
-    ``observation.environment_state``) and ``env_action = adapter.action(policy_out)``.
-    See the module docstring for the layout.
-    """
-
-    def __init__(self, input_keys: Sequence[str], *, normalizer: Any = None, context: int = 1,
-                 decimation: int = 1, device: str | torch.device = "cpu", image_dtype: str = "float32",
-                 embodiment: str = "robot", shapes: Mapping[str, Sequence[int]] | None = None) -> None:
-        for name, v in (("context", context), ("decimation", decimation)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ConfigError(f"ObservationAdapter: {name} must be an int >= 1, got {v!r}")
-        if image_dtype not in ("float32", "uint8"):
-            raise ConfigError(f"ObservationAdapter: image_dtype must be 'float32' or 'uint8', got {image_dtype!r}")
-        self.keys = [k for k in input_keys if k != keys.TASK]
-        for k in self.keys:
-            self._source(k)  # ValueError for keys no env observation provides
-        self.normalizer = _as_normalizer(normalizer)
-        self.context = context
-        self.decimation = decimation
-        self.device = torch.device(device)
-        self.image_dtype = image_dtype
-        self.embodiment = embodiment
-        self.shapes = {k: tuple(v) for k, v in (shapes or {}).items()}
-        self.reset()
-
-    @classmethod
-    def for_policy(cls, policy: Any, normalizer: Any = None, **kwargs: Any) -> ObservationAdapter:
-        """The adapter of ``policy``: its input keys, device, input sizes and observation
-        history (``context``, ``decimation`` = :meth:`~wamlab.policy.Policy.observation_history`,
-        the frames and stride its training windows hold)."""
-        cfg = policy.config
-        frames, stride = policy.observation_history()
-        kwargs.setdefault("context", frames)
-        kwargs.setdefault("decimation", stride)
-        try:
-            kwargs.setdefault("device", next(policy.parameters()).device)
-        except StopIteration:
-            pass
-        shapes = {}
-        if getattr(cfg, "state_dim", 0):
-            shapes[keys.OBS_STATE] = (int(cfg.state_dim),)
-        kwargs.setdefault("shapes", shapes)
-        return cls(policy.input_keys(), normalizer=normalizer, **kwargs)
-
-    # -- what the env must provide
-    @staticmethod
-    def _source(key: str) -> tuple[str, str | None]:
-        """(kind, camera) of an observation key: rgb / depth / state / motion / extra."""
-        img, dep = keys.OBS_IMAGES + ".", keys.OBS_DEPTH + "."
-        if key.startswith(img):
-            return "rgb", key[len(img):]
-        if key.startswith(dep):
-            return "depth", key[len(dep):]
-        if key == keys.OBS_STATE:
-            return "state", None
-        if key == keys.OBS_MOTION:
-            return "motion", None
-        if key == keys.OBS_ENV_STATE:
-            return "extra", None
-        raise PolicyInputError(f"ObservationAdapter: the policy reads {key!r}, which closed-loop rollouts do not "
-                         f"provide (supported: {keys.OBS_IMAGES}.<cam>, {keys.OBS_DEPTH}.<cam>, "
-                         f"{keys.OBS_STATE}, {keys.OBS_MOTION}, {keys.OBS_ENV_STATE})")
-
-    @property
-    def cameras(self) -> list[str]:
-        """Cameras whose RGB the policy reads."""
-        return [self._source(k)[1] for k in self.keys if self._source(k)[0] == "rgb"]
-
-    @property
-    def depth_cameras(self) -> list[str]:
-        """Cameras whose depth the policy reads (the env must render depth)."""
-        return [self._source(k)[1] for k in self.keys if self._source(k)[0] == "depth"]
-
-    @property
-    def needs_env_state(self) -> bool:
-        return keys.OBS_ENV_STATE in self.keys
-
-    # -- per episode / per step
-    def reset(self) -> None:
-        """Forget the history (call at every episode start)."""
-        self._first: dict[str, np.ndarray] | None = None
-        self._recent: deque[dict[str, np.ndarray]] = deque(maxlen=self.decimation * (self.context - 1) + 1)
-        self.t = -1  # index of the newest frame
-
-    def frame(self, obs: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
-        """One env observation in the dataset's per-frame layout (uint8 HWC RGB, uint16 mm depth, ...)."""
-        from wamlab.data.features import depth_to_mm
-
-        out: dict[str, np.ndarray] = {}
-        for k in self.keys:
-            kind, cam = self._source(k)
-            if kind == "rgb":
-                images = obs.get("images", {})
-                if cam not in images:
-                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the env renders no camera "
-                                   f"{cam!r} (it renders: {sorted(images)})")
-                out[k] = np.asarray(images[cam], dtype=np.uint8)
-            elif kind == "depth":
-                depth = obs.get("depth", {})
-                if cam not in depth:
-                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the env gives no depth of "
-                                   f"camera {cam!r} (build it with depth=True and that camera)")
-                out[k] = depth_to_mm(depth[cam])
-            elif kind in ("state", "motion"):
-                if kind not in obs:
-                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r} but the observation has no "
-                                   f"{kind!r} (the human embodiment has no state)")
-                out[k] = np.asarray(obs[kind], dtype=np.float32)
-            else:
-                if extra is None or k not in extra:
-                    raise MissingKeyError(f"ObservationAdapter: the policy reads {k!r}; pass it in extra=")
-                out[k] = np.asarray(extra[k], dtype=np.float32)
-            want = self.shapes.get(k)
-            if want is not None and tuple(out[k].shape) != want:
-                raise PolicyInputError(f"ObservationAdapter: the env gives {k!r} of shape {tuple(out[k].shape)}, "
-                                 f"the policy was built for {want}")
-        return out
-
-    def push(self, obs: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> None:
-        """Append one observation to the history."""
-        f = self.frame(obs, extra)
-        if self._first is None:
-            self._first = f
-        self._recent.append(f)
-        self.t += 1
-
-    def batch(self, instruction: str = "") -> dict[str, Any]:
-        """The (normalized) batch of size 1 for the newest frame (after :meth:`push`)."""
-        if self._first is None:
-            raise RuntimeError("ObservationAdapter.batch: push an observation first")
-        K, d, t = self.context, self.decimation, self.t
-        idx = t - d * np.arange(K - 1, -1, -1, dtype=np.int64)  # WindowDataset's context frames
-        pad = idx < 0
-        oldest = t - (len(self._recent) - 1)
-        frames = [self._first if i < 0 else self._recent[int(i) - oldest] for i in idx]
-        out: dict[str, Any] = {}
-        for k in self.keys:
-            kind = self._source(k)[0]
-            kind = kind if kind in ("rgb", "depth") else "array"
-            x = _context_tensor(kind, np.stack([f[k] for f in frames]), self.image_dtype)
-            out[k] = x.unsqueeze(0).to(self.device)
-            out[keys.pad_key(k)] = torch.from_numpy(pad.copy()).unsqueeze(0).to(self.device)
-        out[keys.TASK] = [str(instruction)]
-        out[keys.EMBODIMENT] = [self.embodiment]
-        out[keys.MASK_VIDEO] = torch.tensor([True], device=self.device)  # the env always renders
-        out[keys.MASK_MOTION] = torch.tensor([True], device=self.device)
-        out[keys.MASK_ACTION] = torch.tensor([self.embodiment == "robot"], device=self.device)
-        out[keys.FRAME_INDEX] = torch.tensor([t], dtype=torch.int64, device=self.device)
-        return self.normalizer.normalize(out) if self.normalizer is not None else out
-
-    def __call__(self, obs: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-        """:meth:`push` then :meth:`batch` (instruction from ``obs["instruction"]``)."""
-        self.push(obs, extra)
-        return self.batch(str(obs.get("instruction", "")))
-
-    def action(self, action: torch.Tensor) -> np.ndarray:
-        """Policy output ``[1, A]`` (or ``[A]``, normalized) -> float64 env action ``[A]``."""
-        a = action.detach()
-        if a.ndim == 1:
-            a = a.unsqueeze(0)
-        if a.ndim != 2 or a.shape[0] != 1:
-            raise PolicyInputError(f"ObservationAdapter.action: expected [1, A], got {tuple(action.shape)}")
-        if self.normalizer is not None:
-            a = self.normalizer.unnormalize({keys.ACTION: a})[keys.ACTION]
-        return a[0].to(dtype=torch.float64, device="cpu").numpy()
-
 
 # ----------------------------------------------------------------------------------
 # loading
@@ -433,9 +119,9 @@ class ObservationAdapter:
 
 def _checkpoint_dir(path: str | os.PathLike) -> Path:
     """``path`` if it is a checkpoint folder; for a run folder its best checkpoint
-    (lowest held-out loss, :func:`wamlab.train.best_checkpoint`) when it has one, else
+    (lowest held-out loss, :func:`wamlab.checkpoint.best_checkpoint`) when it has one, else
     its newest step checkpoint."""
-    from wamlab.train import best_checkpoint, latest_checkpoint
+    from wamlab.checkpoint import best_checkpoint, latest_checkpoint
 
     path = Path(path)
     if not path.exists():
@@ -454,16 +140,16 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
                   ) -> tuple[Any, Any, Path]:
     """``(policy, normalizer, checkpoint dir)`` from a train output folder or checkpoint dir.
 
-    The policy comes from :func:`wamlab.train.load_policy` (eval mode, EMA weights when
+    The policy comes from :func:`wamlab.checkpoint.load_policy` (eval mode, EMA weights when
     saved); ``device`` None is CUDA when available. ``normalizer`` None takes the
     checkpoint's stats and raises ValueError naming the checkpoint when it has none (pass
     ``"identity"`` for a policy trained without normalization, or a Normalizer / state
     dict to override). A checkpoint of a policy that is not registered raises ValueError
     naming the checkpoint and the policy.
     """
+    from wamlab.checkpoint import load_policy
     from wamlab.io import load_json
     from wamlab.policy import policy_class, policy_names, resolve_device
-    from wamlab.train import load_policy
 
     ckpt = _checkpoint_dir(path)
     try:
@@ -490,418 +176,14 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
                 f"the policy's inputs and actions cannot be mapped to and from its training scale; pass "
                 f"normalizer='identity' (wamlab eval --no-normalization) if it was trained on raw values")
         try:
-            normalizer = _as_normalizer(state)
+            normalizer = as_normalizer(state)
         except ValueError as exc:
             raise CheckpointError(f"checkpoint {ckpt}: {exc}") from None
     else:
-        normalizer = _as_normalizer(normalizer)
+        normalizer = as_normalizer(normalizer)
     dev = resolve_device("auto" if device is None else device)
     policy, _ = load_policy(ckpt, use_ema=use_ema, device=dev, config_overrides=config_overrides)
     return policy, normalizer, ckpt
-
-
-# ----------------------------------------------------------------------------------
-# results
-
-
-@dataclasses.dataclass
-class EpisodeRecord:
-    """One rollout. ``latency_*`` are over this episode's ``select_action`` calls (ms)."""
-
-    index: int
-    seed: int
-    success: bool
-    progress: float
-    steps: int
-    subtasks_done: list[bool]
-    subtask_done_steps: list[int | None]
-    error: str | None = None
-    instruction: str = ""
-    params: dict[str, Any] = dataclasses.field(default_factory=dict)
-    action_digest: str = ""  # BLAKE2b of the executed actions (float64 bytes), for reproducibility checks
-    latency_calls: int = 0
-    latency_sum_ms: float = 0.0
-    latency_min_ms: float | None = None
-    latency_max_ms: float | None = None
-    wall_s: float = 0.0
-
-    def outcome(self) -> dict[str, Any]:
-        """The deterministic part (everything but timing)."""
-        d = dataclasses.asdict(self)
-        for k in ("latency_sum_ms", "latency_min_ms", "latency_max_ms", "wall_s"):
-            d.pop(k)
-        return d
-
-
-def _num(x: float | None, digits: int = 3) -> str:
-    return "-" if x is None else f"{x:.{digits}f}"
-
-
-@dataclasses.dataclass
-class EvalResult:
-    """Outcome of :func:`evaluate`: per-episode records plus what produced them."""
-
-    policy: str
-    task: str
-    episodes: list[EpisodeRecord]
-    subtask_kinds: list[str]
-    subtask_names: list[str]
-    seed: int = 0
-    embodiment: str = "robot"
-    randomize: list[str] = dataclasses.field(default_factory=list)
-    max_steps: int | None = None
-    image_size: int = 64
-    action_mode: str | None = None
-    workers: int = 1
-    num_parameters: int | None = None
-    checkpoint: str | None = None
-    policy_config: dict[str, Any] | None = None
-    wall_s: float = 0.0
-
-    # -- metrics
-    @property
-    def n(self) -> int:
-        return len(self.episodes)
-
-    @property
-    def success_rate(self) -> float:
-        return sum(e.success for e in self.episodes) / self.n if self.n else float("nan")
-
-    @property
-    def success_interval(self) -> tuple[float, float]:
-        """Wilson 95 % interval of :attr:`success_rate` (:func:`wilson_interval`); NaNs for no episodes."""
-        if not self.n:
-            return float("nan"), float("nan")
-        return wilson_interval(sum(bool(e.success) for e in self.episodes), self.n)
-
-    @property
-    def task_progress(self) -> float:
-        return sum(e.progress for e in self.episodes) / self.n if self.n else float("nan")
-
-    @property
-    def subtask_success(self) -> list[float]:
-        return subtask_success([e.subtasks_done for e in self.episodes])
-
-    @property
-    def mean_steps(self) -> float:
-        return sum(e.steps for e in self.episodes) / self.n if self.n else float("nan")
-
-    @property
-    def latency_ms(self) -> dict[str, float | int | None]:
-        """``{"min", "avg", "max", "calls"}`` over every ``select_action`` call (ms)."""
-        calls = sum(e.latency_calls for e in self.episodes)
-        if not calls:
-            return {"min": None, "avg": None, "max": None, "calls": 0}
-        mins = [e.latency_min_ms for e in self.episodes if e.latency_min_ms is not None]
-        maxs = [e.latency_max_ms for e in self.episodes if e.latency_max_ms is not None]
-        return {"min": min(mins), "avg": sum(e.latency_sum_ms for e in self.episodes) / calls,
-                "max": max(maxs), "calls": calls}
-
-    def subtask_labels(self, kinds: bool = True) -> list[str]:
-        """Column names ``S1 pick``, ``S2 place``, ... (``kinds=False``: ``S1``, ``S2``, ...)."""
-        return [f"S{i + 1} {k}" if kinds else f"S{i + 1}" for i, k in enumerate(self.subtask_kinds)]
-
-    # -- tables
-    def to_rows(self, per_episode: bool = False, *, kinds: bool = True) -> list[dict[str, Any]]:
-        """Table rows: one summary row (default) or one row per episode.
-
-        Summary columns: policy, task, episodes, SR, TP, one per subtask (its success
-        fraction; named ``S<k> <kind>``, or ``S<k>`` with ``kinds=False``, which adds a
-        ``subtasks`` column listing the kinds: for tables of several tasks), steps
-        (mean), latency_min/avg/max_ms, params.
-        """
-        labels = self.subtask_labels(kinds)
-        if per_episode:
-            rows = []
-            for e in self.episodes:
-                row = {"policy": self.policy, "task": self.task, "episode": e.index, "seed": e.seed,
-                       "success": e.success, "TP": e.progress}
-                row.update({lab: bool(d) for lab, d in zip(labels, e.subtasks_done)})
-                row.update({"steps": e.steps, "error": e.error or "",
-                            "latency_avg_ms": e.latency_sum_ms / e.latency_calls if e.latency_calls else None,
-                            "latency_max_ms": e.latency_max_ms})
-                rows.append(row)
-            return rows
-        lat = self.latency_ms
-        row = {"policy": self.policy, "task": self.task, "episodes": self.n,
-               "SR": self.success_rate, "TP": self.task_progress}
-        if not kinds:
-            row["subtasks"] = ", ".join(self.subtask_kinds)
-        row.update(dict(zip(labels, self.subtask_success)))
-        row.update({"steps": self.mean_steps, "latency_min_ms": lat["min"], "latency_avg_ms": lat["avg"],
-                    "latency_max_ms": lat["max"], "params": self.num_parameters})
-        return [row]
-
-    def summary(self) -> str:
-        """A few human-readable lines (SR, TP, per-subtask success, latency, parameters)."""
-        lat = self.latency_ms
-        wins = sum(e.success for e in self.episodes)
-        errors = [e for e in self.episodes if e.error]
-        lines = [
-            f"{self.policy} on {self.task} ({self.embodiment}, randomize {','.join(self.randomize) or 'none'}): "
-            f"{self.n} episode{'s' if self.n != 1 else ''}, seeds {self.seed}..{self.seed + self.n - 1}",
-            f"  SR {self.success_rate:.3f} ({wins}/{self.n})   TP {self.task_progress:.3f}   "
-            f"steps {self.mean_steps:.1f}",
-        ]
-        for lab, name, s in zip(self.subtask_labels(), self.subtask_names, self.subtask_success):
-            lines.append(f"  {lab:<20} {s:.3f}   {name}")
-        lines.append(f"  latency select_action: min {_num(lat['min'])} / avg {_num(lat['avg'])} / "
-                     f"max {_num(lat['max'])} ms over {lat['calls']} calls;   params "
-                     + (f"{self.num_parameters:,}" if self.num_parameters is not None else "-"))
-        if errors:
-            lines.append(f"  {len(errors)} episode(s) ended with an error, e.g. episode {errors[0].index}: "
-                         f"{errors[0].error}")
-        lines.append(f"  wall {self.wall_s:.1f} s ({self.workers} worker{'s' if self.workers != 1 else ''})")
-        return "\n".join(lines)
-
-    # -- JSON
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        lat = self.latency_ms
-        d["metrics"] = {"success_rate": self.success_rate, "success_interval": list(self.success_interval),
-                        "task_progress": self.task_progress,
-                        "subtask_success": dict(zip(self.subtask_labels(), self.subtask_success)),
-                        "mean_steps": self.mean_steps, "latency_ms": lat}
-        return d
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> EvalResult:
-        d = {k: v for k, v in data.items() if k != "metrics"}
-        d["episodes"] = [EpisodeRecord(**e) for e in d.get("episodes", [])]
-        return cls(**d)
-
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write :meth:`to_dict` as JSON, atomically (:func:`wamlab.io.save_json`)."""
-        from wamlab.io import save_json
-
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        save_json(path, self.to_dict())
-        return path
-
-    @classmethod
-    def load(cls, path: str | os.PathLike) -> EvalResult:
-        from wamlab.io import load_json
-
-        return cls.from_dict(load_json(path))
-
-
-def format_table(results: Sequence[EvalResult] | EvalResult, *, digits: int = 2) -> str:
-    """Markdown table of the summary rows of several results (union of their columns).
-
-    Results of one task get ``S<k> <kind>`` subtask columns; of several tasks ``S1``,
-    ``S2``, ... and a ``subtasks`` column with each task's kinds.
-    """
-    if isinstance(results, EvalResult):
-        results = [results]
-    kinds = len({tuple(r.subtask_kinds) for r in results}) <= 1
-    rows = [r for res in results for r in res.to_rows(kinds=kinds)]
-    cols: list[str] = []
-    for r in rows:
-        cols += [c for c in r if c not in cols]
-    # subtask columns (of every task) between TP and steps
-    head = [c for c in cols if c in ("policy", "task", "episodes", "SR", "TP", "subtasks")]
-    subs = [c for c in cols if c[:1] == "S" and c[1:2].isdigit()]
-    cols = head + subs + [c for c in cols if c not in head and c not in subs]
-
-    def cell(v: Any) -> str:
-        if v is None:
-            return "-"
-        if isinstance(v, bool):
-            return str(v)
-        if isinstance(v, float):
-            return f"{v:.{digits}f}"
-        if isinstance(v, int) and v >= 10000:
-            return f"{v:,}"
-        return str(v)
-
-    out = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
-    out += ["| " + " | ".join(cell(r.get(c)) if c in r else "" for c in cols) + " |" for r in rows]
-    return "\n".join(out)
-
-
-# ----------------------------------------------------------------------------------
-# actors: what picks the action in the loop
-
-
-class _ExpertActor:
-    """The task's scripted expert (privileged state) behind the policy loop.
-
-    It runs as the env's autopilot, which applies the expert's action exactly as
-    ``wamlab collect`` does (``World.apply_action``, unclipped float64): clipping to the
-    float32 action bounds moves joint targets that sit on a limit by ~1e-8, and the
-    simulation is chaotic enough for that to change some episodes. ``Expert.act`` (or
-    ``act_human``) is timed as the latency.
-    """
-
-    name = EXPERT
-    num_parameters = None
-    autopilot = True
-
-    def __init__(self, human: bool) -> None:
-        self.human = human
-        self.expert = None
-        self.last_ms: float | None = None
-
-    def env_kwargs(self) -> dict[str, Any]:
-        return {"cameras": ("head",), "depth": False, "action_mode": None}
-
-    def reset(self, env, obs, info) -> None:
-        self.expert = env.expert  # made by env.reset (autopilot); the env steps it
-        method = "act_human" if self.human else "act"
-        inner = getattr(self.expert, method)
-
-        def timed(world):
-            t0 = time.perf_counter_ns()
-            out = inner(world)
-            self.last_ms = (time.perf_counter_ns() - t0) / 1e6
-            return out
-
-        setattr(self.expert, method, timed)
-
-    @property
-    def finished(self) -> bool:
-        return bool(self.expert is not None and self.expert.done)
-
-    def act(self, env, obs, info) -> None:
-        return None  # the autopilot acts inside env.step
-
-
-class _PolicyActor:
-    """A policy plus its :class:`ObservationAdapter`."""
-
-    autopilot = False
-    finished = False
-
-    def __init__(self, policy, normalizer, embodiment: str = "robot") -> None:
-        self.last_ms: float | None = None
-        self.policy = policy
-        self.name = policy.name
-        self.num_parameters = int(policy.num_parameters())
-        self.adapter = ObservationAdapter.for_policy(policy, normalizer, embodiment=embodiment)
-        self.device = self.adapter.device
-        dim = int(policy.config.action_dim)
-        if dim not in _ACTION_MODES:
-            raise ConfigError(f"policy {policy.name!r} has action_dim {dim}; the robot's actions are 16 "
-                             f"('joint' mode) or 17 ('ee' mode)")
-        self.action_mode = _ACTION_MODES[dim]
-
-    def env_kwargs(self) -> dict[str, Any]:
-        cams = tuple(dict.fromkeys(self.adapter.cameras + self.adapter.depth_cameras)) or ("head",)
-        return {"cameras": cams, "depth": bool(self.adapter.depth_cameras), "action_mode": self.action_mode}
-
-    def reset(self, env, obs, info) -> None:
-        if env.action_space.shape != (self.policy.config.action_dim,):
-            raise ConfigError(f"policy {self.name!r} predicts {self.policy.config.action_dim} actions, the env "
-                             f"takes {env.action_space.shape}")
-        self.policy.reset()
-        self.adapter.reset()
-
-    def act(self, env, obs, info) -> np.ndarray:
-        extra = None
-        if self.adapter.needs_env_state:
-            from wamlab.data.collect import _env_state  # the recorded privileged vector (one home)
-
-            extra = {keys.OBS_ENV_STATE: _env_state(env.world, info["privileged"])}
-        batch = self.adapter(obs, extra)
-        cuda = self.device.type == "cuda"
-        t0 = time.perf_counter_ns()
-        with torch.inference_mode():
-            out = self.policy.select_action(batch)
-        if cuda:
-            torch.cuda.synchronize(self.device)
-        self.last_ms = (time.perf_counter_ns() - t0) / 1e6
-        return self.adapter.action(out)
-
-
-# ----------------------------------------------------------------------------------
-# one episode
-
-
-@dataclasses.dataclass(frozen=True)
-class _RunConfig:
-    task: str
-    embodiment: str
-    randomize: tuple[str, ...]
-    max_steps: int | None
-    image_size: int
-    seed: int
-
-
-def _seed_globals(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - policies may draw from the global RNGs
-    torch.manual_seed(seed)
-
-
-def _make_env(actor, rc: _RunConfig):
-    from wamlab.sim.env import WamEnv
-
-    kw = actor.env_kwargs()
-    return WamEnv(rc.task, embodiment=rc.embodiment, action_mode=kw["action_mode"], randomize=rc.randomize,
-                  cameras=kw["cameras"], image_size=rc.image_size, depth=kw["depth"], max_steps=rc.max_steps,
-                  autopilot=actor.autopilot)
-
-
-def _run_episode(actor, rc: _RunConfig, index: int, hooks: Any = None) -> EpisodeRecord:
-    from wamlab.train import mix_seed
-
-    t_start = time.perf_counter()
-    seed = rc.seed + index
-    _seed_globals(mix_seed(rc.seed, index))
-    env = _make_env(actor, rc)
-    try:
-        obs, info = env.reset(seed=seed)
-        actor.reset(env, obs, info)
-        if hooks is not None:
-            hooks.reset(index, env)
-        lat: list[float] = []
-        digest = hashlib.blake2b(digest_size=16)
-        steps, error, settle = 0, None, None
-        while True:
-            actor.last_ms = None  # set by the policy's act, or by the expert inside env.step
-            action = actor.act(env, obs, info)
-            if action is not None and not np.isfinite(action).all():
-                error = f"the policy produced a non-finite action at step {steps}"
-                break
-            if hooks is not None:
-                hooks.frame(env, obs)
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            if actor.last_ms is not None:
-                lat.append(actor.last_ms)
-            applied = info.get("action", action)  # the autopilot reports what it applied
-            if applied is not None:
-                digest.update(np.asarray(applied, np.float64).tobytes())
-            if hooks is not None:
-                hooks.step(env, applied)
-            if info.get("error"):
-                error = str(info["error"])
-                break
-            if terminated or truncated:
-                break
-            if actor.finished:  # the expert's plan is over: let objects settle, then stop
-                settle = 0 if settle is None else settle + 1
-                if settle >= SETTLE_STEPS:
-                    break
-        world = env.world
-        done = [bool(x) for x in world.subtasks_done()]
-        rec = EpisodeRecord(
-            index=int(index), seed=int(seed), success=bool(world.success()) and error is None,
-            progress=task_progress(done), steps=steps, subtasks_done=done,
-            subtask_done_steps=[None if s is None else int(s) for s in world.subtask_done_steps()],
-            error=error, instruction=str(world.instruction), action_digest=digest.hexdigest(),
-            params={k: (v if isinstance(v, str | int | float | bool) or v is None else str(v))
-                    for k, v in world.params.items()},
-            latency_calls=len(lat), latency_sum_ms=float(sum(lat)),
-            latency_min_ms=min(lat) if lat else None, latency_max_ms=max(lat) if lat else None,
-        )
-        if hooks is not None:
-            hooks.end(index, env, rec)
-    finally:
-        env.close()
-    rec.wall_s = time.perf_counter() - t_start
-    return rec
 
 
 # ----------------------------------------------------------------------------------
@@ -910,6 +192,10 @@ def _run_episode(actor, rc: _RunConfig, index: int, hooks: Any = None) -> Episod
 
 class _LiveHooks:
     """meshcat streaming and/or Rerun logging of the rollouts (main process only).
+
+    Rerun gets what a recorded episode holds (``wamlab.viz.rerun_log.RolloutStreams``): the
+    3D scene (body transforms and shapes, camera frusta), the camera images, named action,
+    state and motion series, subtask events and a blueprint, under ``episode_<i>/``.
 
     Live viewers never stop the rollouts: a viewer that cannot be started, dies or stops
     answering gives one ``ViewerWarning`` and is dropped (meshcat through
@@ -926,7 +212,7 @@ class _LiveHooks:
         self.rec = None  # the .rrd file (errors propagate)
         self.live_rec = None  # the live Rerun viewer (guarded)
         self.viewer = None
-        self.frames: dict[str, list] | None = None
+        self.streams = None  # wamlab.viz.rerun_log.RolloutStreams of the episode being rolled out
         if rerun_save is not None or live == "rerun":
             from wamlab.viz.rerun_log import open_recording
 
@@ -986,55 +272,141 @@ class _LiveHooks:
         if self.live == "meshcat":
             self._live(self._reset_meshcat, env)
         if self.rec is not None or self.live_rec is not None:
-            self.frames = {}
+            from wamlab.viz.rerun_log import RolloutStreams
+
+            self.streams = RolloutStreams(env)  # the 3D scene, cameras, state, motion, actions
 
     def frame(self, env, obs) -> None:
-        if self.frames is None:
-            return
-        w = env.world
-        put = self.frames.setdefault
-        for cam, img in obs["images"].items():
-            put(keys.image_key(cam), []).append(np.asarray(img))
-        put(keys.OBS_MOTION, []).append(np.asarray(obs["motion"]))
-        k = min(int(w.subtask_index()), len(w.subtasks) - 1)
-        put(keys.SUBTASK_INDEX, []).append(k)
-        put(keys.SUBTASK, []).append(w.subtask_instructions[k])
+        if self.streams is not None:
+            self.streams.frame(env, obs)
 
     def step(self, env, action=None) -> None:
-        if self.frames is not None and action is not None:
-            self.frames.setdefault(keys.ACTION, []).append(np.asarray(action, np.float32))
+        if self.streams is not None and action is not None:
+            self.streams.action(action)
         if self.view is not None:
             self._live(self._step_meshcat, env)
 
     def end(self, index: int, env, rec: EpisodeRecord) -> None:
-        if self.frames:
-            from wamlab.viz.rerun_log import log_episode
-
-            prefix = f"episode_{index:03d}"
-            if self.rec is not None:
-                log_episode(self.rec, self.frames, fps=self.fps, prefix=prefix)
-            if self.live_rec is not None:
-                frames = self.frames
-                self._live(lambda: log_episode(self.live_rec, frames, fps=self.fps, prefix=prefix))
-                self._live(self.live_rec.flush)  # a dead viewer shows here (guarded: warns once)
-        self.frames = None
+        streams, self.streams = self.streams, None
+        if streams is None or not streams.frames:
+            return
+        prefix = f"episode_{index:03d}"
+        if self.rec is not None:
+            streams.log(self.rec, fps=self.fps, prefix=prefix)
+        if self.live_rec is not None:
+            self._live(lambda: streams.log(self.live_rec, fps=self.fps, prefix=prefix))
+            self._live(self.live_rec.flush)  # a dead viewer shows here (guarded: warns once)
 
     def close(self) -> None:
         if self.rec is not None:
             self.rec.flush()
+            self.rec.disconnect()  # the .rrd file is complete (with its footer) once evaluate returns
+            self.rec = None
         if self.live_rec is not None:
             self._live(self.live_rec.flush)
 
 
 # ----------------------------------------------------------------------------------
+# one episode
+
+
+@dataclasses.dataclass(frozen=True)
+class _RunConfig:
+    task: str
+    embodiment: str
+    randomize: tuple[str, ...]
+    max_steps: int | None
+    image_size: int
+    seed: int
+
+
+def _make_env(actor, rc: _RunConfig):
+    from wamlab.sim.env import WamEnv
+
+    kw = actor.env_kwargs()
+    return WamEnv(rc.task, embodiment=rc.embodiment, action_mode=kw["action_mode"], randomize=rc.randomize,
+                  cameras=kw["cameras"], image_size=rc.image_size, depth=kw["depth"], max_steps=rc.max_steps,
+                  autopilot=actor.autopilot)
+
+
+class _EpisodeMetrics(RolloutHooks):
+    """The latency of the actor's calls and the BLAKE2b digest of the executed actions
+    (what the autopilot reports it applied, else the actor's action; float64 bytes)."""
+
+    def __init__(self, actor) -> None:
+        self.actor = actor
+        self.latency: list[float] = []
+        self.digest = hashlib.blake2b(digest_size=16)
+
+    def before_act(self, env, obs, info) -> None:
+        self.actor.last_ms = None  # set by the policy's act, or by the expert inside env.step
+
+    def on_step(self, env, obs, info, action) -> None:
+        if self.actor.last_ms is not None:
+            self.latency.append(self.actor.last_ms)
+        applied = info.get("action", action)
+        if applied is not None:
+            self.digest.update(np.asarray(applied, np.float64).tobytes())
+
+
+class _LiveEpisode(RolloutHooks):
+    """Episode ``index`` of the live views (:class:`_LiveHooks`)."""
+
+    def __init__(self, live: _LiveHooks, index: int) -> None:
+        self.live, self.index = live, index
+
+    def on_reset(self, env, obs, info) -> None:
+        self.live.reset(self.index, env)
+
+    def before_step(self, env, obs, action) -> None:
+        self.live.frame(env, obs)
+
+    def on_step(self, env, obs, info, action) -> None:
+        self.live.step(env, info.get("action", action))
+
+
+def _run_episode(actor, rc: _RunConfig, index: int, hooks: _LiveHooks | None = None) -> EpisodeRecord:
+    t_start = time.perf_counter()
+    seed = rc.seed + index
+    seed_all(mix_seed(rc.seed, index))  # policies may draw from the global RNGs
+    env = _make_env(actor, rc)
+    try:
+        obs, info = env.reset(seed=seed)
+        actor.reset(env, obs, info)
+        metrics = _EpisodeMetrics(actor)
+        episode_hooks = [metrics] if hooks is None else [metrics, _LiveEpisode(hooks, index)]
+        res = rollout(env, actor, episode_hooks, obs=obs, info=info, settle_steps=SETTLE_STEPS, check_finite=True)
+        world = env.world
+        done = [bool(x) for x in world.subtasks_done()]
+        lat = metrics.latency
+        rec = EpisodeRecord(
+            index=int(index), seed=int(seed), success=bool(world.success()) and res.error is None,
+            progress=task_progress(done), steps=res.steps, subtasks_done=done,
+            subtask_done_steps=[None if s is None else int(s) for s in world.subtask_done_steps()],
+            error=res.error, instruction=str(world.instruction), action_digest=metrics.digest.hexdigest(),
+            params={k: (v if isinstance(v, str | int | float | bool) or v is None else str(v))
+                    for k, v in world.params.items()},
+            latency_calls=len(lat), latency_sum_ms=float(sum(lat)),
+            latency_min_ms=min(lat) if lat else None, latency_max_ms=max(lat) if lat else None,
+        )
+        if hooks is not None:
+            hooks.end(index, env, rec)
+    finally:
+        env.close()
+    rec.wall_s = time.perf_counter() - t_start
+    return rec
+
+
+# ----------------------------------------------------------------------------------
 # workers
+
 
 _WORKER: dict[str, Any] = {}
 
 
 def _actor_from_spec(spec: Mapping[str, Any]):
     if spec["kind"] == EXPERT:
-        return _ExpertActor(spec["embodiment"] == "human")
+        return ExpertActor(spec["embodiment"] == "human")
     if spec["kind"] == "checkpoint":
         policy, _, _ = load_for_eval(spec["path"], device=spec["device"], use_ema=spec["use_ema"],
                                      config_overrides=spec["config_overrides"], normalizer="identity")
@@ -1044,7 +416,7 @@ def _actor_from_spec(spec: Mapping[str, Any]):
         policy = make_policy(spec["name"], spec["config"])
         policy.load_state_dict(spec["state_dict"])
         policy.eval()
-    return _PolicyActor(policy, spec["normalizer"], spec["embodiment"])
+    return PolicyActor(policy, spec["normalizer"], spec["embodiment"])
 
 
 def _worker_init(spec: Mapping[str, Any]) -> None:
@@ -1119,7 +491,7 @@ def evaluate(
         progress: tqdm progress bar.
         image_size: rendered image size (the data's; ``wamlab collect`` default 64).
         device: for a checkpoint path (None: CUDA when available).
-        use_ema, config_overrides: for a checkpoint path (``wamlab.train.load_policy``),
+        use_ema, config_overrides: for a checkpoint path (``wamlab.checkpoint.load_policy``),
             e.g. ``{"n_action_steps": 1, "temporal_ensemble_m": 0.01}``.
         vis: a meshcat(-like) visualizer for ``live="meshcat"`` (default: start one).
         log_fn: where URLs of live views are printed.
@@ -1151,7 +523,7 @@ def evaluate(
     checkpoint = None
     restore_training = None
     if isinstance(policy, str) and policy == EXPERT:
-        actor = _ExpertActor(embodiment == "human")
+        actor = ExpertActor(embodiment == "human")
         spec: dict[str, Any] = {"kind": EXPERT, "embodiment": embodiment}
         policy_config = None
     else:
@@ -1165,7 +537,7 @@ def evaluate(
                     "config_overrides": dict(config_overrides or {}),
                     "normalizer": norm.state_dict() if norm is not None else None}
         elif isinstance(policy, Policy):
-            pol, norm = policy, _as_normalizer(normalizer)
+            pol, norm = policy, as_normalizer(normalizer)
             restore_training = pol.training
             pol.eval()
             spec = {"kind": "module", "name": pol.name, "config": pol.config.to_dict(),
@@ -1174,7 +546,7 @@ def evaluate(
         else:
             raise TypeError(f"policy must be a Policy, a checkpoint path or 'expert', got {type(policy).__name__}")
         spec["embodiment"] = embodiment
-        actor = _PolicyActor(pol, norm, embodiment)
+        actor = PolicyActor(pol, norm, embodiment)
         policy_config = pol.config.to_dict()
 
     rc = _RunConfig(task=task, embodiment=embodiment, randomize=axes, max_steps=max_steps,
@@ -1235,7 +607,8 @@ def evaluate(
 # command line (``wamlab eval``)
 
 
-def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int = 0, live: str | None = None,
+def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int = HELD_OUT_SEED,
+             live: str | None = None,
              out: str | os.PathLike | None = None, embodiment: str = "robot", randomize: str | None = None,
              max_steps: int | None = None, image_size: int | None = None, rerun_save: str | None = None,
              device: str | None = None, progress: bool = True, normalizer: Any = None) -> EvalResult:
@@ -1244,7 +617,9 @@ def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int
     ``device`` is checked first (:func:`wamlab.bounds.check_device`); ``workers`` is capped
     at the CPU cores (with a note); ``image_size`` None takes the size of the checkpoint's
     training images (recorded by ``wamlab train``; 64 for the expert and older checkpoints),
-    and another size is refused. The ``out`` file is locked for the run
+    and another size is refused. ``seed`` defaults to the held-out seeds
+    (``wamlab.seeds.HELD_OUT_SEED``); the seeds used are printed before the rollouts start.
+    The ``out`` file is locked for the run
     (:class:`wamlab.lock.OutputLock`): a second eval writing it at the same time is refused.
     """
     from wamlab.bounds import check_device, cpu_cores
@@ -1265,6 +640,17 @@ def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int
     with path_errors("--out"), OutputLock(out, what="wamlab eval", is_file=True):
         return _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, randomize, max_steps,
                          image_size, rerun_save, device, progress, normalizer)
+
+
+def describe_seeds(seed: int, episodes: int) -> str:
+    """Which seeds an evaluation from ``seed`` uses, and whether ``wamlab collect`` records them
+    by default (from ``wamlab.seeds.COLLECT_SEED``)."""
+    counted = isinstance(episodes, int) and episodes > 0
+    used = f"seeds {seed_range(seed, episodes)}" if counted else f"seeds from {seed}"
+    if isinstance(seed, int) and seed >= HELD_OUT_SEED:
+        return f"{used} (held out: `wamlab collect` records from seed {COLLECT_SEED} by default)"
+    return (f"{used} (--seed {seed}: these may be seeds `wamlab collect` recorded for training; "
+            f"the held-out seeds start at {HELD_OUT_SEED})")
 
 
 def _checked_image_size(ckpt: str | os.PathLike, image_size: int | None) -> int | None:
@@ -1302,6 +688,7 @@ def _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, random
         axes = () if randomize.strip().lower() in ("", "none") else tuple(
             a.strip() for a in randomize.split(",") if a.strip())
     policy = EXPERT if ckpt == EXPERT else ckpt
+    print(f"wamlab eval: {describe_seeds(seed, episodes)}", flush=True)
     res = evaluate(policy, task, episodes=episodes, seed=seed, workers=workers, embodiment=embodiment,
                    randomize=axes, max_steps=max_steps, live=live, rerun_save=rerun_save, progress=progress,
                    image_size=image_size, device=device, normalizer=normalizer)
@@ -1311,4 +698,3 @@ def _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, random
         path = res.save(out)
         print(f"wamlab eval: results -> {path}")
     return res
-

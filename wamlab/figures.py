@@ -77,9 +77,10 @@ def missing_studies(notebooks: list[Path]) -> dict[str, str]:
 
 
 def execute_notebook(
-    path: Path, figures_dir: Path, *, quick: bool, seed: int, timeout_s: int | None
+    path: Path, figures_dir: Path, *, quick: bool, seed: int, timeout_s: int | None, progress: bool = True
 ) -> NotebookResult:
-    """Execute one notebook with papermill into ``figures/<stem>/<stem>.ipynb``."""
+    """Execute one notebook with papermill into ``figures/<stem>/<stem>.ipynb`` (``progress``:
+    papermill's per-cell bar)."""
     import papermill
 
     out_dir = (figures_dir / path.stem).resolve()
@@ -89,7 +90,7 @@ def execute_notebook(
     start = time.perf_counter()
     params = {"QUICK": bool(quick), "SEED": int(seed), "FIGURE_DIR": str(out_dir)}
     with _cache_events() as stats:
-        res = _execute(papermill, path, partial, params, timeout_s, start)
+        res = _execute(papermill, path, partial, params, timeout_s, start, progress)
     res.cache = stats
     if res.status != "ok":
         return res
@@ -142,7 +143,7 @@ def _cache_events():
 
 
 def _execute(papermill, path: Path, partial: Path, params: dict, timeout_s: int | None,
-             start: float) -> NotebookResult:
+             start: float, progress: bool = True) -> NotebookResult:
     try:
         papermill.execute_notebook(
             str(path),
@@ -150,7 +151,7 @@ def _execute(papermill, path: Path, partial: Path, params: dict, timeout_s: int 
             parameters=params,
             kernel_name="python3",
             cwd=str(path.parent.resolve()),
-            progress_bar=True,
+            progress_bar=progress,
             execution_timeout=timeout_s,
         )
     except Exception as exc:  # noqa: BLE001 - reported with notebook and cell
@@ -165,9 +166,11 @@ def _execute(papermill, path: Path, partial: Path, params: dict, timeout_s: int 
     return NotebookResult(path.stem, "ok", time.perf_counter() - start, str(partial))
 
 
-def _set_environment(quick: bool, fresh: bool) -> dict[str, str | None]:
+def _set_environment(quick: bool, fresh: bool, progress: bool = True) -> dict[str, str | None]:
     """Environment the notebook kernels inherit; returns the previous values."""
     changes: dict[str, str | None] = {}
+    if not progress:  # tqdm >= 4.66 takes its `disable` default from $TQDM_DISABLE when imported
+        changes["TQDM_DISABLE"] = "1"
     if quick:  # quick runs (and CI) use the tiny test-preset encoders instead of training cpu ones
         changes["WAMLAB_ENCODER_PRESET"] = os.environ.get("WAMLAB_ENCODER_PRESET") or "test"
     if fresh:  # artifacts built before this moment are rebuilt, those built during the run reused
@@ -195,23 +198,27 @@ def run(
     figures_dir: str | os.PathLike = "figures",
     timeout_s: int | None = None,
     fresh: bool = False,
+    progress: bool = True,
 ) -> int:
     """Execute the notebooks; return a process exit code (non-zero if any failed).
+
+    ``progress=False`` turns off papermill's cell bars and, through ``$TQDM_DISABLE``, the
+    tqdm bars inside the notebook kernels.
 
     ``fresh`` rebuilds every cached artifact (datasets, encoders, checkpoints) once in this
     run instead of reusing older ones. Quick runs write to ``<figures_dir>/_quick/`` and use
     the ``test`` encoder preset (``WAMLAB_ENCODER_PRESET``). A full run (re)writes the
     gallery ``<figures_dir>/README.md`` from every executed notebook present.
     """
-    old_env = _set_environment(quick, fresh)
+    old_env = _set_environment(quick, fresh, progress)
     try:
         return _run(quick=quick, only=only, jobs=jobs, seed=seed, notebooks_dir=notebooks_dir,
-                    figures_dir=figures_dir, timeout_s=timeout_s, fresh=fresh)
+                    figures_dir=figures_dir, timeout_s=timeout_s, fresh=fresh, progress=progress)
     finally:
         _restore_environment(old_env)
 
 
-def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh) -> int:
+def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh, progress=True) -> int:
     if jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     nb_dir, fig_dir = Path(notebooks_dir), Path(figures_dir)
@@ -223,10 +230,11 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
 
     with OutputLock(fig_dir, what="wamlab figures"):
         return _run_locked(notebooks, missing, quick=quick, only=only, jobs=jobs, seed=seed, nb_dir=nb_dir,
-                           fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh)
+                           fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh, progress=progress)
 
 
-def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir, timeout_s, fresh) -> int:
+def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir, timeout_s, fresh,
+                progress=True) -> int:
     """:func:`run` while holding the figures folder's lock (one ``wamlab figures`` per folder)."""
     fig_dir.mkdir(parents=True, exist_ok=True)
     t_run = time.perf_counter()
@@ -237,14 +245,15 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     if jobs == 1 or len(notebooks) <= 1:
         for nb in notebooks:
             print(f"--> {nb.name}")
-            res = execute_notebook(nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s)
+            res = execute_notebook(nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s, progress=progress)
             print(f"    {res.status} in {res.wall_s:.1f} s; {res.cache_line()}"
                   + (f": {res.error}" if res.error else ""))
             results.append(res)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = [
-                pool.submit(execute_notebook, nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s)
+                pool.submit(execute_notebook, nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s,
+                            progress=progress)
                 for nb in notebooks
             ]
             for fut in futures:

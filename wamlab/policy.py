@@ -498,7 +498,7 @@ class Policy(nn.Module):
         are True in ``<key>_is_pad`` (the LeRobot convention). This is the one declaration
         that both the training windows (:func:`wamlab.prepare.default_prepare` and the
         models' prepare hooks) and closed-loop evaluation
-        (:meth:`wamlab.evaluate.ObservationAdapter.for_policy`) build from.
+        (:meth:`wamlab.processor.ObservationAdapter.for_policy`) build from.
 
         Default: the config's ``context`` and ``decimation`` fields where it has them
         (Being-M0.7's prior context), else ``(1, 1)``, the current frame only. A model

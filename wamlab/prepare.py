@@ -54,9 +54,8 @@ of the dataset (:func:`dataset_fingerprint`, so a copy of a dataset elsewhere re
 and an edited one does not), the encoder actually used
 (``wamlab.encoders.registry.encoder_identity``: user weights, or the effective preset and
 checkpoint key), the camera, the encoder output and the source of the code that computes
-it. A frozen encoder that is not trained yet is trained and cached by
-``wamlab.encoders.registry.get_encoder`` here, in the prepare step: model constructors
-never train one. Precomputed features enter a batch under :func:`feature_key`; a model
+it. A frozen encoder that is not trained yet is trained and cached here, in the prepare
+step (``wamlab.encoders.registry.build_encoder``): model constructors never train one. Precomputed features enter a batch under :func:`feature_key`; a model
 that finds them there does not run its frozen encoder (:class:`FrameFeatures` adds them to
 ``WindowDataset`` samples).
 """
@@ -112,10 +111,6 @@ ENCODER_OUTPUTS: dict[str, tuple[str, ...]] = {
 """Per frozen encoder, the outputs :func:`frame_features` can cache (the first is the default)."""
 
 FEATURES_FILE = "features.npy"
-
-_FEATURE_CODE = ("wamlab.prepare", "wamlab.encoders.registry", "wamlab.encoders.frames", "wamlab.data.reader",
-                 "wamlab.data.features")
-"""Modules whose source keys a features artifact (besides the encoder's own module)."""
 
 _SPLIT_STREAM = 0x5E1EC7
 """Second seed word of the episode split, so that it is not the stream of anything else."""
@@ -407,7 +402,10 @@ def frame_features(root: str | os.PathLike, encoder: str, camera: str, *, preset
                            file=ds.root, feature=img)
     config = {"dataset": dataset_fingerprint(root), "camera": camera, "output": output,
               "encoder": registry.encoder_identity(encoder, preset)}
-    code = (*_FEATURE_CODE, registry.ENCODERS[encoder].module.__name__)
+    code = (__name__, registry.ENCODERS[encoder].module.__name__)  # the encoder is chosen by name
+    # the explicit build of the frozen encoder, even when its features are cached: the
+    # policy trained on them loads the same encoder at evaluation, and never trains one
+    registry.build_encoder(encoder, preset, progress=progress)
 
     def build(work: Path) -> dict[str, Any]:
         module = registry.get_encoder(encoder, preset, progress=progress)

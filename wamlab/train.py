@@ -22,18 +22,9 @@ earlier when the held-out loss has reached a plateau:
 * **Outputs** under ``out_dir`` (rank 0 only): ``metrics.jsonl`` and ``metrics.csv``
   (every ``log_every`` steps, the mean over the window of every name in ``metrics`` plus
   ``lr``, ``grad_norm``, ``samples_per_s``), and ``checkpoints/step_XXXXXXXX/`` every
-  ``save_every`` steps and at the end, each written atomically by
-  :func:`wamlab.io.save_checkpoint`::
-
-      model.safetensors     the policy's weights
-      config.json           {"policy": {"name", "config"}, "train": TrainConfig}
-      extra.json            step, world size, last metrics, "normalization": the
-                            normalizer's state_dict() (None without a normalizer),
-                            "best_step" / "best_val_loss" (None without validation)
-      ema.safetensors       EMA weights (when ema_decay is set)
-      training_state.pt     optimizer, scheduler, grad scaler, sampler state, the
-                            RNG states (torch, CUDA, Python, NumPy) of every rank and
-                            the plateau state (below)
+  ``save_every`` steps and at the end, written atomically (their layout, the best
+  checkpoint, resume and :func:`load_policy`: :mod:`wamlab.checkpoint`). With
+  ``tensorboard`` the metric rows also go to ``tensorboard/`` as TensorBoard scalars.
 * **Validation and early stopping** (``val_dataset`` given and ``eval_every > 0``):
   after every ``eval_every``-th step and after step ``config.steps``, the held-out loss
   is the sample-weighted mean of ``policy.forward(batch)[0]`` over the first
@@ -85,6 +76,12 @@ Normalisation lives outside the model: a ``normalizer`` is any object with
 key ``"normalization"``); every batch goes through its ``normalize(batch) -> batch``
 (:class:`wamlab.data.Normalizer`), or through ``normalizer(batch)`` if it is a plain
 callable, before the forward.
+
+The loop's parts have their own modules: data order (:mod:`wamlab.sampling`), AdamW
+groups, schedule and EMA (:mod:`wamlab.optim`), held-out evaluation and early stopping
+(:mod:`wamlab.validation`), processes (:mod:`wamlab.distributed`), RNG state
+(:mod:`wamlab.rng`), checkpoints (:mod:`wamlab.checkpoint`); ``wamlab train`` is
+:func:`wamlab.cli.train_cli`.
 """
 
 from __future__ import annotations
@@ -92,33 +89,38 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
-import hashlib
-import io
 import json
 import logging
 import math
 import os
-import random
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
-import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import nn
 
-from wamlab.errors import (
-    CheckpointError,
-    CheckpointNotFoundError,
-    ConfigError,
-    ConfigFileError,
-    CorruptFileError,
-    DatasetError,
-    TrainingError,
+from wamlab.checkpoint import (
+    CHECKPOINTS,
+    best_checkpoint,
+    best_checkpoint_name,
+    latest_checkpoint,
+    load_policy,
+    prune_best_checkpoints,
+    remove_checkpoint_leftovers,
+    restore_training_checkpoint,
+    save_best_checkpoint,
+    save_training_checkpoint,
 )
-from wamlab.io import atomic_write, load_checkpoint, save_checkpoint
-from wamlab.policy import Policy, make_policy, policy_class, resolve_device
+from wamlab.distributed import Dist, barrier, gather, setup_distributed, to_device
+from wamlab.errors import CheckpointError, ConfigError, TrainingError
+from wamlab.io import atomic_write
+from wamlab.optim import EMA, lr_factor, param_groups
+from wamlab.policy import Policy, resolve_device
+from wamlab.rng import mix_seed, seed_all
+from wamlab.sampling import EpochSampler, RankBatches, StepSampler
+from wamlab.validation import HeldOut, Plateau
 
 __all__ = [
     "EMA",
@@ -131,23 +133,15 @@ __all__ = [
     "load_policy",
     "lr_factor",
     "mix_seed",
+    "run_folder_lock",
     "train",
 ]
 
 log = logging.getLogger(__name__)
 
-CHECKPOINTS = "checkpoints"
-TRAINING_STATE = "training_state.pt"
-EMA_FILE = "ema.safetensors"
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
 SUMMARY = "training_summary.json"
-BEST_PREFIX = "best_"
-
-# TrainConfig fields whose change on resume is expected (no warning)
-_BENIGN_TRAIN_FIELDS = {"steps", "log_every", "save_every", "out_dir", "device", "num_workers",
-                        "progress", "max_steps_per_run", "keep_checkpoints", "ddp_find_unused_parameters",
-                        "patience"}
 
 
 # ----------------------------------------------------------------------------------
@@ -191,6 +185,11 @@ class TrainConfig:
             improvement (0.01: 1% below the loss of the last improving evaluation).
         val_fraction: the share of episodes that :func:`train_cli` holds out for
             validation (:func:`train` itself takes a ``val_dataset``).
+        tensorboard: also write every metric row to ``<out_dir>/tensorboard/`` through
+            ``torch.utils.tensorboard.SummaryWriter`` (rank 0; needs ``out_dir`` and the
+            ``tensorboard`` package): ``train/loss``, ``train/lr``, the other training
+            metrics as ``train/<name>``, and at evaluations ``held_out/loss`` and
+            ``held_out/train_loss``. A resumed run drops the events after its checkpoint.
     """
 
     steps: int = 1000
@@ -220,6 +219,7 @@ class TrainConfig:
     patience: int | None = 10
     min_delta: float = 0.01
     val_fraction: float = 0.1
+    tensorboard: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.betas, list):
@@ -271,6 +271,10 @@ class TrainConfig:
             raise bad("val_fraction", "must be a number in [0, 1)")
         if self.out_dir is not None and not isinstance(self.out_dir, str):
             raise bad("out_dir", "must be a path or None")
+        if not isinstance(self.tensorboard, bool):
+            raise bad("tensorboard", "must be true or false")
+        if self.tensorboard and self.out_dir is None:
+            raise bad("tensorboard", "needs an out_dir to write to (out_dir is None)")
         if self.device is not None:
             from wamlab.bounds import check_device
 
@@ -368,409 +372,6 @@ class TrainResult:
 
 
 # ----------------------------------------------------------------------------------
-# seeds, schedule, data order
-
-
-def mix_seed(*values: int) -> int:
-    """A 63-bit seed from integers (BLAKE2b; stable across processes and platforms)."""
-    data = ",".join(str(int(v)) for v in values).encode()
-    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 1
-
-
-def lr_factor(step: int, config: TrainConfig) -> float:
-    """Multiplier of ``config.lr`` for the update at ``step`` (0-based)."""
-    w = config.warmup_steps
-    if step < w:
-        return (step + 1) / w
-    if config.schedule == "constant":
-        return 1.0
-    span = max(1, config.steps - w)
-    progress = min(1.0, (step - w) / span)
-    lo = config.min_lr_ratio
-    if config.schedule == "linear":
-        return lo + (1.0 - lo) * (1.0 - progress)
-    return lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-@runtime_checkable
-class StepSampler(Protocol):
-    """Data order as a function of the step: ``batch_indices(step, global_batch_size)``.
-
-    ``state_dict()`` / ``load_state_dict()`` are saved in / restored from checkpoints.
-    """
-
-    def batch_indices(self, step: int, batch_size: int) -> Sequence[int]: ...
-
-    def state_dict(self) -> dict[str, Any]: ...
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None: ...
-
-
-class EpochSampler:
-    """Shuffled epochs: epoch ``e`` is ``randperm(n)`` from a generator seeded by
-    ``mix_seed(seed, e)``; step ``s`` takes global batch ``s mod (n // B)`` of epoch
-    ``s // (n // B)`` (the last ``n mod B`` indices of each epoch are dropped)."""
-
-    def __init__(self, n: int, seed: int = 0, shuffle: bool = True) -> None:
-        if n < 1:
-            raise ConfigError(f"EpochSampler: dataset is empty (n={n})")
-        self.n, self.seed, self.shuffle = int(n), int(seed), bool(shuffle)
-        self._epoch: int | None = None
-        self._perm: Tensor | None = None
-
-    def _permutation(self, epoch: int) -> Tensor:
-        if epoch != self._epoch:
-            if self.shuffle:
-                g = torch.Generator().manual_seed(mix_seed(self.seed, epoch))
-                self._perm = torch.randperm(self.n, generator=g)
-            else:
-                self._perm = torch.arange(self.n)
-            self._epoch = epoch
-        return self._perm
-
-    def batches_per_epoch(self, batch_size: int) -> int:
-        return self.n // batch_size
-
-    def batch_indices(self, step: int, batch_size: int) -> list[int]:
-        per_epoch = self.batches_per_epoch(batch_size)
-        if per_epoch < 1:
-            raise ConfigError(
-                f"dataset has {self.n} samples, fewer than one global batch of {batch_size}"
-            )
-        epoch, i = divmod(step, per_epoch)
-        return self._permutation(epoch)[i * batch_size : (i + 1) * batch_size].tolist()
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"kind": "EpochSampler", "n": self.n, "seed": self.seed, "shuffle": self.shuffle}
-
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        if state.get("kind") != "EpochSampler":
-            log.warning("checkpoint sampler state is %r, not EpochSampler; data order may differ", state.get("kind"))
-            return
-        if state.get("n") != self.n:
-            log.warning("dataset size changed since the checkpoint (%s -> %s): the data order differs "
-                        "from the original run", state.get("n"), self.n)
-        if (state.get("seed"), state.get("shuffle")) != (self.seed, self.shuffle):
-            log.warning("sampler seed/shuffle changed since the checkpoint: the data order differs")
-
-
-class _RankBatches(torch.utils.data.Sampler):
-    """Batch sampler for DataLoader: this rank's share of the global batch of each step."""
-
-    def __init__(self, sampler: StepSampler, start: int, stop: int, batch_size: int, rank: int, world: int) -> None:
-        self.sampler, self.start, self.stop = sampler, start, stop
-        self.batch_size, self.rank, self.world = batch_size, rank, world
-
-    def __len__(self) -> int:
-        return max(0, self.stop - self.start)
-
-    def __iter__(self) -> Iterator[list[int]]:
-        global_batch = self.batch_size * self.world
-        for step in range(self.start, self.stop):
-            idx = list(self.sampler.batch_indices(step, global_batch))
-            if len(idx) != global_batch:
-                raise ValueError(f"sampler gave {len(idx)} indices for step {step}, expected {global_batch}")
-            yield idx[self.rank :: self.world]
-
-
-# ----------------------------------------------------------------------------------
-# EMA
-
-
-class EMA:
-    """Exponential moving average of a module's weights.
-
-    ``shadow <- decay * shadow + (1 - decay) * param`` after every optimizer step (float32
-    for floating tensors); buffers (and non-float tensors) are copied. Keys are the
-    module's ``state_dict`` keys (shared submodules appear under each of their names).
-    """
-
-    def __init__(self, module: nn.Module, decay: float) -> None:
-        self.decay = float(decay)
-        self.module = module
-        self.shadow = {k: v.detach().clone().float() if v.is_floating_point() else v.detach().clone()
-                       for k, v in module.state_dict().items()}
-
-    @torch.no_grad()
-    def update(self) -> None:
-        shadows, values = [], []
-        for k, v in self.module.state_dict(keep_vars=True).items():
-            if isinstance(v, nn.Parameter) and v.is_floating_point():
-                shadows.append(self.shadow[k])
-                values.append(v.detach().float())
-            else:
-                self.shadow[k].copy_(v.detach())
-        if shadows:
-            torch._foreach_lerp_(shadows, values, 1.0 - self.decay)
-
-    def state_dict(self) -> dict[str, Tensor]:
-        return dict(self.shadow)
-
-    def load_state_dict(self, state: Mapping[str, Tensor]) -> None:
-        missing = sorted(set(self.shadow) - set(state))
-        if missing:
-            raise CheckpointError(f"EMA state lacks keys {missing[:5]}")
-        for k in self.shadow:
-            self.shadow[k].copy_(state[k])
-
-    @torch.no_grad()
-    def copy_to(self, module: nn.Module) -> None:
-        """Load the EMA weights into ``module`` (same architecture)."""
-        sd = module.state_dict()
-        module.load_state_dict({k: self.shadow[k].to(sd[k].dtype) for k in sd})
-
-
-# ----------------------------------------------------------------------------------
-# distributed
-
-
-@dataclasses.dataclass
-class _Dist:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    created: bool = False
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def _setup_distributed(device: torch.device) -> tuple[_Dist, torch.device]:
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        info = _Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)), False)
-    else:
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        if world <= 1:
-            return _Dist(), device
-        if not dist.is_available():
-            raise RuntimeError("WORLD_SIZE > 1 but torch.distributed is not available")
-        rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", 0))
-        backend = "nccl" if device.type == "cuda" else "gloo"
-        if device.type == "cuda":
-            torch.cuda.set_device(local)
-        dist.init_process_group(backend=backend, rank=rank, world_size=world)
-        info = _Dist(rank, world, local, True)
-    if device.type == "cuda" and info.world > 1:
-        device = torch.device("cuda", info.local_rank)
-        torch.cuda.set_device(device)
-    return info, device
-
-
-def _gather(obj: Any, d: _Dist) -> list[Any]:
-    if d.world == 1:
-        return [obj]
-    import torch.distributed as dist
-
-    out: list[Any] = [None] * d.world
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def _barrier(d: _Dist) -> None:
-    if d.world > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
-# ----------------------------------------------------------------------------------
-# RNG state
-
-
-def _seed_all(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - the global NumPy RNG that user code may draw from
-    torch.manual_seed(seed)
-
-
-def _rng_state(device: torch.device) -> dict[str, Any]:
-    name, keys_, pos, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 - saved for resume
-    state = {
-        "torch": torch.get_rng_state(),
-        "python": random.getstate(),
-        "numpy": {"name": name, "keys": torch.from_numpy(keys_.astype(np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached_gaussian": float(gauss)},
-    }
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def _set_rng_state(state: Mapping[str, Any], device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
-    n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"],  # noqa: NPY002
-                         n["has_gauss"], n["cached_gaussian"]))
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"], device)
-
-
-@contextlib.contextmanager
-def _fixed_rng(seed: int, device: torch.device) -> Iterator[None]:
-    """Run the block with every RNG (torch CPU, ``device``'s CUDA generator, Python,
-    NumPy) seeded from ``seed``; restore their previous states afterwards."""
-    saved = _rng_state(device)
-    try:
-        random.seed(seed)
-        np.random.seed(seed % 2**32)  # noqa: NPY002 - the global NumPy RNG that user code may draw from
-        torch.default_generator.manual_seed(seed)
-        if device.type == "cuda":
-            with torch.cuda.device(device):
-                torch.cuda.manual_seed(seed)
-        yield
-    finally:
-        _set_rng_state(saved, device)
-
-
-# ----------------------------------------------------------------------------------
-# checkpoints
-
-
-def _ckpt_name(step: int) -> str:
-    return f"step_{step:08d}"
-
-
-def latest_checkpoint(out_dir: str | os.PathLike) -> Path | None:
-    """Newest complete checkpoint ``<out_dir>/checkpoints/step_*`` (or None)."""
-    root = Path(out_dir) / CHECKPOINTS
-    if not root.is_dir():
-        return None
-    found = []
-    for p in root.iterdir():
-        if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit() and (p / "model.safetensors").is_file():
-            found.append((int(p.name[5:]), p))
-    return max(found)[1] if found else None
-
-
-def _best_name(step: int) -> str:
-    return f"{BEST_PREFIX}{step:08d}"
-
-
-def _best_dirs(out_dir: Path) -> list[tuple[int, Path]]:
-    root = out_dir / CHECKPOINTS
-    if not root.is_dir():
-        return []
-    n = len(BEST_PREFIX)
-    return sorted((int(p.name[n:]), p) for p in root.iterdir()
-                  if p.is_dir() and p.name.startswith(BEST_PREFIX) and p.name[n:].isdigit())
-
-
-def best_checkpoint(out_dir: str | os.PathLike) -> Path | None:
-    """The run's best checkpoint ``<out_dir>/checkpoints/best_XXXXXXXX`` (lowest held-out
-    loss), or None when the run has none.
-
-    With step checkpoints present it is the best step recorded by the newest of them
-    (``extra.json`` ``"best_step"``), so that it always matches the state a resume
-    continues from; without any, the newest complete ``best_*`` folder.
-    """
-    out_dir = Path(out_dir)
-    latest = latest_checkpoint(out_dir)
-    if latest is not None:
-        from wamlab.io import load_json
-
-        extra = load_json(latest / "extra.json") if (latest / "extra.json").is_file() else {}
-        step = extra.get("best_step") if isinstance(extra, Mapping) else None
-        if not isinstance(step, int):
-            return None
-        path = out_dir / CHECKPOINTS / _best_name(step)
-        return path if (path / "model.safetensors").is_file() else None
-    found = [p for _, p in _best_dirs(out_dir) if (p / "model.safetensors").is_file()]
-    return found[-1] if found else None
-
-
-def _prune_best(out_dir: Path, keep: int | None = None, after: int | None = None) -> None:
-    """Remove the ``best_*`` folders other than ``best_<keep>`` (``after`` given: only
-    those of steps after ``after``)."""
-    import shutil
-
-    for step, path in _best_dirs(out_dir):
-        if (after is not None and step > after) or (after is None and step != keep):
-            shutil.rmtree(path, ignore_errors=True)
-
-
-def _policy_record(policy: Policy) -> dict[str, Any]:
-    return {"name": policy.name, "config": policy.config.to_dict()}
-
-
-def _check_policy_matches(ckpt: Path, saved: Mapping[str, Any], policy: Policy) -> None:
-    name = saved.get("name")
-    if name != policy.name:
-        raise CheckpointError(
-            f"cannot resume from {ckpt}: it was written by policy {name!r}, not {policy.name!r} "
-            f"(use another out_dir, or resume=False)"
-        )
-    old, new = saved.get("config", {}), policy.config.to_dict()
-    diffs = [f"{k}: checkpoint {old.get(k)!r}, now {new.get(k)!r}"
-             for k in sorted(set(old) | set(new)) if k != "device" and old.get(k) != new.get(k)]
-    if diffs:
-        raise CheckpointError(
-            f"cannot resume from {ckpt}: the {policy.name!r} config differs: " + "; ".join(diffs)
-        )
-
-
-def _safetensors_bytes(tensors: Mapping[str, Tensor]) -> bytes:
-    from safetensors.torch import save
-
-    return save({k: v.detach().cpu().contiguous() for k, v in tensors.items()})
-
-
-def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | torch.device | None = "cpu",
-                config_overrides: Mapping[str, Any] | None = None, best: bool = True) -> tuple[Policy, Any]:
-    """Policy (in eval mode) and normalisation state from a checkpoint written by :func:`train`.
-
-    Args:
-        path: a checkpoint folder, or a run's ``out_dir``: its best checkpoint
-            (:func:`best_checkpoint`) when it has one and ``best`` is True, else its
-            newest step checkpoint.
-        use_ema: load the EMA weights when the checkpoint has them.
-        device: where the policy goes (None = its config's device).
-        config_overrides: inference-time config changes, e.g.
-            ``{"n_action_steps": 1, "temporal_ensemble_m": 0.01}``.
-        best: for a run folder, prefer the best checkpoint over the newest.
-
-    Returns:
-        ``(policy, normalization)`` where ``normalization`` is what the training
-        normalizer's ``state_dict()`` returned (None if there was none).
-    """
-    path = Path(path)
-    if not (path / "model.safetensors").is_file():
-        found = (best_checkpoint(path) if best else None) or latest_checkpoint(path)
-        if found is None:
-            raise CheckpointNotFoundError(f"no wamlab checkpoint in {path}")
-        path = found
-    state, config, extra = load_checkpoint(path)
-    if "policy" not in config:
-        raise CheckpointError(f"{path} is not a wamlab training checkpoint (config has no 'policy')")
-    rec = config["policy"]
-    if not isinstance(rec, Mapping) or not isinstance(rec.get("name"), str) or not isinstance(rec.get("config"), Mapping):
-        raise CorruptFileError(f"{path / 'config.json'}: 'policy' must be {{'name': str, 'config': {{...}}}}")
-    try:
-        cfg = policy_class(rec["name"]).config_class.from_dict(rec["config"])
-    except ConfigError as exc:
-        raise ConfigFileError(f"{path / 'config.json'}: 'policy' config: {exc}") from None
-    changes = dict(config_overrides or {})
-    if device is not None:
-        changes["device"] = str(device)
-    cfg = dataclasses.replace(cfg, **changes) if changes else cfg
-    policy = make_policy(rec["name"], cfg)
-    if use_ema and (path / EMA_FILE).is_file():
-        from safetensors.torch import load_file
-
-        state = load_file(os.fspath(path / EMA_FILE))
-    sd = policy.state_dict()
-    try:
-        policy.load_state_dict({k: v.to(sd[k].dtype) if k in sd else v for k, v in state.items()})
-    except RuntimeError as exc:
-        raise CheckpointError(f"{path}: the weights do not fit the {rec['name']!r} policy: {exc}") from None
-    policy.eval()
-    return policy, extra.get("normalization")
-
-
-# ----------------------------------------------------------------------------------
 # metrics
 
 
@@ -827,141 +428,45 @@ class _MetricsLog:
                 csv.DictWriter(f, fieldnames=self.fields, lineterminator="\n").writerow(row)
 
 
-# ----------------------------------------------------------------------------------
-# validation
-
-_VAL_SEED_TAG = 0x7A11DA7E  # mixed with config.seed: the RNG seed of every held-out evaluation
-
-
-@dataclasses.dataclass
-class _Plateau:
-    """Early-stopping state: the best evaluation (lowest held-out loss), the loss of the
-    last improving evaluation (``ref_val``), evaluations since then, and the curve."""
-
-    best_val: float | None = None
-    best_step: int | None = None
-    ref_val: float | None = None
-    since: int = 0
-    curve: list[dict[str, Any]] = dataclasses.field(default_factory=list)
-
-    def update(self, step: int, val: float, train_loss: float | None, min_delta: float) -> bool:
-        """Record an evaluation; True when it is a new best (lowest loss so far)."""
-        self.curve.append({"step": step, "train_loss": train_loss, "val_loss": val})
-        if self.ref_val is None or val < self.ref_val - min_delta * abs(self.ref_val):
-            self.ref_val, self.since = val, 0
-        else:
-            self.since += 1
-        if self.best_val is None or val < self.best_val:
-            self.best_val, self.best_step = val, step
-            return True
-        return False
-
-    def exhausted(self, patience: int | None) -> bool:
-        return patience is not None and bool(self.curve) and self.since >= patience
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"best_val": self.best_val, "best_step": self.best_step, "ref_val": self.ref_val,
-                "since": self.since, "curve": [dict(e) for e in self.curve]}
-
-    @classmethod
-    def from_state(cls, state: Mapping[str, Any]) -> _Plateau:
-        return cls(best_val=state["best_val"], best_step=state["best_step"], ref_val=state["ref_val"],
-                   since=int(state["since"]), curve=[dict(e) for e in state["curve"]])
+TENSORBOARD_DIR = "tensorboard"
+TENSORBOARD_INSTALL = "pip install 'tensorboard>=2.17,<3'"
+_TENSORBOARD_TAGS = {"loss": "train/loss", "lr": "train/lr", "val_loss": "held_out/loss",
+                     "train_loss": "held_out/train_loss"}
 
 
-class _HeldOut:
-    """The held-out set of a run: the first ``max_batches`` batches of ``batch_size``
-    samples of ``dataset`` in index order (the last may be smaller), collated and
-    normalised once (with a fixed RNG, in case the dataset or normaliser draws random
-    numbers) and kept in CPU memory."""
-
-    def __init__(self, dataset: Any, batch_size: int, max_batches: int, collate_fn: Any, norm_fn: Any,
-                 seed: int, device: torch.device) -> None:
-        try:
-            n = len(dataset)
-        except TypeError:
-            raise ConfigError(f"val_dataset must be a map-style dataset with a length, got "
-                              f"{type(dataset).__name__}") from None
-        if n < 1:
-            raise ConfigError("val_dataset is empty: hold out at least one sample, or set eval_every=0")
-        self.dataset, self.collate_fn, self.norm_fn = dataset, collate_fn, norm_fn
-        self.seed, self.device = seed, device
-        stop = min(n, batch_size * max_batches)
-        self.index = [list(range(i, min(i + batch_size, stop))) for i in range(0, stop, batch_size)]
-        self._batches: list[tuple[Any, int]] | None = None
-
-    def batches(self, policy: Policy) -> list[tuple[Any, int]]:
-        if self._batches is None:
-            out = []
-            with _fixed_rng(mix_seed(self.seed, _VAL_SEED_TAG, 1), self.device):
-                for idx in self.index:
-                    batch = self.collate_fn([self.dataset[i] for i in idx])
-                    if not out:
-                        _check_val_batch(policy, batch)
-                    out.append((self.norm_fn(batch) if self.norm_fn is not None else batch, len(idx)))
-            self._batches = out
-        return self._batches
-
-    def loss(self, policy: Policy, ema: EMA | None, use_amp: bool, amp_dtype: torch.dtype) -> float:
-        """Sample-weighted mean of ``policy.forward(batch)[0]`` over the held-out batches:
-        eval mode, no gradients, EMA weights if ``ema``, every RNG seeded alike at every
-        call; the policy's weights, mode and the caller's RNG states are restored."""
-        batches = self.batches(policy)
-        device = self.device
-        saved = None
-        if ema is not None:
-            saved = {k: v.detach().clone() for k, v in policy.state_dict().items()}
-            ema.copy_to(policy)
-        was_training = policy.training
-        policy.eval()
-        total, count = 0.0, 0
-        try:
-            with _fixed_rng(mix_seed(self.seed, _VAL_SEED_TAG), device), torch.no_grad():
-                for batch, size in batches:
-                    with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=use_amp):
-                        loss, _ = policy(_to_device(batch, device))
-                    total += float(loss) * size
-                    count += size
-        finally:
-            if saved is not None:
-                policy.load_state_dict(saved)
-            policy.train(was_training)
-        return total / count
-
-
-def _check_val_batch(policy: Policy, batch: Any) -> None:
+def tensorboard_writer_class() -> type:
+    """``torch.utils.tensorboard.SummaryWriter``; a one-line ConfigError saying how to install
+    ``tensorboard`` when it is not importable."""
     try:
-        policy.check_batch(batch, training=True)
-    except (KeyError, ValueError, TypeError) as exc:
-        msg = exc.args[0] if len(exc.args) == 1 and isinstance(exc.args[0], str) else str(exc)
-        try:
-            err = type(exc)(f"val_dataset: {msg}")
-        except Exception:  # an exception type that takes other arguments
-            raise exc from None
-        raise err from None
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as exc:
+        raise ConfigError(f"TrainConfig.tensorboard (--tensorboard) needs the tensorboard package, which is "
+                          f"not importable ({exc}); install it with `{TENSORBOARD_INSTALL}`") from None
+    return SummaryWriter
+
+
+class _TensorBoardLog:
+    """Metric rows as TensorBoard scalars under ``<out_dir>/tensorboard/`` (rank 0)."""
+
+    def __init__(self, out_dir: Path, resume_step: int | None) -> None:
+        writer_class = tensorboard_writer_class()
+        # purge_step: events of an earlier call past the resumed checkpoint are discarded
+        self.writer = writer_class(log_dir=os.fspath(out_dir / TENSORBOARD_DIR),
+                                   purge_step=None if resume_step is None else resume_step + 1)
+
+    def write(self, row: Mapping[str, Any]) -> None:
+        step = int(row["step"])
+        for key, value in row.items():
+            if key in ("step", "epoch") or not isinstance(value, int | float) or isinstance(value, bool):
+                continue
+            self.writer.add_scalar(_TENSORBOARD_TAGS.get(key, f"train/{key}"), float(value), step)
+
+    def close(self) -> None:
+        self.writer.close()
 
 
 # ----------------------------------------------------------------------------------
 # the loop
-
-
-def _param_groups(policy: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    decay, no_decay = [], []
-    for p in policy.parameters():
-        if p.requires_grad:
-            (decay if p.ndim >= 2 else no_decay).append(p)
-    groups = [{"params": decay, "weight_decay": weight_decay}]
-    if no_decay:
-        groups.append({"params": no_decay, "weight_decay": 0.0})
-    return groups
-
-
-def _to_device(batch: Any, device: torch.device) -> Any:
-    if isinstance(batch, Tensor):
-        return batch.to(device, non_blocking=True)
-    if isinstance(batch, Mapping):
-        return {k: _to_device(v, device) for k, v in batch.items()}
-    return batch
 
 
 def _collate(samples: list[Mapping[str, Any]]) -> dict[str, Any]:
@@ -1023,9 +528,9 @@ def train(
     if normalizer is not None and not callable(getattr(normalizer, "state_dict", None)):
         raise TypeError("normalizer must have a state_dict() method")
     device = resolve_device(config.device if config.device is not None else policy.config.device)
-    d, device = _setup_distributed(device)
+    d, device = setup_distributed(device)
     try:
-        with _run_folder_lock(config.out_dir, main=d.main):
+        with run_folder_lock(config.out_dir, main=d.main):
             if config.out_dir and d.main:
                 remove_checkpoint_leftovers(config.out_dir)
             return _train(policy, dataset, config, normalizer, sampler, resume, device, d, t_call,
@@ -1058,7 +563,7 @@ def _batch_source(dataset: Any, batch: Any) -> str:
     return text
 
 
-def _run_folder_lock(out_dir: str | os.PathLike | None, *, main: bool = True):
+def run_folder_lock(out_dir: str | os.PathLike | None, *, main: bool = True):
     """The run folder's :class:`~wamlab.lock.OutputLock` (nothing without a folder, or off
     the main rank: only rank 0 writes)."""
     if not out_dir or not main:
@@ -1068,41 +573,7 @@ def _run_folder_lock(out_dir: str | os.PathLike | None, *, main: bool = True):
     return OutputLock(out_dir, what="wamlab train")
 
 
-def remove_checkpoint_leftovers(out_dir: str | os.PathLike) -> list[Path]:
-    """Remove what a kill during a checkpoint write leaves in ``<out_dir>/checkpoints``:
-    ``.<name>.<hex>.tmpdir`` folders (never renamed into place) and ``.<name>.<hex>.old``
-    folders (moved aside before their replacement; put back when the replacement is
-    missing), and ``.<file>.<hex>.tmp`` files of interrupted atomic writes in ``out_dir``.
-    Call it only while holding the run folder's lock. Returns what was removed."""
-    import re
-    import shutil
-
-    out, removed = Path(out_dir), []
-    ckdir = out / CHECKPOINTS
-    pattern = re.compile(r"^\.(?P<name>.+)\.[0-9a-f]{8}\.(?P<kind>tmpdir|old|tmp)$")
-    for folder in (ckdir, out):
-        if not folder.is_dir():
-            continue
-        for p in sorted(folder.iterdir()):
-            m = pattern.match(p.name)
-            if m is None or (folder is out and m["kind"] != "tmp"):
-                continue
-            target = folder / m["name"]
-            if m["kind"] == "old" and p.is_dir() and not target.exists():
-                os.replace(p, target)  # killed between the two renames of a replacement
-                continue
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                with contextlib.suppress(FileNotFoundError):
-                    p.unlink()
-            removed.append(p)
-    if removed:
-        log.info("removed %d leftover(s) of interrupted checkpoint writes in %s", len(removed), out)
-    return removed
-
-
-def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dist, t_call,
+def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist, t_call,
            collate_fn, val_dataset, data_record=None) -> TrainResult:
     norm_fn = None
     if normalizer is not None:
@@ -1124,7 +595,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     val_on = val_dataset is not None and config.eval_every > 0
     if val_dataset is not None and not val_on:
         log.info("val_dataset given but TrainConfig.eval_every is 0: no validation")
-    held_out = (_HeldOut(val_dataset, config.batch_size, config.val_batches, collate_fn, norm_fn, config.seed,
+    held_out = (HeldOut(val_dataset, config.batch_size, config.val_batches, collate_fn, norm_fn, config.seed,
                          device) if val_on else None)
 
     out = Path(config.out_dir) if config.out_dir else None
@@ -1133,7 +604,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
         # a resumed run restores it from the checkpoint's buffers instead
         policy.prepare(dataset, normalizer=normalizer)
     policy.to(device)
-    optimizer = torch.optim.AdamW(_param_groups(policy, config.weight_decay), lr=config.lr,
+    optimizer = torch.optim.AdamW(param_groups(policy, config.weight_decay), lr=config.lr,
                                   betas=config.betas, weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
     scaler = torch.amp.GradScaler("cuda") if use_amp and amp_dtype == torch.float16 else None
@@ -1146,15 +617,15 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             f"{out} already holds checkpoints ({ckpt.name}); pass resume=True to continue that run, "
             "or choose another out_dir"
         )
-    plateau, t_sum, t_count = _Plateau(), 0.0, 0  # t_*: this rank's training loss since the last evaluation
+    plateau, t_sum, t_count = Plateau(), 0.0, 0  # t_*: this rank's training loss since the last evaluation
     if ckpt is not None:
-        start, saved_plateau, (t_sum, t_count) = _restore(ckpt, policy, optimizer, scheduler, scaler, ema,
+        start, saved_plateau, (t_sum, t_count) = restore_training_checkpoint(ckpt, policy, optimizer, scheduler, scaler, ema,
                                                           sampler, config, device, d)
         plateau = saved_plateau or plateau
         if out is not None and d.main:
-            _prune_best(out, after=start)  # best checkpoints of steps after the resumed one are replayed
+            prune_best_checkpoints(out, after=start)  # best checkpoints of steps after the resumed one are replayed
     else:
-        _seed_all(mix_seed(config.seed, d.rank))
+        seed_all(mix_seed(config.seed, d.rank))
     stop = config.steps if config.max_steps_per_run is None else min(config.steps, start + config.max_steps_per_run)
     if val_on and plateau.exhausted(config.patience):
         stop = start  # the run already ended on a plateau
@@ -1168,7 +639,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
 
     loader = torch.utils.data.DataLoader(
         dataset,
-        batch_sampler=_RankBatches(sampler, start, stop, config.batch_size, d.rank, d.world),
+        batch_sampler=RankBatches(sampler, start, stop, config.batch_size, d.rank, d.world),
         num_workers=config.num_workers,
         collate_fn=collate_fn,
         pin_memory=device.type == "cuda",
@@ -1176,6 +647,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
         generator=torch.Generator().manual_seed(mix_seed(config.seed, d.rank, start)),
     )
     logger = _MetricsLog(out, start if ckpt is not None else None) if (out is not None and d.main) else None
+    board = (_TensorBoardLog(out, start if ckpt is not None else None)
+             if (config.tensorboard and out is not None and d.main) else None)
     from tqdm.auto import tqdm
 
     bar = tqdm(total=config.steps, initial=start, desc=f"train {policy.name}", dynamic_ncols=True,
@@ -1197,7 +670,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 policy.check_batch(batch, training=True)
             if norm_fn is not None:
                 batch = norm_fn(batch)
-            batch = _to_device(batch, device)
+            batch = to_device(batch, device)
             with torch.autocast(device_type=device.type, dtype=amp_dtype, enabled=use_amp):
                 loss, metrics = model(batch)
             optimizer.zero_grad(set_to_none=True)
@@ -1237,7 +710,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
             if val_on and (step % config.eval_every == 0 or step == config.steps):
                 t0, t_save_before, c0 = time.perf_counter(), t_save, time.process_time()
                 value = held_out.loss(policy, ema, use_amp, amp_dtype)
-                ranks = _gather((value, t_sum, t_count), d)
+                ranks = gather((value, t_sum, t_count), d)
                 value = ranks[0][0]  # rank 0 decides, so every rank stops at the same step
                 if not math.isfinite(value):
                     raise TrainingError(f"non-finite held-out loss {value} at step {step} "
@@ -1247,7 +720,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 t_sum, t_count = 0.0, 0
                 if plateau.update(step, value, train_loss, config.min_delta) and out is not None:
                     t1 = time.perf_counter()
-                    _save_best(out, step, value, policy, ema, normalizer, config, d, data_record)
+                    save_best_checkpoint(out, step, value, policy, ema, normalizer, config, d, data_record)
                     t_save += time.perf_counter() - t1
                 stopping = plateau.exhausted(config.patience)
                 val_row = {"val_loss": value} if train_loss is None else {"val_loss": value, "train_loss": train_loss}
@@ -1261,7 +734,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 local = {k: v / window for k, v in sums.items()}
                 if grad_norm_sum is not None:
                     local["grad_norm"] = float(grad_norm_sum) / window
-                rows = _gather(local, d)
+                rows = gather(local, d)
                 row: dict[str, float] = {"step": step, "epoch": step * global_batch / n, "lr": lr_now}
                 for k in local:
                     row[k] = sum(r.get(k, 0.0) for r in rows) / len(rows)
@@ -1271,6 +744,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 last_row = row
                 if logger is not None:
                     logger.write(row)
+                if board is not None:
+                    board.write(row)
                 post = {"loss": f"{row.get('loss', float('nan')):.4g}", "lr": f"{lr_now:.2e}"}
                 if plateau.best_val is not None:
                     post["best_val"] = f"{plateau.best_val:.4g}@{plateau.best_step}"
@@ -1281,7 +756,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 (config.save_every and step % config.save_every == 0) or step == stop or stopping
             ):
                 t1, c1 = time.perf_counter(), time.process_time()
-                last_ckpt = _save(out, step, policy, optimizer, scheduler, scaler, ema, sampler,
+                last_ckpt = save_training_checkpoint(out, step, policy, optimizer, scheduler, scaler, ema, sampler,
                                   normalizer, config, last_row, d, device, plateau, (t_sum, t_count),
                                   data_record)
                 t_save += time.perf_counter() - t1
@@ -1291,9 +766,11 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
                 break
     finally:
         bar.close()
+        if board is not None:
+            board.close()
     loop_s = time.perf_counter() - t_loop
     loop_cpu_s = time.process_time() - cpu_loop - cpu_aside
-    _barrier(d)
+    barrier(d)
     done = step - start
     if val_on and plateau.exhausted(config.patience):
         stop_reason = "plateau"
@@ -1302,7 +779,7 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
     converged: bool | None = None
     if val_on and plateau.curve and config.patience is not None and stop_reason != "max_steps_per_run":
         converged = stop_reason == "plateau" or plateau.since >= config.patience
-    best_path = (out / CHECKPOINTS / _best_name(plateau.best_step)
+    best_path = (out / CHECKPOINTS / best_checkpoint_name(plateau.best_step)
                  if out is not None and plateau.best_step is not None else None)
     result = TrainResult(
         step=step, start_step=start, metrics=last_row, history=history, checkpoint=last_ckpt,
@@ -1316,297 +793,4 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: _Dis
         from wamlab.io import save_json
 
         save_json(out / SUMMARY, result.summary_dict())
-    return result
-
-
-def _save_best(out: Path, step: int, value: float, policy: Policy, ema, normalizer, config: TrainConfig,
-               d: _Dist, data_record: Mapping[str, Any] | None = None) -> Path | None:
-    """Write the new best checkpoint ``checkpoints/best_<step>`` (rank 0)."""
-    if not d.main:
-        return None
-    files = {EMA_FILE: _safetensors_bytes(ema.state_dict())} if ema is not None else None
-    norm = normalizer.state_dict() if normalizer is not None else None
-    extra = {"step": step, "world_size": d.world, "best_step": step, "best_val_loss": value, "normalization": norm}
-    if data_record is not None:
-        extra["data"] = dict(data_record)
-    cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
-    return save_checkpoint(out / CHECKPOINTS / _best_name(step), policy.state_dict(), cfg, extra, extra_files=files)
-
-
-def _save(out: Path, step: int, policy: Policy, optimizer, scheduler, scaler, ema, sampler, normalizer,
-          config: TrainConfig, metrics: Mapping[str, float], d: _Dist, device: torch.device,
-          plateau: _Plateau, train_window: tuple[float, int],
-          data_record: Mapping[str, Any] | None = None) -> Path | None:
-    # every rank's RNG and training-loss window, so each resumes its own stream
-    ranks = _gather((_rng_state(device), train_window), d)
-    if not d.main:
-        return None
-    state = {
-        "step": step,
-        "world_size": d.world,
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "scaler": scaler.state_dict() if scaler is not None else None,
-        "sampler": sampler.state_dict(),
-        "rng": [r[0] for r in ranks],
-        "plateau": plateau.state_dict(),
-        "train_loss_window": [[float(r[1][0]), int(r[1][1])] for r in ranks],
-    }
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    files = {TRAINING_STATE: buf.getvalue()}
-    if ema is not None:
-        files[EMA_FILE] = _safetensors_bytes(ema.state_dict())
-    norm = normalizer.state_dict() if normalizer is not None else None
-    extra = {"step": step, "world_size": d.world, "metrics": dict(metrics), "normalization": norm,
-             "best_step": plateau.best_step, "best_val_loss": plateau.best_val}
-    if data_record is not None:
-        extra["data"] = dict(data_record)
-    cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
-    path = save_checkpoint(out / CHECKPOINTS / _ckpt_name(step), policy.state_dict(), cfg, extra,
-                           extra_files=files)
-    _prune_best(out, keep=plateau.best_step)  # superseded best checkpoints
-    if config.keep_checkpoints:
-        import shutil
-
-        olds = sorted(p for p in (out / CHECKPOINTS).iterdir()
-                      if p.is_dir() and p.name.startswith("step_") and p.name[5:].isdigit())
-        for p in olds[: -config.keep_checkpoints]:
-            shutil.rmtree(p, ignore_errors=True)
-    return path
-
-
-def _restore(ckpt: Path, policy: Policy, optimizer, scheduler, scaler, ema, sampler, config: TrainConfig,
-             device: torch.device, d: _Dist) -> tuple[int, _Plateau | None, tuple[float, int]]:
-    """Load ``ckpt`` into the training objects; returns ``(step, plateau state or None,
-    this rank's training-loss window since the last evaluation)``."""
-    weights, cfg, extra = load_checkpoint(ckpt)
-    if "policy" not in cfg:
-        raise CheckpointError(f"cannot resume from {ckpt}: not a wamlab training checkpoint (no 'policy' in config.json)")
-    _check_policy_matches(ckpt, cfg["policy"], policy)
-    old_train = cfg.get("train", {})
-    changed = [k for k, v in config.to_dict().items()
-               if k not in _BENIGN_TRAIN_FIELDS and k in old_train and old_train[k] != v]
-    if changed:
-        log.warning("resuming %s with changed training settings %s: the run is not a continuation "
-                    "of the original", ckpt, {k: (old_train[k], config.to_dict()[k]) for k in changed})
-    try:
-        policy.load_state_dict(weights)
-    except RuntimeError as exc:
-        raise CheckpointError(f"cannot resume from {ckpt}: weights do not fit the policy: {exc}") from None
-    tf = ckpt / TRAINING_STATE
-    if not tf.is_file():
-        raise CheckpointNotFoundError(f"cannot resume from {ckpt}: {TRAINING_STATE} is missing")
-    try:  # weights_only: tensors and plain containers only, never arbitrary pickled objects
-        state = torch.load(tf, map_location="cpu", weights_only=True)
-        if not isinstance(state, dict):
-            raise TypeError(f"expected a dict, got {type(state).__name__}")
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        if scaler is not None and state.get("scaler") is not None:
-            scaler.load_state_dict(state["scaler"])
-    except Exception as exc:  # truncated / foreign / unsafe pickles, missing entries
-        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} is corrupt or not a wamlab "
-                               f"training state: {type(exc).__name__}: {exc}") from None
-    if ema is not None:
-        if (ckpt / EMA_FILE).is_file():
-            from safetensors.torch import load_file
-
-            try:
-                ema_state = load_file(os.fspath(ckpt / EMA_FILE))
-            except Exception as exc:  # safetensors raises its own types
-                raise CorruptFileError(f"cannot resume from {ckpt}: {EMA_FILE} is corrupt: {exc}") from None
-            ema.load_state_dict(ema_state)
-        else:
-            log.warning("%s has no EMA weights: EMA restarts from the current weights", ckpt)
-    try:
-        sampler.load_state_dict(state["sampler"])
-        step = int(state["step"])
-        rng = list(state["rng"])
-        plateau = _Plateau.from_state(state["plateau"]) if state.get("plateau") is not None else None
-        windows = [(float(w[0]), int(w[1])) for w in state.get("train_loss_window") or []]
-    except Exception as exc:
-        raise CorruptFileError(f"cannot resume from {ckpt}: {tf} lacks a valid sampler/step/rng/plateau "
-                               f"entry: {type(exc).__name__}: {exc}") from None
-    if len(rng) == d.world:
-        _set_rng_state(rng[d.rank], device)
-    else:
-        log.warning("checkpoint was written by %d processes, resuming with %d: RNG streams are reseeded",
-                    len(rng), d.world)
-        _seed_all(mix_seed(config.seed, d.rank, step))
-    window = windows[d.rank] if len(windows) == d.world else (0.0, 0)
-    log.info("resumed %s at step %d", ckpt, step)
-    return step, plateau, window
-
-
-# ----------------------------------------------------------------------------------
-# command line (``wamlab train``)
-
-def _parse_value(text: str) -> Any:
-    if text.lower() in ("none", "null"):
-        return None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def _coerce(value: Any, current: Any, field: str) -> Any:
-    """Turn a --set value into the type of the field it replaces (tuples from lists / "a,b")."""
-    if isinstance(current, tuple):
-        if isinstance(value, str):
-            return tuple(v for v in value.split(",") if v)
-        if isinstance(value, list):
-            return tuple(value)
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(current, bool) and isinstance(value, str):
-        raise ConfigError(f"--set {field}: expected true/false, got {value!r}")
-    return value
-
-
-def parse_overrides(items: Sequence[str], policy_fields: Mapping[str, Any], train_fields: Mapping[str, Any],
-                    ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``["lr=3e-4", "policy.hidden_dim=512", "train.seed=1"]`` -> (policy changes, train changes).
-
-    A bare key goes to the policy config if it has that field, else to the train config
-    (``device`` goes to both); values are JSON (``none`` = None) or plain strings.
-    """
-    pol: dict[str, Any] = {}
-    trn: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got {item!r}")
-        key, text = item.split("=", 1)
-        key = key.strip()
-        value = _parse_value(text.strip())
-        scope, _, name = key.rpartition(".")
-        if scope not in ("", "policy", "train"):
-            raise ConfigError(f"--set {key}: prefix must be 'policy.' or 'train.'")
-        targets = []
-        if scope in ("", "policy") and name in policy_fields:
-            targets.append((pol, policy_fields))
-        if (scope == "train" or (scope == "" and (not targets or name == "device"))) and name in train_fields:
-            targets.append((trn, train_fields))
-        if not targets:
-            raise ConfigError(
-                f"--set {key}: no such field (policy: {', '.join(sorted(policy_fields))}; "
-                f"train: {', '.join(sorted(train_fields))})"
-            )
-        for out, fields in targets:
-            out[name] = _coerce(value, fields[name], key)
-    return pol, trn
-
-
-class _DatasetNotFound(DatasetError, FileNotFoundError):
-    """The ``--data`` folder does not exist (raised before ``wamlab.data`` is imported)."""
-
-
-def _data_module() -> Any:
-    try:
-        from wamlab.data import normalize, reader, windows
-
-        windows.WindowDataset  # noqa: B018 - fail here if it is not there yet
-    except (ImportError, AttributeError) as exc:
-        raise RuntimeError(
-            f"the dataset module is not available: cannot import wamlab.data.windows.WindowDataset ({exc}); "
-            "`wamlab train` reads datasets through it"
-        ) from None
-    return reader, windows, normalize
-
-
-def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps: int | None = None,
-              out_dir: str | os.PathLike | None = None, overrides: Sequence[str] = ()) -> TrainResult:
-    """What ``wamlab train MODEL --data DIR`` does, for every policy.
-
-    1. The ``--set`` overrides are split into policy and train fields
-       (:func:`parse_overrides`); the train config is ``TrainConfig`` with the train fields,
-       ``steps`` and ``out_dir`` (default ``runs/<model>-<preset>``; an existing run there
-       is resumed).
-    2. The dataset's episodes are split into training and held-out episodes
-       (``wamlab.prepare.split_episodes``: ``val_fraction`` of them, at least one when
-       ``val_fraction > 0`` and there are two or more, drawn from ``seed``).
-    3. The policy's prepare hook (``wamlab.prepare.prepare_data``: its ``prepare_data``
-       classmethod, else ``wamlab.prepare.default_prepare``) builds the config (the preset,
-       the fields the model takes from the data and from its cached artifacts, then the
-       overrides), the policy (initial weights drawn from the run's seed, so that two runs
-       of the same command, or a run killed before its first checkpoint and restarted, are
-       the same run), the training and held-out datasets, the normalizer (saved with every
-       checkpoint) and the collate function; what it derives from the data (frozen-encoder
-       features, latent targets, statistics) is cached by ``wamlab.cache`` and reused by the
-       next run.
-    4. :func:`train` runs on the training dataset with the held-out one as ``val_dataset``.
-    """
-    from wamlab.bounds import check_device, check_out_outside, path_errors
-
-    data = Path(data)
-    if not data.exists():
-        raise _DatasetNotFound("dataset folder not found", file=data)
-    if not data.is_dir():
-        raise DatasetError("is a file, not a dataset folder (--data takes the folder that holds "
-                           "meta/info.json)", file=data)
-    cls = policy_class(model)
-    base = cls.config_class.from_preset(preset)
-    pol_over, trn_over = parse_overrides(
-        overrides, {f.name: getattr(base, f.name) for f in dataclasses.fields(base)},
-        {f.name: getattr(TrainConfig(), f.name) for f in dataclasses.fields(TrainConfig)},
-    )
-    for over in (pol_over, trn_over):
-        if "device" in over:
-            check_device(over["device"], "--set device")
-    reader, _windows, _normalize = _data_module()
-    from wamlab import prepare
-
-    out = Path(out_dir) if out_dir is not None else Path("runs") / f"{model}-{preset}"
-    check_out_outside(out, {"--data": data})
-    tc = {"out_dir": os.fspath(out), **trn_over}
-    if steps is not None:
-        tc["steps"] = steps
-    config = TrainConfig(**tc)
-    with path_errors(""), _run_folder_lock(out, main=_main_rank()):
-        return _train_cli_locked(model, data, preset, cls, pol_over, config, out, reader, prepare)
-
-
-def _main_rank() -> bool:
-    """Whether this process is rank 0 of a ``torchrun`` launch (or not launched by it)."""
-    try:
-        return int(os.environ.get("RANK", "0")) == 0
-    except ValueError:
-        return True
-
-
-def _train_cli_locked(model: str, data: Path, preset: str, cls: Any, pol_over: dict[str, Any],
-                      config: TrainConfig, out: Path, reader: Any, prepare: Any) -> TrainResult:
-    ds = reader.WamDataset(data)
-    chunk = pol_over.get("chunk_size")
-    if isinstance(chunk, int) and not isinstance(chunk, bool) and ds.num_episodes:
-        longest = int(np.max(ds.episode_lengths))
-        if chunk > longest:
-            raise ConfigError(f"--set chunk_size={chunk}: longer than the longest episode of {data} "
-                              f"({longest} frames); at most {longest}")
-    data_record = {"root": os.fspath(data), "image_hw": {
-        k: [int(s.shape[0]), int(s.shape[1])] for k, s in ds.features.items() if s.is_image or s.is_video}}
-    train_eps, val_eps = prepare.split_episodes(ds.num_episodes, config.val_fraction, config.seed)
-
-    def build_policy(cfg: Any) -> Policy:
-        _seed_all(mix_seed(config.seed, 0xC0FFEE))
-        return make_policy(model, cfg)
-
-    request = prepare.PrepareRequest(policy_class=cls, root=data, dataset=ds, preset=preset, overrides=pol_over,
-                                     train_episodes=train_eps, val_episodes=val_eps, build_policy=build_policy,
-                                     progress=config.progress)
-    prep = prepare.prepare_data(request)
-    policy, cfg = prep.policy, prep.policy.config
-    if len(prep.train) == 0:
-        raise DatasetError("the dataset has no training windows", file=data)
-    held = f"{len(prep.val)} held-out windows of {len(val_eps)} episode(s)" if prep.val is not None else "none held out"
-    print(f"wamlab train: {model} ({preset}, {policy.num_parameters():,} parameters) on {data} "
-          f"({len(prep.train)} windows of {len(train_eps)} episode(s), {held}; cameras {list(cfg.cameras)}, "
-          f"state {cfg.state_dim}, action {cfg.action_dim}) -> {out}")
-    result = train(policy, prep.train, config, normalizer=prep.normalizer, collate_fn=prep.collate_fn,
-                   val_dataset=prep.val, data_record=data_record)
-    loss = result.metrics.get("loss")
-    print(f"wamlab train: step {result.step}/{config.steps}"
-          + (f", loss {loss:.4g}" if loss is not None else "")
-          + (f", checkpoint {result.checkpoint}" if result.checkpoint else ""))
     return result

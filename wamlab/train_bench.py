@@ -214,9 +214,9 @@ def _build(name: str, device) -> tuple[Any, float]:
     t0 = time.perf_counter()
     cfg = policy_class(name).config_class.from_preset("cpu", device=str(device))
     if name == "rise" and getattr(cfg, "vision", None) == "semantic" and cfg.cameras:
-        from wamlab.encoders.registry import effective_preset, get_encoder
+        from wamlab.encoders.registry import build_encoder
 
-        get_encoder("semantic", effective_preset(cfg.encoder_preset))  # trained once if missing
+        build_encoder("semantic", cfg.encoder_preset)  # the constructor only loads it
     torch.manual_seed(0)
     policy = make_policy(name, cfg)
     return policy, time.perf_counter() - t0
@@ -287,7 +287,7 @@ def _latency(policy, dataset: SyntheticDataset, repeats: int, device) -> dict[st
 
 
 @suite("train")
-def bench_train(quick: bool) -> dict[str, Any]:
+def bench_train(quick: bool, progress: bool = True) -> dict[str, Any]:
     """train() vs a bare PyTorch loop per policy (steps/s, overhead ratio) and BC inference latency."""
     from tqdm.auto import tqdm
 
@@ -305,7 +305,7 @@ def bench_train(quick: bool) -> dict[str, Any]:
     if device.type == "cpu":
         torch.set_num_threads(1)  # one intra-op thread: CPU time then measures the loop's own work
     try:
-        for name in tqdm(names, desc="bench train", dynamic_ncols=True):
+        for name in tqdm(names, desc="bench train", dynamic_ncols=True, disable=not progress):
             record, policy, dataset = bench_policy(name, sz, device)
             records[name] = record
             if latency is None and name == "bc":

@@ -110,7 +110,7 @@ def test_track_windows_equal_the_scene_flow_recorder(robot_ds):
                 rec.step(w.model, w.data)
             frames[0] += 1
 
-        C.rollout(world, expert, 16, on_frame=on_frame)
+        C.expert_rollout(world, expert, 16, on_frame=on_frame)
         win = rec.result()
     finally:
         world.close()

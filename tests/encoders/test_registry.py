@@ -100,9 +100,9 @@ def test_split_by_seed_and_from_arrays():
 
 
 @pytest.mark.parametrize("name", ["semantic", "reconstruction", "geometry"])
-def test_get_encoder_trains_once_then_loads_frozen_from_cache(cache, monkeypatch, name):
+def test_explicit_build_trains_once_then_loads_frozen_from_cache(cache, monkeypatch, name):
     corpus = _corpus()
-    enc = registry.get_encoder(name, "test", corpus=corpus, progress=False)
+    enc = registry.get_encoder(name, "test", corpus=corpus, train_if_missing=True, progress=False)
     assert not enc.training
     assert all(not p.requires_grad for p in enc.parameters())
     x = torch.from_numpy(corpus.images[:2]).permute(0, 3, 1, 2)
@@ -115,8 +115,9 @@ def test_get_encoder_trains_once_then_loads_frozen_from_cache(cache, monkeypatch
     assert extra["history"] and "loss" in extra["final_train"]
     # second call: loaded from the cache, never trained
     monkeypatch.setattr(registry, "train_encoder", lambda *a, **k: pytest.fail("trained again"))
-    again = registry.get_encoder(name, "test", corpus=corpus, train_if_missing=False)
+    again = registry.get_encoder(name, "test", corpus=corpus)
     assert again is not enc and not again.training
+    assert registry.build_encoder(name, "test", corpus=corpus, progress=False) == path
     torch.testing.assert_close(_forward(name, again, x), out, atol=0, rtol=0)
 
 
@@ -138,11 +139,21 @@ def test_cache_key_follows_config_corpus_and_preset():
         registry.get_encoder("nope")
 
 
-def test_train_if_missing_false_raises(cache):
-    with pytest.raises(
-        registry.EncoderNotTrainedError, match="python -m wamlab.encoders.registry train"
-    ):
-        registry.get_encoder("geometry", "test", train_if_missing=False, corpus=_corpus())
+def test_a_missing_encoder_is_never_trained_on_request_and_the_error_names_the_build(
+    cache, monkeypatch
+):
+    from wamlab.errors import WamlabError
+
+    monkeypatch.setattr(registry, "train_encoder", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(registry.EncoderNotTrainedError) as err:
+        registry.get_encoder("geometry", "test")
+    assert isinstance(err.value, WamlabError) and isinstance(err.value, FileNotFoundError)
+    message = str(err.value)
+    assert "\n" not in message
+    assert "`wamlab encoders build geometry --preset test`" in message
+    assert registry.build_command("geometry", "test") in message
+    assert "build_encoder('geometry', 'test')" in message
+    assert not (cache / "encoders").exists()
 
 
 def test_interrupted_training_resumes_to_the_same_weights(cache, monkeypatch, tmp_path):
@@ -243,11 +254,12 @@ def test_cli_info_and_train(cache, capsys, monkeypatch):
     assert calls[0][2]["steps"] == 2 and calls[0][2]["resume"] is False
 
 
-def test_first_request_inside_inference_mode_still_trains(cache):
+def test_an_explicit_build_inside_inference_mode_still_trains(cache):
     import torch
 
     with torch.inference_mode():
-        enc = registry.get_encoder("geometry", "test", corpus=_corpus(), progress=False)
+        enc = registry.get_encoder("geometry", "test", corpus=_corpus(), train_if_missing=True,
+                                   progress=False)
     assert not any(p.requires_grad for p in enc.parameters())
 
 
@@ -261,7 +273,7 @@ def test_training_on_a_cache_miss_leaves_the_callers_rng_alone(cache):
     torch.manual_seed(123)
     np.random.seed(5)  # noqa: NPY002 - the legacy global stream is the one under test
     random.seed(7)
-    registry.get_encoder("reconstruction", "test", corpus=corpus, progress=False)  # trains
+    registry.get_encoder("reconstruction", "test", corpus=corpus, train_if_missing=True, progress=False)
     after_miss = (torch.rand(3), np.random.rand(), random.random())  # noqa: NPY002
     torch.manual_seed(123)
     np.random.seed(5)  # noqa: NPY002 - the legacy global stream is the one under test

@@ -14,6 +14,7 @@ from wamlab import cache
 from wamlab.errors import ConfigError
 from wamlab.evaluate import wilson_interval
 from wamlab.studies import benchmark as B
+from wamlab.studies.benchmark import cells
 from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[2]
@@ -127,12 +128,12 @@ def test_expert_mean_length_counts_each_episodes_frames():
 
 def test_segment_seeds_skip_unreachable_starts_and_make_blocks():
     unreachable = {100002, 100003, 100007}
-    seeds = B._first_usable(lambda s: s not in unreachable, 6, 100000, 20, "t")
+    seeds = cells._first_usable(lambda s: s not in unreachable, 6, 100000, 20, "t")
     assert seeds == [100000, 100001, 100004, 100005, 100006, 100008]
-    assert B._seed_blocks(seeds) == [(100000, 2), (100004, 3), (100008, 1)]
-    assert [s for a, c in B._seed_blocks(seeds) for s in range(a, a + c)] == seeds
+    assert cells._seed_blocks(seeds) == [(100000, 2), (100004, 3), (100008, 1)]
+    assert [s for a, c in cells._seed_blocks(seeds) for s in range(a, a + c)] == seeds
     with pytest.raises(ConfigError, match="only 2 of seeds"):
-        B._first_usable(lambda s: s < 2, 3, 0, 5, "t")
+        cells._first_usable(lambda s: s < 2, 3, 0, 5, "t")
     assert B.eval_seeds("PushToMark", 4, 100000) == [100000, 100001, 100002, 100003]
     assert B.eval_seeds("Move", 2, 7) == [7, 8]  # the first segment needs no fast-forward
 

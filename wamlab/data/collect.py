@@ -100,16 +100,23 @@ import secrets
 import shutil
 import signal
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from wamlab import keys
 from wamlab.data.errors import StagingError
 from wamlab.data.features import FeatureSpec, wamlab_features
+from wamlab.data.recording import (
+    FLOW_WINDOW,
+    NEXT_SUCCESS,
+    _env_state_names,
+    expert_rollout,
+    probe_attempt,
+    record_episode,
+    start_attempt,
+)
 from wamlab.errors import ConfigError
 from wamlab.io import CorruptFileError, load_json, save_json
 
@@ -124,16 +131,13 @@ __all__ = [
     "flow_window_starts",
     "read_collection",
     "record_episode",
-    "rollout",
+    "expert_rollout",
     "start_attempt",
 ]
 
-FLOW_WINDOW = 16  # FLOMO §3.2 window T (= wamlab.sim.sceneflow.FLOMO_WINDOW)
-NEXT_SUCCESS = "next.success"  # LeRobot's spelling; belongs in wamlab.keys
 COLLECTION_FILE = "meta/collection.json"
 WORK_DIR = ".collect"
 STAGING = ".staging"  # DatasetWriter's staging folder
-SETTLE_STEPS = 5  # steps after the expert finishes, as in experts.run_episode
 FORMAT = 1
 _MAX_ATTEMPTS_PER_EPISODE = 10  # probing gives up after 10 N + 10 attempts
 
@@ -261,30 +265,6 @@ class CollectResult:
 # ----------------------------------------------------------------------------- features
 
 
-def _env_state_names(world) -> list[str]:
-    names = []
-    for obj in world.task.scene.objects:
-        names += [f"{obj}.{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
-    for side in ("left", "right"):
-        names += [f"{side}_palm.{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
-    names += ["base.x", "base.y", "base.yaw"]
-    if world.handles.door_qpos >= 0:
-        names.append("door_angle")
-    return names
-
-
-def _env_state(world, priv: Mapping[str, Any]) -> np.ndarray:
-    from wamlab.sim.transforms import mat_to_quat
-
-    parts = [np.asarray(priv["objects"][o], np.float64) for o in world.task.scene.objects]
-    for i in range(2):
-        parts += [priv["ee_pos"][i], mat_to_quat(priv["ee_rot"][i])]
-    parts.append(np.asarray(priv["base_pose"], np.float64))
-    if world.handles.door_qpos >= 0:
-        parts.append(np.array([priv["door_angle"]], np.float64))
-    return np.concatenate(parts).astype(np.float32)
-
-
 def _action_names(action_mode: str) -> list[str]:
     from wamlab.sim.robot import ARM_JOINTS, TORSO_JOINT
 
@@ -336,188 +316,6 @@ def dataset_features(cfg: CollectConfig, world=None) -> dict[str, FeatureSpec]:
     finally:
         if own:
             world.close()
-
-
-# ----------------------------------------------------------------------------- rollout
-
-
-@dataclass
-class RolloutResult:
-    success: bool
-    progress: float
-    steps: int
-    error: str | None
-    subtask_done_steps: list[int | None]
-
-
-def rollout(world, expert, limit: int, on_frame: Callable[[Any], None] | None = None,
-            on_action: Callable[[Any, Any], None] | None = None) -> RolloutResult:
-    """Run ``expert`` in ``world`` (already reset) like ``experts.run_episode``.
-
-    Stops at success, ``limit`` control steps, a divergence, or ``SETTLE_STEPS`` steps after
-    the expert is done; always takes at least one step. ``on_frame(world)`` runs before each
-    action (the frame's observation), ``on_action(world, action)`` after it (``action`` is
-    the robot's action, or the human's ``(hand_targets, closure, command)``).
-    """
-    settle: int | None = None
-    error = None
-    first = True
-    while first or (world.steps < limit and not world.success()):
-        if settle is not None and settle >= SETTLE_STEPS:
-            break
-        first = False
-        if on_frame is not None:
-            on_frame(world)
-        if world.is_human:
-            a = expert.act_human(world)
-            world.apply_human(*a)
-        else:
-            a = expert.act(world)
-            world.apply_action(a)
-        if on_action is not None:
-            on_action(world, a)
-        error = world.diverged()
-        if error is not None:
-            break
-        if expert.done:
-            settle = 0 if settle is None else settle + 1
-    ok = error is None and bool(world.success())
-    return RolloutResult(success=ok, progress=float(world.progress()), steps=int(world.steps),
-                         error=error, subtask_done_steps=world.subtask_done_steps())
-
-
-def start_attempt(cfg: CollectConfig, attempt: int, render: bool):
-    """A fresh ``World`` at attempt ``attempt``'s start state, and its reset expert
-    (``render``: the three dataset cameras; else only the head camera is set up)."""
-    from wamlab.sim.experts import make_expert
-    from wamlab.sim.world import World
-
-    world = World(cfg.world_config(render=render))
-    try:
-        k = cfg.subtask_of(attempt)
-        if k is None:
-            world.reset(cfg.seed_of(attempt))
-        else:
-            world.set_state_for_subtask(k, cfg.seed_of(attempt))
-        expert = make_expert(world)
-        expert.reset(world)
-    except BaseException:
-        world.close()
-        raise
-    return world, expert
-
-
-def probe_attempt(cfg: CollectConfig, attempt: int) -> dict[str, Any]:
-    """Roll attempt ``attempt`` out without rendering: is it usable, did it succeed?"""
-    base = {"attempt": int(attempt), "seed": cfg.seed_of(attempt), "subtask": cfg.subtask_of(attempt)}
-    try:
-        world, expert = start_attempt(cfg, attempt, render=False)
-    except RuntimeError as exc:  # set_state_for_subtask: the expert failed an earlier subtask
-        return {**base, "usable": False, "success": False, "reason": f"start state: {exc}"}
-    try:
-        res = rollout(world, expert, cfg.step_limit())
-    finally:
-        world.close()
-    return {**base, "usable": True, "success": res.success, "steps": res.steps,
-            "reason": res.error or ("" if res.success else "not solved")}
-
-
-class _Recorder:
-    """Per-frame capture of one episode (the features of :func:`dataset_features`)."""
-
-    def __init__(self, cfg: CollectConfig, world):
-        from wamlab.sim.env import MotionTracker
-
-        self.cfg, self.world = cfg, world
-        self.cols: dict[str, list] = {}
-        self.motion = MotionTracker()
-        self.query = None
-        g = int(cfg.track_grid)
-        self.n_points = g * g
-        self.offset = world.task.segment or 0  # parent-task subtask indices for segment tasks
-
-    def _put(self, key: str, value) -> None:
-        self.cols.setdefault(key, []).append(value)
-
-    def frame(self, world) -> None:
-        cfg, r, d = self.cfg, world.renderer, world.data
-        t = len(self.cols.get(keys.OBS_MOTION, []))
-        head = None
-        for cam in keys.CAMERAS:
-            want_track = cfg.tracks and cam == "head"
-            f = r.render(d, cam, rgb=True, depth=cfg.depth or want_track, segmentation=want_track)
-            self._put(keys.image_key(cam), f.rgb)
-            if cfg.depth:
-                self._put(keys.depth_key(cam), f.depth)
-            if cam == "head":
-                head = f
-        self._put(keys.camera_pose_key("head"), head.T_world_cam.astype(np.float32))
-        self._put(keys.intrinsics_key("head"), head.K.astype(np.float32))
-        kp = world.keypoints()
-        m = self.motion.start(kp) if t == 0 else self.motion.update(kp)
-        self._put(keys.OBS_MOTION, m.astype(np.float32))
-        if not world.is_human:
-            self._put(keys.OBS_STATE, np.asarray(world.state_vector(), np.float32))
-        self._put(keys.OBS_ENV_STATE, _env_state(world, world.privileged()))
-        n_sub = len(world.subtasks)
-        k = min(world.subtask_index(), n_sub - 1)
-        self._put(keys.SUBTASK_INDEX, k + self.offset)
-        self._put(keys.SUBTASK, world.subtask_instructions[k])
-        if cfg.tracks:
-            self._tracks(world, t, head)
-
-    def _tracks(self, world, t: int, head) -> None:
-        from wamlab.sim.sceneflow import body_poses, sample_query_points, track_points, visibility
-
-        xpos, xmat = body_poses(world.data)
-        if t % FLOW_WINDOW == 0:
-            g = int(self.cfg.track_grid)
-            self.query = sample_query_points(head.depth, head.seg, head.K, head.T_world_cam,
-                                             grid=(g, g), body_poses0=(xpos, xmat))
-        q = self.query
-        p = track_points(q, (xpos[None], xmat[None]))  # [1, n, 3]
-        vis = visibility(p, head.depth[None], head.K, head.T_world_cam[None], head.seg[None], q.body)
-        pts = np.full((self.n_points, 3), np.nan, np.float32)
-        seen = np.zeros(self.n_points, bool)
-        pts[q.grid_index] = p[0]
-        seen[q.grid_index] = vis[0]
-        self._put(keys.OBS_TRACKS, pts)
-        self._put(keys.OBS_TRACKS_VISIBLE, seen)
-
-    def action(self, world, a) -> None:
-        dim = 16 if self.cfg.action_mode == "joint" else 17
-        if world.is_human:
-            self._put(keys.ACTION, np.zeros(dim, np.float32))
-            self._put(keys.ACTION_AVAILABLE, False)
-        else:
-            self._put(keys.ACTION, np.asarray(a, np.float32))
-            self._put(keys.ACTION_AVAILABLE, True)
-        self._put(NEXT_SUCCESS, bool(world.success()))
-
-    def frames(self, embodiment: str) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in self.cols.items():
-            out[k] = v if k == keys.SUBTASK else np.stack([np.asarray(x) for x in v])
-        out[keys.EMBODIMENT] = embodiment
-        return out
-
-
-def record_episode(cfg: CollectConfig, attempt: int) -> tuple[dict[str, Any], str, dict[str, Any]]:
-    """Roll attempt ``attempt`` out with rendering: ``(frames, instruction, record)``."""
-    world, expert = start_attempt(cfg, attempt, render=True)
-    try:
-        rec = _Recorder(cfg, world)
-        k = cfg.subtask_of(attempt)
-        instruction = world.instruction if k is None else world.subtask_instructions[k]
-        res = rollout(world, expert, cfg.step_limit(), on_frame=rec.frame, on_action=rec.action)
-        frames = rec.frames(cfg.embodiment)
-    finally:
-        world.close()
-    record = {"attempt": int(attempt), "seed": cfg.seed_of(attempt), "subtask": k,
-              "instruction": instruction, "length": int(len(frames[keys.OBS_MOTION])),
-              "success": res.success, "progress": res.progress, "error": res.error,
-              "subtask_done_steps": res.subtask_done_steps}
-    return frames, instruction, record
 
 
 # ----------------------------------------------------------------------------- workers

@@ -18,12 +18,18 @@ Images are ``[..., 3, H, W]``, uint8 or float in [0, 1] (``frames.to_float_image
 
 API:
 
-* ``get_encoder(name, preset="cpu", train_if_missing=True) -> nn.Module``: the encoder in
-  eval mode with ``requires_grad`` False on every parameter (:func:`freeze`). It loads
-  the cached checkpoint, or trains one first (:func:`train_encoder`) -- or raises
-  :class:`EncoderNotTrainedError` with ``train_if_missing=False``. The stand-ins have no
-  dropout and no batch norm, so a parent model's ``.train()`` (which flips the mode
-  flag of its children) does not change their outputs.
+* ``get_encoder(name, preset="cpu") -> nn.Module``: the encoder in eval mode with
+  ``requires_grad`` False on every parameter (:func:`freeze`), loaded from the cache. It
+  never trains: a missing checkpoint raises :class:`EncoderNotTrainedError`, which names
+  the command that builds it (:func:`build_command`). Model constructors and their lazy
+  encoder lookups call it this way. The stand-ins have no dropout and no batch norm, so a parent
+  model's ``.train()`` (which flips the mode flag of its children) does not change their
+  outputs.
+* ``build_encoder(name, preset="cpu") -> Path | None``: the explicit build step of a
+  pipeline (``wamlab train``'s prepare step, the studies, benchmarks): trains and caches
+  the encoder when it is missing (:func:`train_encoder`), retrains a checkpoint that
+  ``wamlab figures --fresh`` marked stale, and loads nothing.
+  ``get_encoder(name, preset, train_if_missing=True)`` is the build followed by the load.
 * ``train_encoder(name, preset="cpu", steps=None, resume=True, ...) -> TrainResult``:
   collects (or loads) the preset's frame corpus (``frames.collect_frames``), trains with
   a tqdm bar, writes a resumable partial checkpoint every ``checkpoint_every`` steps
@@ -103,6 +109,7 @@ from wamlab.encoders import geometry as _geometry
 from wamlab.encoders import reconstruction as _reconstruction
 from wamlab.encoders import semantic as _semantic
 from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames, corpus_key
+from wamlab.errors import WamlabError
 from wamlab.policy import resolve_device
 
 __all__ = [
@@ -111,6 +118,8 @@ __all__ = [
     "REGISTRY_VERSION",
     "EncoderNotTrainedError",
     "TrainResult",
+    "build_command",
+    "build_encoder",
     "cache_key",
     "checkpoint_path",
     "encoder_config",
@@ -187,8 +196,15 @@ CORPUS_PRESETS: dict[str, tuple[FrameCorpusConfig, tuple[int, ...]]] = {
 ENV_WEIGHTS = {name: f"WAMLAB_{name.upper()}_WEIGHTS" for name in ENCODERS}
 
 
-class EncoderNotTrainedError(FileNotFoundError):
-    """No cached checkpoint for this encoder / preset / config (and training was not allowed)."""
+class EncoderNotTrainedError(WamlabError, FileNotFoundError):
+    """No cached checkpoint for this encoder / preset / config, and training was not asked for
+    (``get_encoder(..., train_if_missing=True)``); the message names the command that builds it."""
+
+
+def build_command(name: str, preset: str = "cpu") -> str:
+    """The shell command that trains and caches encoder ``name`` of ``preset``
+    (``wamlab encoders build``: :func:`build_encoder`)."""
+    return f"wamlab encoders build {name} --preset {preset}"
 
 
 @dataclass
@@ -302,7 +318,7 @@ def load_encoder_checkpoint(
 ) -> nn.Module:
     """Rebuild a stand-in encoder from a checkpoint folder written by :func:`train_encoder`
     (frozen). ``CheckpointNotFoundError`` / ``CorruptFileError`` from ``wamlab.io``."""
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     tensors, config, _extra = load_checkpoint(path, device=device)
     spec = _spec(config.get("encoder", ""))
@@ -393,7 +409,7 @@ def _mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
-    from wamlab.io import save_checkpoint
+    from wamlab.checkpoint import save_checkpoint
 
     buf = io.BytesIO()
     torch.save(trainer.state_dict(), buf)
@@ -402,7 +418,7 @@ def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
 
 
 def _load_partial(path: Path, trainer) -> dict | None:
-    from wamlab.io import load_checkpoint
+    from wamlab.checkpoint import load_checkpoint
 
     part = _partial_path(path)
     if not (part / "trainer.pt").is_file():
@@ -454,7 +470,7 @@ def train_encoder(
     cfg = encoder_config(name, preset, overrides)
     path = checkpoint_path(name, preset, overrides, corpus)
     if (path / "model.safetensors").is_file() and not force:
-        from wamlab.io import load_checkpoint
+        from wamlab.checkpoint import load_checkpoint
 
         _, _, extra = load_checkpoint(path)
         return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
@@ -511,7 +527,7 @@ def train_encoder(
         "corpus": corpus_obj.key, "train_frames": len(train_c),
         "eval_frames": 0 if eval_c is None else len(eval_c), "holdout_seeds": list(holdout),
     }  # fmt: skip
-    from wamlab.io import save_checkpoint
+    from wamlab.checkpoint import save_checkpoint
 
     save_checkpoint(path, trainer.encoder.state_dict(), config_dict, extra)
     shutil.rmtree(_partial_path(path), ignore_errors=True)
@@ -569,11 +585,45 @@ def encoder_identity(name: str, preset: str = "cpu", *, weights: str | os.PathLi
     return {"name": name, "preset": used, "key": cache_key(name, used)}
 
 
+def build_encoder(
+    name: str,
+    preset: str = "cpu",
+    *,
+    weights: str | os.PathLike | None = None,
+    overrides: dict | None = None,
+    corpus: FrameCorpus | FrameCorpusConfig | None = None,
+    progress: bool = True,
+) -> Path | None:
+    """The explicit build step of a pipeline: train and cache encoder ``name`` of ``preset``
+    unless its checkpoint is already there, and return the checkpoint folder.
+
+    A checkpoint that ``wamlab figures --fresh`` marked stale is retrained. ``None`` when
+    user weights (``weights`` or ``$WAMLAB_<NAME>_WEIGHTS``) replace the stand-in: nothing to
+    build. Loads nothing; :func:`get_encoder` loads what this built.
+    """
+    _spec(name)
+    if weights or os.environ.get(ENV_WEIGHTS[name]):
+        return None
+    preset = effective_preset(preset)
+    path = checkpoint_path(name, preset, overrides, corpus)
+    from wamlab.cache import is_stale
+
+    model_file = path / "model.safetensors"
+    if model_file.is_file() and not is_stale(model_file):
+        return path
+    rebuild = {"resume": False, "force": True} if model_file.is_file() else {}
+    # a build may be asked for from inside inference code (torch.inference_mode / no_grad):
+    # training needs autograd whatever the caller's mode, and leaves the caller's RNG alone
+    with torch.inference_mode(False), torch.enable_grad(), _caller_rng_kept():
+        train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress, **rebuild)
+    return path
+
+
 def get_encoder(
     name: str,
     preset: str = "cpu",
-    train_if_missing: bool = True,
     *,
+    train_if_missing: bool = False,
     weights: str | os.PathLike | None = None,
     overrides: dict | None = None,
     corpus: FrameCorpus | FrameCorpusConfig | None = None,
@@ -583,33 +633,26 @@ def get_encoder(
     """The frozen encoder ``name`` (eval mode, no gradients); see the module docstring.
 
     Order: ``weights`` (or ``$WAMLAB_<NAME>_WEIGHTS``) if given; else the cached
-    checkpoint of (preset, overrides, corpus); else train it (``train_if_missing``) or
-    raise :class:`EncoderNotTrainedError`.
+    checkpoint of (preset, overrides, corpus). A missing checkpoint raises
+    :class:`EncoderNotTrainedError` naming :func:`build_command`, unless
+    ``train_if_missing`` asks for :func:`build_encoder` first.
     """
     _spec(name)
     weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
     if weights:
         return load_weights(name, weights, device)
-    preset = effective_preset(preset)
-    path = checkpoint_path(name, preset, overrides, corpus)
-    from wamlab.cache import is_stale
-
-    trained = (path / "model.safetensors").is_file()
-    if trained and is_stale(path / "model.safetensors"):  # `wamlab figures --fresh`
-        with torch.inference_mode(False), torch.enable_grad(), _caller_rng_kept():
-            train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress,
-                          resume=False, force=True)
-    elif not trained:
-        if not train_if_missing:
+    if train_if_missing:
+        path = build_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
+    else:
+        preset = effective_preset(preset)
+        path = checkpoint_path(name, preset, overrides, corpus)
+        if not (path / "model.safetensors").is_file():
+            custom = " with these overrides / this corpus" if overrides or corpus is not None else ""
             raise EncoderNotTrainedError(
-                f"no cached {name} encoder for preset {preset!r} at {path}; train it with "
-                f"`python -m wamlab.encoders.registry train {name} --preset {preset}` or call "
-                f"get_encoder(..., train_if_missing=True)"
+                f"the frozen {name} encoder (preset {preset!r}{custom}) is not built yet; build it with "
+                f"`{build_command(name, preset)}` or wamlab.encoders.registry.build_encoder({name!r}, "
+                f"{preset!r}) (looked for {path})"
             )
-        # a first request may come from inside inference code (torch.inference_mode /
-        # no_grad): training needs autograd whatever the caller's mode
-        with torch.inference_mode(False), torch.enable_grad(), _caller_rng_kept():
-            train_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
     with _caller_rng_kept():  # building the module draws initial weights: not from the caller's
         return load_encoder_checkpoint(path, device)
 
@@ -623,7 +666,7 @@ def encoder_info(
            "path": str(path), "trained": (path / "model.safetensors").is_file(),
            "partial": _partial_path(path).exists(), "stands_in_for": _spec(name).stands_in_for}  # fmt: skip
     if out["trained"]:
-        from wamlab.io import load_checkpoint
+        from wamlab.checkpoint import load_checkpoint
 
         _, _, extra = load_checkpoint(path)
         out.update(

@@ -38,6 +38,7 @@ import numpy as np
 
 from wamlab.sim import scene
 from wamlab.sim.ik import ee_delta_to_joint_targets
+from wamlab.sim.rollout import SETTLE_STEPS, ExpertActor, RolloutHooks, WorldStepper, rollout
 from wamlab.sim.tasks import REGION_FIXTURE, Subtask, get_task
 from wamlab.sim.transforms import rotation_error
 
@@ -722,11 +723,37 @@ def reach_subtask(world, k: int) -> None:
         expert_step(world, expert)
 
 
+class _EpisodeHooks(RolloutHooks):
+    """What :func:`run_episode` records: the expert's phases, ``on_step`` and the frames,
+    for every step before the expert's plan is over and the step that ends it (not the
+    settle steps after it, where divergence is not checked either)."""
+
+    def __init__(self, expert: Expert, on_step: Callable | None, frames: list | None) -> None:
+        self.expert, self.on_step_fn, self.frames = expert, on_step, frames
+        self.phases: list[str] = []
+        self.settling = False
+
+    def on_step(self, env, obs, info, action) -> None:
+        if self.settling:
+            return
+        world = env.world
+        if not self.phases or self.phases[-1] != self.expert.phase:
+            self.phases.append(self.expert.phase)
+        if self.on_step_fn is not None:
+            self.on_step_fn(world, action)
+        if self.frames is not None:
+            self.frames.append(world.observation())
+        if self.expert.done:  # let objects settle for a moment after the last skill
+            self.settling = True
+            env.check_divergence = False
+
+
 def run_episode(world, expert: Expert | None = None, seed: int | None = None, max_steps: int | None = None,
                 on_step: Callable | None = None, record_frames: bool = False, segment: int | None = None) -> EpisodeResult:  # fmt: skip
     """Reset ``world`` with ``seed`` (or ``set_state_for_subtask(segment, seed)``), run the expert until
-    success, the expert finishes, divergence or ``max_steps``. ``on_step(world, action_or_human_tuple)``
-    is called after every step; ``record_frames`` keeps ``world.observation()`` per step."""
+    success, the expert finishes (then ``SETTLE_STEPS`` more steps), divergence or ``max_steps``
+    (:func:`wamlab.sim.rollout.rollout`). ``on_step(world, action_or_human_tuple)`` is called after
+    every step; ``record_frames`` keeps ``world.observation()`` per step."""
     t0 = time.perf_counter()
     if segment is None:
         world.reset(seed)
@@ -735,36 +762,12 @@ def run_episode(world, expert: Expert | None = None, seed: int | None = None, ma
     expert = expert or make_expert(world)
     expert.reset(world)
     limit = max_steps or world.max_steps
-    frames = [] if record_frames else None
+    hooks = _EpisodeHooks(expert, on_step, [] if record_frames else None)
     error = None
-    phases = []
-    while world.steps < limit and not world.success():
-        if world.is_human:
-            a = expert.act_human(world)
-            world.apply_human(*a)
-        else:
-            a = expert.act(world)
-            world.apply_action(a)
-        if not phases or phases[-1] != expert.phase:
-            phases.append(expert.phase)
-        if on_step is not None:
-            on_step(world, a)
-        if record_frames:
-            frames.append(world.observation())
-        error = world.diverged()
-        if error is not None:
-            break
-        if expert.done:  # let objects settle for a moment after the last skill
-            for _ in range(5):
-                if world.success() or world.steps >= limit:
-                    break
-                if world.is_human:
-                    world.apply_human(*expert.act_human(world))
-                else:
-                    world.apply_action(expert.act(world))
-            break
+    if world.steps < limit and not world.success():
+        error = rollout(WorldStepper(world, limit), ExpertActor(expert), (hooks,), settle_steps=SETTLE_STEPS).error
     return EpisodeResult(
         success=bool(world.success()), progress=world.progress(), steps=world.steps,
-        subtask_done_steps=world.subtask_done_steps(), frames=frames, wall_s=time.perf_counter() - t0,
-        error=error, seed=seed, phases=phases,
+        subtask_done_steps=world.subtask_done_steps(), frames=hooks.frames, wall_s=time.perf_counter() - t0,
+        error=error, seed=seed, phases=hooks.phases,
     )  # fmt: skip

@@ -42,12 +42,13 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import POLICY_CODE, STATS, cached, cached_dataset, cached_json
+from wamlab.cache import STATS, cached, cached_dataset, cached_json, policy_module
 from wamlab.models.being import data as bd
 
 __all__ = [
     "PAPER_TABLE1",
     "BeingStudyConfig",
+    "build_frozen_encoder",
     "collect_data",
     "corpus",
     "evaluate_all",
@@ -59,8 +60,12 @@ __all__ = [
     "train_all",
 ]
 
-CODE = (*POLICY_CODE, "wamlab.models.being", "wamlab.models.baselines", "wamlab.studies.being")
-EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
+
+def _code() -> tuple[str, ...]:
+    """Cache roots of the trained policies and their evaluations: this study (it defines the
+    builds) and the two models it reaches by name through the policy registry."""
+    return (__name__, policy_module("being"), policy_module("flow_dit"))
+
 
 PAPER_TABLE1 = {  # Being-M0.7 Table 1 (real Unitree G1; successes / trials)
     "GR00T-N1.6": {"Mirror (Near)": "1/5", "Mirror (Far)": "0/5", "Fish": "1/5", "Overall": "2/15"},
@@ -129,13 +134,23 @@ class BeingStudyConfig:
 _ENCODER_DIM: dict[tuple[str, str], int] = {}
 
 
+def build_frozen_encoder(cfg: BeingStudyConfig) -> None:
+    """The explicit build of the frozen encoder the study's Being policies load (trained and
+    cached once if missing; their constructors never train it)."""
+    from wamlab.encoders.registry import build_encoder
+    from wamlab.policy import make_config
+
+    pc = make_config("being", cfg.preset)
+    build_encoder(pc.encoder, pc.encoder_preset, progress=False)
+
+
 def encoder_dim(encoder: str, preset: str) -> int:
     """Token width of the frozen encoder ``get_encoder(encoder, preset)`` returns here."""
     from wamlab.encoders.registry import effective_preset, get_encoder
 
     key = (encoder, effective_preset(preset))
     if key not in _ENCODER_DIM:
-        enc = get_encoder(encoder, preset)  # may train a missing stand-in: not under no_grad
+        enc = get_encoder(encoder, preset, train_if_missing=True)  # the study's explicit build
         with torch.no_grad():
             _ENCODER_DIM[key] = int(enc(torch.zeros(1, 3, 64, 64)).shape[-1])
     return _ENCODER_DIM[key]
@@ -203,7 +218,7 @@ def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder
         from wamlab.encoders.registry import get_encoder
 
         torch.set_num_threads(1)
-        enc = get_encoder(encoder, encoder_preset)
+        enc = get_encoder(encoder, encoder_preset, train_if_missing=True)
         for i in range(ds.num_episodes):
             imgs = ds.episode(i, keys=[keys.image_key("head")])[keys.image_key("head")]
             np.save(work / f"latents_{i:04d}.npy", bd.encode_frames(enc, imgs, pool).numpy())
@@ -355,7 +370,7 @@ def _train_job(cfg: BeingStudyConfig, job: str, paths: dict[str, Path]) -> Path:
         res = train(pol, data, _train_cfg(cfg, steps, lr, work), normalizer=norm)
         return {"metrics": res.metrics, "steps": res.step, "wall_s": res.wall_s, "samples": len(data)}
 
-    return cached(f"being/train/{job}", _job_key(cfg, job), build, code=CODE)
+    return cached(f"being/train/{job}", _job_key(cfg, job), build, code=_code())
 
 
 def _train_flow_dit(cfg: BeingStudyConfig, paths: dict[str, Path], norm, work: Path) -> dict[str, Any]:
@@ -421,6 +436,7 @@ def evaluate_all(cfg: BeingStudyConfig, ckpts: dict[str, Path], methods: Sequenc
 
             def compute(m=m, t=t, max_steps=max_steps) -> dict[str, Any]:
                 t0 = time.perf_counter()
+                build_frozen_encoder(cfg)
                 r = evaluate(str(ckpts[m]), t, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
                              workers=min(cfg.workers, cfg.eval_episodes), max_steps=max_steps, progress=False,
                              device="cpu")
@@ -429,7 +445,7 @@ def evaluate_all(cfg: BeingStudyConfig, ckpts: dict[str, Path], methods: Sequenc
                         "mean_steps": r.mean_steps, "latency_ms": r.latency_ms, "max_steps": max_steps,
                         "wall_s": time.perf_counter() - t0}
 
-            row = cached_json("being/eval", conf, compute, code=EVAL_CODE)
+            row = cached_json("being/eval", conf, compute, code=_code())
             log(f"{m:>18} {t:>14}: {row['successes']}/{row['trials']} success, TP {row['tp']:.2f} "
                 f"({row['wall_s']:.0f} s)")
             rows.append(row)
@@ -521,11 +537,14 @@ def motion_prediction(cfg: BeingStudyConfig, ckpts: dict[str, Path], test: Seque
 
 def query_latency(ckpt: str | os.PathLike, reps: int = 20) -> dict[str, float]:
     """Cached-prior query vs recompute on a trained checkpoint (same process, 1 thread)."""
+    from wamlab.encoders.registry import build_encoder
     from wamlab.models.being.inference import measure_latency
     from wamlab.train import load_policy
 
     torch.set_num_threads(1)
-    return measure_latency(load_policy(ckpt, device="cpu")[0], reps=reps)
+    policy = load_policy(ckpt, device="cpu")[0]
+    build_encoder(policy.config.encoder, policy.config.encoder_preset, progress=False)  # loaded on first use
+    return measure_latency(policy, reps=reps)
 
 
 def rollout_with_rerun(cfg: BeingStudyConfig, ckpt: str | os.PathLike, task: str, rrd: str | os.PathLike,
@@ -533,6 +552,7 @@ def rollout_with_rerun(cfg: BeingStudyConfig, ckpt: str | os.PathLike, task: str
     """One closed-loop episode logged to a Rerun ``.rrd``; refresh / query timings of the runtime."""
     from wamlab.evaluate import evaluate, load_for_eval
 
+    build_frozen_encoder(cfg)
     pol, norm, _ = load_for_eval(ckpt, device="cpu")
     r = evaluate(pol, task, episodes=1, seed=cfg.eval_seed, normalizer=norm, workers=1, progress=False,
                  rerun_save=rrd, max_steps=max_steps)

@@ -40,7 +40,6 @@ from wamlab import keys
 from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.pipeline import (
     APPEARANCE,
-    EVAL_CODE,
     DataConfig,
     Source,
     action_normalizer,
@@ -149,7 +148,7 @@ def run(cfg: StudyConfig, *, progress: bool = False) -> list[dict[str, Any]]:
 
             eps = cached_json("flomo/ood_cells", {"policy": rec["key"], "task": task, "episodes": n,
                                                    "seed": cfg.eval_seed, "max_steps": cfg.max_steps},
-                              cell, code=EVAL_CODE)
+                              cell, code=[__name__])
             for cond, ctask, obj in CONDITIONS:
                 if ctask != task:
                     continue

@@ -48,7 +48,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from wamlab import cache, keys
+from wamlab import keys
+from wamlab.cache import policy_module
 
 __all__ = [
     "ABLATIONS",
@@ -73,9 +74,6 @@ __all__ = [
     "train_variant",
 ]
 
-POLICY_CODE = (*cache.POLICY_CODE, "wamlab.models.last.model", "wamlab.models.last.config",
-               "wamlab.models.last.targets")
-"""Modules whose source keys the cached policies (editing the bench or this study does not retrain)."""
 
 CORE = ("geometry_registers", "geometry_pooled", "reconstruction", "semantic", "none")
 """Latent targets of Table III / Fig. 3a (wamlab stand-ins, see wamlab.models.last.targets)."""
@@ -307,7 +305,7 @@ def train_variant(study: ProbeStudy, name: str, progress: bool = False) -> Path:
         return {"metrics": res.metrics, "loop_s": res.loop_s, "params": policy.num_parameters(),
                 "history": res.history}
 
-    return cached("last/policies", key, build, code=POLICY_CODE)
+    return cached("last/policies", key, build, code=[__name__, policy_module("last")])
 
 
 def _load(run: Path):
@@ -500,7 +498,7 @@ def success(study: ProbeStudy, name: str, extra_axes: Sequence[str] = ()) -> dic
         return {"sr": res.success_rate, "tp": res.task_progress, "mean_steps": res.mean_steps,
                 "latency_ms": res.latency_ms, "episodes": res.n, "randomize": list(axes)}
 
-    return cached_json("last/eval", cfg, compute, code=(*POLICY_CODE, "wamlab.evaluate", "wamlab.sim"))
+    return cached_json("last/eval", cfg, compute, code=[__name__, policy_module("last")])
 
 
 # ----------------------------------------------------------------------------------

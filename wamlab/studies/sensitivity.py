@@ -31,8 +31,9 @@ interrupted resumes from its finished cells. :func:`run_cells` runs cells in par
 parent. The number of trials of every cell is part of its result and is shown
 wherever a rate is.
 
-:func:`sweep_cells` builds the Fig. 7 grid (MIMO with ``alpha`` x ``window``), and
-:func:`heatmap_figures` draws it (matplotlib PNG + interactive plotly).
+:func:`sweep_cells` builds the Fig. 7 grid (MIMO with ``alpha`` x ``window``),
+:func:`heatmap_grid` arranges its results, and :func:`heatmap_figures`
+(:mod:`wamlab.studies.plots.sensitivity`) draws it (matplotlib PNG + interactive plotly).
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from wamlab.cache import POLICY_CODE
+from wamlab.cache import policy_module
 
 __all__ = [
     "ALPHAS",
@@ -54,7 +55,6 @@ __all__ = [
     "cell",
     "cell_label",
     "collect_datasets",
-    "heatmap_figures",
     "heatmap_grid",
     "heldout_l1",
     "run_cell",
@@ -69,8 +69,11 @@ EVAL_SEED = 100_000  # evaluation seeds start here; demonstrations use 0 .. epis
 PAPER_FIG7 = {"best_success_rate": 0.64, "best_alpha": 0.4, "best_k": 6, "trials_per_cell": 50,
               "task": "BoxStowing"}
 
-TRAIN_CODE = (*POLICY_CODE, "wamlab.models.mimo", "wamlab.models.baselines")
-CELL_CODE = TRAIN_CODE + ("wamlab.evaluate", "wamlab.sim", "wamlab.studies.sensitivity")
+
+def cell_code(policy: str) -> tuple[str, ...]:
+    """Cache roots of a cell's policy and result: this study (it defines the builds) and the
+    module of ``policy``, which the builds reach by name through the policy registry."""
+    return (__name__, policy_module(policy))
 
 
 def cell(task: str, policy: str, overrides: Mapping[str, Any] | None = None, *, episodes: int, steps: int,
@@ -168,7 +171,7 @@ def train_policy(c: Mapping[str, Any], data: str | os.PathLike | None = None) ->
         return {"train_wall_s": time.perf_counter() - t0, "final_metrics": res.metrics,
                 "num_parameters": policy.num_parameters(), "windows": len(windows)}
 
-    return cached(f"mimo/policies/{c['policy']}", tc, build, code=TRAIN_CODE)
+    return cached(f"mimo/policies/{c['policy']}", tc, build, code=cell_code(c["policy"]))
 
 
 def heldout_l1(checkpoint: str | os.PathLike, data: str | os.PathLike, *, max_windows: int = 128) -> float:
@@ -245,7 +248,7 @@ def run_cell(c: Mapping[str, Any], *, dry: bool = False) -> dict[str, Any]:
 
     compute = (lambda: _dry_cell(c)) if dry else (lambda: _compute_cell(c))
     kind = "mimo/cells_dry" if dry else "mimo/cells"
-    return cached_json(kind, dict(c), compute, code=CELL_CODE)
+    return cached_json(kind, dict(c), compute, code=[__name__] if dry else cell_code(c["policy"]))
 
 
 def _worker(c: Mapping[str, Any], dry: bool) -> tuple[dict[str, Any], list[str], list[str], float]:
@@ -321,53 +324,12 @@ def heatmap_grid(results: Sequence[Mapping[str, Any]], metric: str = "success_ra
     return alphas, ks, vals, trials
 
 
-def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowing"):
-    """``(matplotlib figure, plotly figure)``: success rate (with trials per cell) and held-out L1
-    over alpha x k, the paper's stated optimum marked."""
-    import matplotlib.pyplot as plt
-    import plotly.graph_objects as go
-    from plotly.subplots import make_subplots
+def __getattr__(name: str) -> Any:
+    """``heatmap_figures`` lives in :mod:`wamlab.studies.plots.sensitivity`."""
+    if name == "heatmap_figures":
+        # imported on first use: the plots module imports this one, so an import at the top
+        # would be circular
+        from wamlab.studies.plots import sensitivity as plots
 
-    alphas, ks, sr, trials = heatmap_grid(results, "success_rate")
-    _, _, l1, _ = heatmap_grid(results, "heldout_l1")
-    _, _, tp, _ = heatmap_grid(results, "task_progress")
-    fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 0.55 * len(alphas) + 2.2), squeeze=False)
-    panels = [(sr, "success rate", "inferno", (0, 1)), (tp, "task progress", "inferno", (0, 1)),
-              (l1, "held-out L1 (normalised)", "viridis_r", None)]
-    for ax, (vals, title, cmap, lim) in zip(axes[0], panels):
-        im = ax.imshow(vals, cmap=cmap, aspect="auto", origin="lower",
-                       vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
-        ax.set_xticks(range(len(ks)), [str(k) for k in ks])
-        ax.set_yticks(range(len(alphas)), [f"{a:.1f}" for a in alphas])
-        ax.set_xlabel("local window size k")
-        ax.set_ylabel("receptive-field fusion ratio alpha")
-        for i in range(len(alphas)):
-            for j in range(len(ks)):
-                txt = "-" if np.isnan(vals[i, j]) else (f"{vals[i, j]:.2f}" if lim is None
-                                                       else f"{vals[i, j]:.2f}\nn={trials[i, j]}")
-                ax.text(j, i, txt, ha="center", va="center", fontsize=7,
-                        color="white" if (lim is not None and not np.isnan(vals[i, j]) and vals[i, j] < 0.5) else "k")
-        if PAPER_FIG7["best_alpha"] in alphas and PAPER_FIG7["best_k"] in ks:
-            ax.add_patch(plt.Rectangle((ks.index(PAPER_FIG7["best_k"]) - 0.5, alphas.index(PAPER_FIG7["best_alpha"]) - 0.5),
-                                       1, 1, fill=False, ec="cyan", lw=2))
-        ax.set_title(title)
-        fig.colorbar(im, ax=ax, shrink=0.8)
-    fig.suptitle(f"MIMO alpha x k on {task} (ours; n = trials per cell). Paper Fig. 7: best SR "
-                 f"{PAPER_FIG7['best_success_rate']} at alpha={PAPER_FIG7['best_alpha']}, k={PAPER_FIG7['best_k']} "
-                 f"(cyan box), {PAPER_FIG7['trials_per_cell']} trials per cell", fontsize=9)
-    fig.tight_layout()
-
-    pf = make_subplots(rows=1, cols=3, subplot_titles=("success rate", "task progress", "held-out L1"))
-    hover = [[f"alpha={a}, k={k}<br>trials={trials[i, j]}" for j, k in enumerate(ks)] for i, a in enumerate(alphas)]
-    for col, (vals, _, _cmap, lim) in enumerate(panels, start=1):
-        pf.add_trace(go.Heatmap(z=vals, x=[str(k) for k in ks], y=[f"{a:.1f}" for a in alphas], text=hover,
-                                hovertemplate="%{text}<br>value=%{z:.3f}<extra></extra>",
-                                colorscale="Inferno" if lim else "Viridis", reversescale=lim is None,
-                                zmin=None if lim is None else lim[0], zmax=None if lim is None else lim[1],
-                                showscale=col == 3 or col == 1, colorbar={"x": 1.0 if col == 3 else 0.3}),
-                     row=1, col=col)
-        pf.update_xaxes(title_text="k", row=1, col=col)
-        pf.update_yaxes(title_text="alpha", row=1, col=col)
-    pf.update_layout(title=f"MIMO alpha x k on {task} (ours). Paper: best {PAPER_FIG7['best_success_rate']} "
-                           f"at alpha=0.4, k=6 (50 trials/cell)", height=420, width=1200)
-    return fig, pf
+        return plots.heatmap_figures
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

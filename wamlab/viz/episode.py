@@ -397,13 +397,8 @@ def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None =
     """
     import warnings
 
-    from wamlab.data.collect import (
-        CollectConfig,
-        _env_state,
-        read_collection,
-        rollout,
-        start_attempt,
-    )
+    from wamlab.data.collect import CollectConfig, read_collection
+    from wamlab.data.recording import _env_state, expert_rollout, start_attempt
     from wamlab.sim.view import RecordingVisualizer
     from wamlab.viz.meshcat_view import MeshcatView
 
@@ -430,7 +425,7 @@ def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None =
             count[0] += 1
 
         try:
-            rollout(world, expert, cfg.step_limit(), on_frame=on_frame)
+            expert_rollout(world, expert, cfg.step_limit(), on_frame=on_frame)
         except _Stop:
             pass
         recorded = ds.episode_frames(episode, [t0], [keys.OBS_ENV_STATE])[keys.OBS_ENV_STATE][0]

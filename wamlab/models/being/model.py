@@ -434,8 +434,10 @@ class BeingPolicy(Policy):
         return feats.to(self.device), mask.to(self.device)
 
     def visual_encoder(self) -> nn.Module:
-        """The frozen visual tokenizer (loaded on first use; outside inference mode, since
-        ``get_encoder`` may have to train a missing stand-in first)."""
+        """The frozen visual tokenizer, loaded from the encoder cache on first use (never
+        trained here: a missing one raises ``EncoderNotTrainedError`` naming the command that
+        builds it; ``wamlab train being`` builds it in its prepare step). Loaded outside
+        inference mode, so that its weights are ordinary tensors whatever the caller's mode."""
         if self._encoder is None:
             from wamlab.encoders.registry import get_encoder
 

@@ -36,9 +36,6 @@ from wamlab.models.being import data as bd
 
 __all__ = ["dataset_episodes", "prepare_data", "standardization_stats", "window_dataset"]
 
-STATS_CODE = ("wamlab.models.being.data", "wamlab.models.being.prepare", "wamlab.sim.motion")
-"""Modules whose source keys the cached standardisation stats."""
-
 
 def dataset_episodes(dataset: Any, features: np.ndarray, pool: int, source: str = "") -> list[bd.Episode]:
     """Every episode of ``dataset`` as a :class:`~.data.Episode`, its latents pooled from
@@ -123,7 +120,7 @@ def prepare_data(request: Any) -> Any:
     key = {"dataset": dataset_fingerprint(request.root), "encoder": encoder_identity(encoder, preset),
            "pool": config.visual_pool, "context": config.context, "future": config.future,
            "decimation": config.decimation, "episodes": list(request.train_episodes)}
-    stats = cached_json("being/stats", key, lambda: standardization_stats(train_eps, config), code=STATS_CODE)
+    stats = cached_json("being/stats", key, lambda: standardization_stats(train_eps, config), code=[__name__])
     policy.set_stats(stats["latent_mean"], stats["latent_std"], stats["motion_mean"], stats["motion_std"])
     train, val = request.datasets(lambda eps: window_dataset([episodes[e] for e in eps], config))
     return PreparedData(policy, train, val, quantile_normalizer(ds, [keys.OBS_STATE, keys.ACTION]))

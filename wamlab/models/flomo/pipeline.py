@@ -28,7 +28,6 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import POLICY_CODE
 from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.data import (
     LatentWindows,
@@ -46,14 +45,6 @@ __all__ = ["APPEARANCE", "DataConfig", "Source", "action_normalizer", "collect_s
 
 APPEARANCE = ("position", "object", "background", "camera")
 """Randomisation of the studies' data: textures, lighting and colours vary like real video."""
-
-CODE = (*POLICY_CODE, "wamlab.models.flomo")
-"""Modules whose source keys the trained FLOMO policies."""
-LATENT_CODE = ("wamlab.models.flomo.config", "wamlab.models.flomo.data", "wamlab.models.flomo.tokenize",
-               "wamlab.encoders", "wamlab.data")
-"""Latent windows depend on these modules only (model / training edits keep them cached)."""
-EVAL_CODE = (*CODE, "wamlab.evaluate", "wamlab.sim")
-"""Closed-loop cells also depend on the harness and the simulator."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,13 +102,13 @@ def collect_sources(cfg: DataConfig, *, workers: int = 1, progress: bool = False
                     reuse: bool = False) -> dict[Source, Path]:
     """Collected dataset folder of every source (``cached_dataset``; with ``reuse``, a
     finished dataset of identical settings from an older sim/data code version is reused)."""
-    from wamlab.cache import DATA_CODE, STATS, cached_dataset, fresh_mode, is_cached
+    from wamlab.cache import DATASET_CODE, STATS, cached_dataset, fresh_mode, is_cached
 
     out = {}
     for s in cfg.sources:
         ccfg = _collect_config(cfg, s)
         kind = f"datasets/{ccfg.task}-{ccfg.embodiment}"
-        old = _finished_dataset(ccfg) if reuse and not fresh_mode() and not is_cached(kind, ccfg, DATA_CODE) else None
+        old = _finished_dataset(ccfg) if reuse and not fresh_mode() and not is_cached(kind, ccfg, DATASET_CODE) else None
         if old is not None:
             STATS.hits.append(f"{kind}/{old.parent.name} (same settings, older sim/data code)")
             out[s] = old
@@ -138,7 +129,7 @@ def latent_windows(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
             return encoder
         from wamlab.encoders.registry import get_encoder
 
-        return get_encoder("reconstruction", cfg.encoder_preset, progress=False)
+        return get_encoder("reconstruction", cfg.encoder_preset, train_if_missing=True, progress=False)
 
     def build(work: Path) -> dict[str, Any]:
         raws = [(s, raw_flow_windows(roots[s], flow_frames=cfg.flow_frames, cameras=cfg.cameras))
@@ -155,7 +146,7 @@ def latent_windows(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
     # `wamlab figures --quick` swaps the cpu encoders for the tiny test ones (WAMLAB_ENCODER_PRESET)
     key = {"data": cfg, "roots": sorted(p.parent.name for p in roots.values()),
            "encoder": effective_preset(cfg.encoder_preset) if encoder is None else "given"}
-    path = cached("flomo/latent_windows", key, build, code=LATENT_CODE)
+    path = cached("flomo/latent_windows", key, build, code=[__name__])
     st = manifest(path)["result"]
     return LatentWindows.load(path), FlowTokenizer(st["lo"], st["hi"], enc())
 
@@ -237,7 +228,7 @@ def train_policy(config: FlomoConfig, windows: LatentWindows, *, steps: int, see
         return {"checkpoint": str(last.relative_to(work)), "curve": curve, "final": res.metrics,
                 "wall_s": res.wall_s}
 
-    path = cached(f"flomo/train/{tag}", key, build, code=CODE)
+    path = cached(f"flomo/train/{tag}", key, build, code=[__name__])
     rec = manifest(path)["result"]
     policy, _ = load_policy(path / rec["checkpoint"], use_ema=False, device="cpu")
     policy.eval()

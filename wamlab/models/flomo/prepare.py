@@ -36,11 +36,7 @@ import torch
 
 from wamlab import keys
 
-__all__ = ["FLOW_CODE", "flow_latents", "latent_windows", "prepare_data"]
-
-FLOW_CODE = ("wamlab.models.flomo.prepare", "wamlab.models.flomo.data", "wamlab.models.flomo.tokenize",
-             "wamlab.data.windows", "wamlab.data.reader", "wamlab.data.collect", "wamlab.sim.sceneflow")
-"""Modules whose source keys the cached scene-flow latents."""
+__all__ = ["flow_latents", "latent_windows", "prepare_data"]
 
 
 def flow_latents(root: Any, config: Any, *, preset: str, progress: bool = True, batch: int = 64
@@ -63,7 +59,7 @@ def flow_latents(root: Any, config: Any, *, preset: str, progress: bool = True, 
     def build(work: Path) -> dict[str, Any]:
         raw = raw_flow_windows(root, flow_frames=frames, horizon=1, window=config.flow_window, cameras=(),
                                images=False)
-        enc = get_encoder("reconstruction", preset, progress=progress)
+        enc = get_encoder("reconstruction", preset, train_if_missing=True, progress=progress)
         tok = FlowTokenizer.from_flows([r["flow"] for r in raw], masks=[r["flow_valid"] for r in raw],
                                        q=(1.0, 99.0), encoder=enc)
         grids = np.stack([r["flow"] for r in raw])
@@ -73,7 +69,7 @@ def flow_latents(root: Any, config: Any, *, preset: str, progress: bool = True, 
         np.save(work / "start.npy", np.asarray([r[keys.FRAME_INDEX] for r in raw], np.int64))
         return tok.state_dict()
 
-    path = cached("flomo/flow_latents", key, build, code=FLOW_CODE)
+    path = cached("flomo/flow_latents", key, build, code=[__name__])
     rng = manifest(path)["result"]
     return {"flow": np.load(path / "flow.npy", mmap_mode="r"), "episode": np.load(path / "episode.npy"),
             "start": np.load(path / "start.npy"), "lo": rng["lo"], "hi": rng["hi"]}

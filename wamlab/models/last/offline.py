@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from wamlab import keys
-from wamlab.cache import POLICY_CODE
+from wamlab.cache import policy_module
 
 __all__ = ["cached_open_loop_error", "open_loop_error"]
 
@@ -69,4 +69,4 @@ def cached_open_loop_error(run: str | Path, dataset_root: str | Path, episodes: 
            "stride": int(stride), "seed": int(seed)}
     return cached_json("last/openloop", cfg,
                        lambda: open_loop_error(run, dataset_root, episodes, stride=stride, seed=seed),
-                       code=["wamlab.models.last.offline", "wamlab.models.last", *POLICY_CODE])
+                       code=[__name__, policy_module("last")])

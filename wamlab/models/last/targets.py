@@ -126,7 +126,7 @@ def target_shape(kind: str, preset: str = "cpu") -> tuple[int, int]:
     """``(R, D)``: tokens per frame and token width of ``kind`` (encodes one blank frame)."""
     from wamlab.encoders.registry import get_encoder
 
-    enc = get_encoder(_check_kind(kind), preset, progress=False)
+    enc = get_encoder(_check_kind(kind), preset, train_if_missing=True, progress=False)
     z = encode_frames(kind, enc, torch.zeros(1, 3, 64, 64))
     return int(z.shape[1]), int(z.shape[2])
 
@@ -138,7 +138,7 @@ def precompute_latents(dataset_root: str | Path, kind: str, cameras: Sequence[st
     from wamlab.data.reader import WamDataset
     from wamlab.encoders.registry import get_encoder
 
-    enc = get_encoder(_check_kind(kind), preset, progress=False)
+    enc = get_encoder(_check_kind(kind), preset, train_if_missing=True, progress=False)
     ds = WamDataset(dataset_root)
     rows: list[np.ndarray] = []
     img_keys = [keys.image_key(c) for c in cameras]
@@ -177,8 +177,7 @@ def cached_latents(dataset_root: str | Path, kind: str, cameras: Sequence[str] =
         shape = np.load(path, mmap_mode="r").shape
         return {"shape": list(shape)}
 
-    code = ["wamlab.models.last.targets", "wamlab.prepare", "wamlab.encoders", "wamlab.data"]
-    return cached("last/latents", config, build, code=code) / "latents.npy"
+    return cached("last/latents", config, build, code=[__name__]) / "latents.npy"
 
 
 class LatentTable:

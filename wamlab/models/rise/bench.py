@@ -40,11 +40,11 @@ def bench_rise(quick: bool) -> dict[str, Any]:
     import torch
 
     from wamlab import keys
-    from wamlab.encoders.registry import get_encoder
+    from wamlab.encoders.registry import build_encoder
     from wamlab.policy import make_config, make_policy
 
     torch.set_num_threads(1)
-    get_encoder("semantic", make_config("rise").encoder_preset)  # the constructor only loads it: train it once here
+    build_encoder("semantic", make_config("rise").encoder_preset)  # the constructor only loads it
     torch.manual_seed(0)
     reps = 5 if quick else 20
     out: dict[str, Any] = {"preset": "cpu", "K": None, "device": "cpu"}

@@ -7,8 +7,8 @@ runs):
   (``wamlab.prepare.data_fields``) and ``encoder_preset`` the preset actually used
   (``$WAMLAB_ENCODER_PRESET`` may replace ``cpu``), so the checkpoint names the encoder
   its evaluation must load;
-* with ``vision="semantic"``: the frozen ``semantic`` encoder is trained here if it is
-  missing (``get_encoder``; RISE's constructor never trains it), and its tokens of every
+* with ``vision="semantic"``: the frozen ``semantic`` encoder is built here if it is
+  missing (``build_encoder``; RISE's constructor never trains it), and its tokens of every
   frame of each camera are computed once per (dataset, encoder) and shared with every
   model that uses that encoder (``wamlab.prepare.frame_features``);
 * data: ``WindowDataset`` samples of the policy's inputs (over its
@@ -31,7 +31,7 @@ __all__ = ["prepare_data"]
 def prepare_data(request: Any) -> Any:
     """The prepare hook (see the module docstring): ``PrepareRequest -> PreparedData``."""
     from wamlab.data.windows import WindowDataset
-    from wamlab.encoders.registry import effective_preset, get_encoder
+    from wamlab.encoders.registry import build_encoder, effective_preset
     from wamlab.prepare import (
         FrameFeatures,
         PreparedData,
@@ -47,7 +47,7 @@ def prepare_data(request: Any) -> Any:
     config = build_config(request, data_fields(request), resolved={"encoder_preset": preset})
     features = {}
     if config.vision == "semantic" and config.cameras:
-        get_encoder("semantic", preset, progress=request.progress)  # trained and cached once if missing
+        build_encoder("semantic", preset, progress=request.progress)  # the constructor only loads it
         features = {feature_key("semantic", cam): frame_features(request.root, "semantic", cam, preset=preset,
                                                                  progress=request.progress)
                     for cam in config.cameras}

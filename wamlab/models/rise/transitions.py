@@ -32,7 +32,6 @@ subtask boundaries (precision / recall within a tolerance).
 from __future__ import annotations
 
 import dataclasses
-import random
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -41,6 +40,10 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.metrics import task_progress
+from wamlab.processor import ObservationAdapter
+from wamlab.rng import seed_all
+from wamlab.sim.rollout import rollout
 
 __all__ = [
     "AMBIGUOUS",
@@ -187,12 +190,6 @@ class RolloutTrace:
         return d
 
 
-def _seed_globals(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed % 2**32)  # noqa: NPY002 - the policy's flow noise draws from torch's global RNG
-    torch.manual_seed(seed)
-
-
 def run_subtask_sequence(policy: Any, task: str, *, seed: int, transitions: str = "gating",
                          normalizer: Any = None, max_steps: int | None = None, image_size: int = 64,
                          randomize: Sequence[str] | None = None, delta: float | None = None,
@@ -212,8 +209,7 @@ def run_subtask_sequence(policy: Any, task: str, *, seed: int, transitions: str 
         keep_frames: keep head-camera frames every ``frame_stride`` steps.
         on_step: optional ``on_step(t, obs, info, gate)`` callback (e.g. logging).
     """
-    from wamlab.evaluate import ObservationAdapter, task_progress
-    from wamlab.sim.env import WamEnv
+    from wamlab.sim.env import WamEnv  # the simulator is needed only for rollouts
 
     if transitions not in ("gating", "oracle"):
         raise ValueError(f"transitions must be 'gating' or 'oracle', got {transitions!r}")
@@ -221,10 +217,9 @@ def run_subtask_sequence(policy: Any, task: str, *, seed: int, transitions: str 
     m = int(cfg.n_experts)
     if transitions == "gating" and m != 2:
         raise ValueError(f"gating transitions need a two-expert policy (Sec. IV-C), this one has {m}")
-    loco = int(cfg.locomotion_expert)
     detector = GatingTransitionDetector(cfg.transition_delta if delta is None else delta,
                                         cfg.transition_window if window is None else window)
-    _seed_globals(int(seed))
+    seed_all(int(seed))  # the policy's flow noise draws from torch's global RNG
     env = WamEnv(task, action_mode="joint", cameras=tuple(cfg.cameras) or ("head",), image_size=image_size,
                  randomize=randomize, max_steps=max_steps)
     adapter = ObservationAdapter.for_policy(policy, normalizer)
@@ -236,65 +231,82 @@ def run_subtask_sequence(policy: Any, task: str, *, seed: int, transitions: str 
         if world.instruction in instructions and n_sub > 1:
             raise AssertionError(f"{task}: its long-horizon instruction is also a subtask instruction")
         policy.reset()
-        k = 0
-        gates, gbars, inst_idx, sub_idx, detections, triggers = [], [], [], [], [], []
-        frames, frame_steps = [], []
-        error, t = None, 0
-        while True:
-            adapter.push(obs)
-            batch = adapter.batch(instructions[k])
-            g = policy.gate(batch)[0].detach().cpu().double().numpy() if m > 1 else np.ones(1)
-            g1 = float(1.0 - g[loco]) if m == 2 else float("nan")
-            fired = detector.update(g1) if m == 2 else False
-            advance = False
-            if transitions == "gating":
-                if fired:
-                    triggers.append(t)
-                    advance = k < n_sub - 1
-            else:
-                if fired:
-                    triggers.append(t)
-                advance = k < n_sub - 1 and int(info["subtask_index"]) > k
-            if advance:
-                k = min(k + 1, n_sub - 1) if transitions == "gating" else min(int(info["subtask_index"]), n_sub - 1)
-                detections.append(t)
-                policy.reset()  # flush the queued chunk of the previous instruction
-                batch = adapter.batch(instructions[k])
-            gates.append([float(x) for x in g])
-            gbars.append(float(detector.gbar) if m == 2 else float("nan"))
-            inst_idx.append(k)
-            sub_idx.append(int(info["subtask_index"]))
-            if keep_frames and t % max(1, int(frame_stride)) == 0:
-                frames.append(np.asarray(obs["images"][cfg.cameras[0] if cfg.cameras else "head"], np.uint8).copy())
-                frame_steps.append(t)
-            if on_step is not None:
-                on_step(t, obs, info, g)
-            with torch.inference_mode():
-                action = adapter.action(policy.select_action(batch))
-            if not np.isfinite(action).all():
-                error = f"the policy produced a non-finite action at step {t}"
-                break
-            obs, _, terminated, truncated, info = env.step(action)
-            t += 1
-            if info.get("error"):
-                error = str(info["error"])
-                break
-            if terminated or truncated:
-                break
+        actor = _SubtaskSequencer(policy, adapter, detector, instructions, transitions, keep_frames=keep_frames,
+                                  frame_stride=frame_stride, on_step=on_step)
+        res = rollout(env, actor, obs=obs, info=info, check_finite=True)
         done = [bool(x) for x in world.subtasks_done()]
         done_steps = [None if s is None else int(s) for s in world.subtask_done_steps()]
         boundaries = [s for s in done_steps[:-1] if s is not None]
         params = world.params
         return RolloutTrace(
-            task=task, seed=int(seed), transitions=transitions, success=bool(world.success()) and error is None,
-            progress=task_progress(done), steps=t, subtasks_done=done, subtask_done_steps=done_steps,
-            instructions=instructions, boundaries=boundaries, detections=detections, triggers=triggers,
-            gate=gates, gbar=gbars, instruction_index=inst_idx, subtask_index=sub_idx,
-            long_instruction=str(world.instruction), object=params.get("object"), goal=params.get("goal"),
-            error=error,
-            frames=frames if keep_frames else None, frame_steps=frame_steps if keep_frames else None)
+            task=task, seed=int(seed), transitions=transitions,
+            success=bool(world.success()) and res.error is None,
+            progress=task_progress(done), steps=res.steps, subtasks_done=done, subtask_done_steps=done_steps,
+            instructions=instructions, boundaries=boundaries, detections=actor.detections,
+            triggers=actor.triggers, gate=actor.gates, gbar=actor.gbars, instruction_index=actor.inst_idx,
+            subtask_index=actor.sub_idx, long_instruction=str(world.instruction), object=params.get("object"),
+            goal=params.get("goal"), error=res.error,
+            frames=actor.frames if keep_frames else None, frame_steps=actor.frame_steps if keep_frames else None)
     finally:
         env.close()
+
+
+class _SubtaskSequencer:
+    """The actor of :func:`run_subtask_sequence`: per control step it reads the policy's
+    gate, advances the subtask instruction (on a gating event, or on the simulator's
+    subtask index for ``"oracle"``), records the trace and returns the policy's action."""
+
+    def __init__(self, policy: Any, adapter: ObservationAdapter, detector: GatingTransitionDetector,
+                 instructions: list[str], transitions: str, *, keep_frames: bool, frame_stride: int,
+                 on_step: Any) -> None:
+        self.policy, self.adapter, self.detector = policy, adapter, detector
+        self.instructions, self.transitions = instructions, transitions
+        self.keep_frames, self.frame_stride, self.on_step = keep_frames, frame_stride, on_step
+        cfg = policy.config
+        self.m, self.loco = int(cfg.n_experts), int(cfg.locomotion_expert)
+        self.camera = cfg.cameras[0] if cfg.cameras else "head"
+        self.k = 0
+        self.t = 0
+        self.gates, self.gbars, self.inst_idx, self.sub_idx = [], [], [], []
+        self.detections, self.triggers = [], []
+        self.frames, self.frame_steps = [], []
+
+    def act(self, env: Any, obs: Any, info: Any) -> np.ndarray:
+        policy, adapter, detector, m, t = self.policy, self.adapter, self.detector, self.m, self.t
+        n_sub = len(self.instructions)
+        adapter.push(obs)
+        batch = adapter.batch(self.instructions[self.k])
+        g = policy.gate(batch)[0].detach().cpu().double().numpy() if m > 1 else np.ones(1)
+        g1 = float(1.0 - g[self.loco]) if m == 2 else float("nan")
+        fired = detector.update(g1) if m == 2 else False
+        advance = False
+        if self.transitions == "gating":
+            if fired:
+                self.triggers.append(t)
+                advance = self.k < n_sub - 1
+        else:
+            if fired:
+                self.triggers.append(t)
+            advance = self.k < n_sub - 1 and int(info["subtask_index"]) > self.k
+        if advance:
+            self.k = (min(self.k + 1, n_sub - 1) if self.transitions == "gating"
+                      else min(int(info["subtask_index"]), n_sub - 1))
+            self.detections.append(t)
+            policy.reset()  # flush the queued chunk of the previous instruction
+            batch = adapter.batch(self.instructions[self.k])
+        self.gates.append([float(x) for x in g])
+        self.gbars.append(float(detector.gbar) if m == 2 else float("nan"))
+        self.inst_idx.append(self.k)
+        self.sub_idx.append(int(info["subtask_index"]))
+        if self.keep_frames and t % max(1, int(self.frame_stride)) == 0:
+            self.frames.append(np.asarray(obs["images"][self.camera], np.uint8).copy())
+            self.frame_steps.append(t)
+        if self.on_step is not None:
+            self.on_step(t, obs, info, g)
+        with torch.inference_mode():
+            action = adapter.action(policy.select_action(batch))
+        self.t += 1
+        return action
 
 
 def rerun_episode(trace: RolloutTrace) -> dict[str, Any]:

@@ -1,0 +1,263 @@
+"""One benchmark cell = (policy, task): its demonstrations, its cached training through
+``wamlab train``, its held-out evaluation seeds and its cached closed-loop evaluation."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from wamlab.cache import policy_module
+from wamlab.errors import ConfigError
+from wamlab.evaluate import wilson_interval
+from wamlab.studies.benchmark.config import KIND_EVAL, KIND_RUN, KIND_SEEDS, BenchmarkConfig
+
+
+def dataset_config(task: str, cfg: BenchmarkConfig, *, tracks: bool = False):
+    """The :class:`~wamlab.data.collect.CollectConfig` of ``task``'s demonstrations (``tracks``:
+    the same episodes with point tracks; rendering never changes the physics)."""
+    from wamlab.data.collect import CollectConfig
+
+    return CollectConfig(task=task, episodes=cfg.n_demos, seed=0, only_success=True, image_size=cfg.image_size,
+                         tracks=bool(tracks))
+
+
+def dataset(task: str, cfg: BenchmarkConfig, *, tracks: bool = False, workers: int = 1,
+            progress: bool = False) -> Path:
+    """The (cached) demonstrations of ``task`` (see :func:`dataset_config`)."""
+    from wamlab.cache import cached_dataset
+
+    return cached_dataset(dataset_config(task, cfg, tracks=tracks), workers=workers, progress=progress)
+
+
+def expert_mean_length(data: str | os.PathLike) -> float:
+    """Mean episode length (control steps) of the demonstrations in ``data``."""
+    from wamlab.data.reader import WamDataset
+
+    lengths = WamDataset(data).episode_lengths
+    if len(lengths) == 0:
+        raise ConfigError(f"{data}: the dataset has no episodes")
+    return float(sum(int(x) for x in lengths) / len(lengths))
+
+
+def rollout_cap(mean_length: float, factor: float = 1.5, cap_max: int | None = None) -> int:
+    """``ceil(factor * mean_length)``, at most ``cap_max``."""
+    if not (mean_length > 0 and factor > 0):
+        raise ConfigError(f"rollout_cap: mean_length and factor must be positive, got {mean_length}, {factor}")
+    cap = math.ceil(factor * mean_length)
+    return cap if cap_max is None else min(cap, int(cap_max))
+
+
+def _demo_seeds(data: str | os.PathLike) -> tuple[int, list[int]]:
+    """``(episodes, seeds)`` of the collection of ``data``: how many episodes it recorded and
+    every seed it used (its episodes' and its skipped attempts')."""
+    from wamlab.data.collect import read_collection
+
+    col = read_collection(data)
+    episodes = col.get("episodes", [])
+    seeds = [int(e["seed"]) for e in episodes]
+    seeds += [int(a["seed"]) for a in col.get("skipped_attempts", []) if "seed" in a]
+    return len(episodes), seeds
+
+
+def _cell_code(policy: str) -> tuple[str, ...]:
+    """Cache roots of a cell's training and evaluation: this module (it defines the builds)
+    and the module of ``policy``, which they reach by name through the policy registry."""
+    return (__name__, policy_module(policy))
+
+
+_RESULT_FIELDS = ("step", "start_step", "max_steps", "stop_reason", "converged", "best_step", "best_val_loss",
+                  "wall_s", "loop_s", "val_s", "samples_per_s", "curve")
+
+
+def _plain(v: Any) -> Any:
+    """``v`` as JSON-ready data (paths as strings, tuples as lists, numpy scalars as numbers)."""
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    if isinstance(v, Path):
+        return str(v)
+    if hasattr(v, "item") and callable(v.item):
+        return v.item()
+    return v
+
+
+def trained_policy(policy: str, data: str | os.PathLike, *, steps: int, preset: str = "cpu",
+                   overrides: Sequence[str] = (), seed: int = 0, progress: bool = False) -> Path:
+    """The run folder of ``wamlab train POLICY --data DATA --preset PRESET --steps STEPS --set
+    OVERRIDES... --set train.seed=SEED``, trained once and cached (a killed run resumes).
+
+    The key is exactly these arguments (the dataset by its cache path) plus the source of
+    the training code and of the model's package: a study that needs the same policy,
+    data and budget gets the same folder. The manifest's ``result`` holds the
+    ``TrainResult`` fields :func:`training_info` reads.
+    """
+    from wamlab.cache import cached
+
+    config = {"policy": policy, "preset": preset, "data": os.fspath(data), "steps": int(steps),
+              "overrides": [str(x) for x in overrides], "seed": int(seed)}
+
+    def build(work: Path) -> dict[str, Any]:
+        from wamlab.cli import train_cli
+
+        items = [*config["overrides"], f"train.seed={int(seed)}", f"train.progress={'true' if progress else 'false'}"]
+        res = train_cli(policy, data, preset=preset, steps=int(steps), out_dir=work, overrides=items)
+        out = {k: _plain(getattr(res, k)) for k in _RESULT_FIELDS if hasattr(res, k)}
+        out["metrics"] = _plain(getattr(res, "metrics", {}) or {})
+        return out
+
+    return cached(f"{KIND_RUN}/{policy}", config, build, code=_cell_code(policy))
+
+
+def training_info(run_dir: str | os.PathLike) -> dict[str, Any]:
+    """What a cached run reports about its training: the ``TrainResult`` fields stored in
+    its manifest, updated with the run's ``training_summary.json`` when it has one. Keys
+    that training does not report are absent."""
+    from wamlab.cache import manifest
+    from wamlab.io import load_json
+    from wamlab.train import SUMMARY
+
+    info = dict(manifest(run_dir).get("result") or {})
+    path = Path(run_dir) / SUMMARY
+    if path.is_file():
+        summary = load_json(path)
+        if isinstance(summary, Mapping):  # the run's own record wins ("stop_step" is TrainResult.step)
+            info.update({("step" if k == "stop_step" else k): v for k, v in summary.items()})
+    return info
+
+
+def _reachable(task: str, seed: int, image_size: int) -> bool:
+    """Whether the expert reaches the start state of segment task ``task`` at ``seed``."""
+    from wamlab.data.collect import CollectConfig
+    from wamlab.sim.world import World
+
+    cfg = CollectConfig(task=task, episodes=1, seed=int(seed), image_size=image_size)
+    world = World(cfg.world_config(render=False))
+    try:
+        world.reset(int(seed))
+    except RuntimeError:  # World._fast_forward: the expert failed an earlier subtask
+        return False
+    finally:
+        world.close()
+    return True
+
+
+def _first_usable(usable: Callable[[int], bool], n: int, start: int, tries: int, what: str) -> list[int]:
+    """The first ``n`` seeds ``s`` of ``start .. start + tries - 1`` with ``usable(s)``."""
+    out: list[int] = []
+    for s in range(int(start), int(start) + int(tries)):
+        if usable(s):
+            out.append(s)
+            if len(out) == n:
+                return out
+    raise ConfigError(f"eval_seeds: only {len(out)} of seeds {start}..{start + tries - 1} of {what} are usable; "
+                      f"{n} are needed")
+
+
+def eval_seeds(task: str, n: int, start: int, *, image_size: int = 64, max_tries: int | None = None) -> list[int]:
+    """The ``n`` held-out seeds of ``task``: ``start, start + 1, ...``; for a segment task that
+    starts after the parent's first subtask, the first ``n`` from ``start`` whose start state
+    the scripted expert reaches (cached per task, so every policy is rolled out from the same
+    starts; at most ``max_tries``, default ``4 n``, seeds are tried)."""
+    from wamlab.sim.tasks import get_task
+
+    spec = get_task(task)
+    if spec.segment_of is None or not spec.segment:  # nothing to fast-forward through
+        return list(range(int(start), int(start) + int(n)))
+    tries = int(max_tries) if max_tries is not None else 4 * int(n)
+
+    def scan() -> list[int]:
+        return _first_usable(lambda s: _reachable(task, s, image_size), n, start, tries,
+                             f"segment task {task!r} (start state reachable)")
+
+    from wamlab.cache import cached_json
+
+    key = {"task": task, "n": int(n), "start": int(start), "image_size": int(image_size), "max_tries": tries}
+    return [int(s) for s in cached_json(KIND_SEEDS, key, scan, code=[__name__])]
+
+
+def _seed_blocks(seeds: Sequence[int]) -> list[tuple[int, int]]:
+    """``[(first seed, count), ...]`` of the runs of consecutive seeds in ``seeds``."""
+    blocks: list[list[int]] = []
+    for s in seeds:
+        if blocks and s == blocks[-1][0] + blocks[-1][1]:
+            blocks[-1][1] += 1
+        else:
+            blocks.append([int(s), 1])
+    return [(a, b) for a, b in blocks]
+
+
+def _evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
+                  policy: str) -> dict[str, Any]:
+    """The cached closed-loop evaluation of a run folder on ``seeds`` (``EvalResult.to_dict``)."""
+    from wamlab.cache import cached_json
+
+    key = {"run": os.fspath(run_dir), "task": task, "seeds": [int(s) for s in seeds], "max_steps": int(max_steps),
+           "image_size": int(image_size), "device": "cpu"}
+
+    def compute() -> dict[str, Any]:
+        from wamlab.evaluate import evaluate
+
+        parts = [evaluate(os.fspath(run_dir), task, episodes=count, seed=first, max_steps=int(max_steps),
+                          image_size=int(image_size), workers=1, progress=False, device="cpu")
+                 for first, count in _seed_blocks(seeds)]
+        episodes = []
+        for part in parts:
+            for e in part.episodes:
+                episodes.append(dataclasses.replace(e, index=len(episodes)))
+        merged = dataclasses.replace(parts[0], episodes=episodes, seed=int(seeds[0]),
+                                     wall_s=sum(p.wall_s for p in parts))
+        return merged.to_dict()
+
+    return cached_json(KIND_EVAL, key, compute, code=_cell_code(policy))
+
+
+def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "short") -> dict[str, Any]:
+    """The row of cell (``policy``, ``task``): demonstrations, training and evaluation, each
+    cached (see the module docstring)."""
+    from wamlab.evaluate import EvalResult
+    from wamlab.sim.tasks import get_task
+
+    data = dataset(task, cfg, tracks=policy in cfg.tracks_policies)
+    demos, demo_seeds = _demo_seeds(data)
+    mean_len = expert_mean_length(data)
+    cap = rollout_cap(mean_len, cfg.rollout_factor, cfg.rollout_cap_max)
+    seeds = eval_seeds(task, cfg.n_trials, cfg.eval_seed, image_size=cfg.image_size)
+    overlap = sorted(set(seeds) & set(demo_seeds))
+    if overlap:
+        raise ConfigError(f"BenchmarkConfig.eval_seed: evaluation seeds {overlap[:5]} of {task} are demonstration "
+                          f"seeds (demonstrations used seeds up to {max(demo_seeds)})")
+    run_dir = trained_policy(policy, data, steps=cfg.steps, preset=cfg.preset, overrides=cfg.overrides_for(policy),
+                             seed=cfg.seed)
+    info = training_info(run_dir)
+    ev = EvalResult.from_dict(_evaluate_run(run_dir, task, seeds, cap, cfg.image_size, policy))
+    k = sum(bool(e.success) for e in ev.episodes)
+    lo, hi = wilson_interval(k, ev.n)
+    ckpt = Path(ev.checkpoint).name if ev.checkpoint else None
+    return {
+        "policy": policy, "task": task, "stage": stage, "status": "ok", "error": None,
+        "subtasks": len(get_task(task).subtasks), "subtask_kinds": list(ev.subtask_kinds),
+        "k": k, "n": ev.n, "success_rate": k / ev.n, "ci_lo": lo, "ci_hi": hi,
+        "task_progress": ev.task_progress, "subtask_success": list(ev.subtask_success),
+        "mean_steps": ev.mean_steps, "episode_errors": sum(1 for e in ev.episodes if e.error),
+        "demos": demos, "expert_mean_length": mean_len, "rollout_cap": cap,
+        "eval_seed_first": int(seeds[0]), "eval_seed_last": int(seeds[-1]),
+        "step_cap": info.get("max_steps", cfg.steps), "stop_step": info.get("step"),
+        "best_step": info.get("best_step"), "stop_reason": info.get("stop_reason"),
+        "converged": info.get("converged"), "checkpoint": ckpt,
+        "train_wall_s": info.get("wall_s"), "eval_wall_s": ev.wall_s,
+        "num_parameters": ev.num_parameters, "curve": info.get("curve"),
+    }
+
+
+def _error_row(policy: str, task: str, stage: str, exc: BaseException) -> dict[str, Any]:
+    from wamlab.sim.tasks import get_task
+
+    return {"policy": policy, "task": task, "stage": stage, "status": "error",
+            "error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300],
+            "subtasks": len(get_task(task).subtasks), "k": None, "n": 0, "success_rate": None, "ci_lo": None,
+            "ci_hi": None}

@@ -1,0 +1,217 @@
+"""Running the benchmark: the short stage for every policy, the ranking, the long stage for
+the promoted ones, cells in spawn processes; and :class:`BenchmarkResults`."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from wamlab.studies.benchmark.cells import (
+    _error_row,
+    _plain,
+    dataset,
+    eval_seeds,
+    expert_mean_length,
+    run_cell,
+)
+from wamlab.studies.benchmark.config import BenchmarkConfig
+
+# ----------------------------------------------------------------------------------
+# results
+
+
+@dataclass
+class BenchmarkResults:
+    """What :func:`run` returns: one row per cell (:func:`run_cell`; failed cells have
+    ``status == "error"``), the short-rung ranking and the promoted policies, and the run's
+    wall time and cache use."""
+
+    config: dict[str, Any]
+    rows: list[dict[str, Any]]
+    ranking: list[dict[str, Any]] = field(default_factory=list)
+    promoted: list[str] = field(default_factory=list)
+    wall_s: float | None = None
+    cache: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cfg(self) -> BenchmarkConfig:
+        return BenchmarkConfig.from_dict(self.config)
+
+    @property
+    def policies(self) -> list[str]:
+        return list(dict.fromkeys(r["policy"] for r in self.rows))
+
+    @property
+    def tasks(self) -> list[str]:
+        """Tasks in ladder order (the short rungs, then the long ones, then any other)."""
+        seen = list(dict.fromkeys(r["task"] for r in self.rows))
+        ladder = [*self.config.get("short_tasks", ()), *self.config.get("long_tasks", ())]
+        return [t for t in ladder if t in seen] + [t for t in seen if t not in ladder]
+
+    def cell(self, policy: str, task: str) -> dict[str, Any] | None:
+        for r in self.rows:
+            if r["policy"] == policy and r["task"] == task:
+                return r
+        return None
+
+    @property
+    def errors(self) -> list[dict[str, Any]]:
+        return [r for r in self.rows if r.get("status") != "ok"]
+
+    def to_dict(self) -> dict[str, Any]:
+        return _plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BenchmarkResults:
+        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
+
+
+def rank_policies(rows: Sequence[Mapping[str, Any]], policies: Sequence[str], tasks: Sequence[str]
+                  ) -> list[dict[str, Any]]:
+    """Policies by mean success over ``tasks`` (a failed or missing cell counts as 0), best
+    first; ties by mean task progress, then by their order in ``policies``."""
+    out = []
+    for i, p in enumerate(policies):
+        cells = [r for r in rows if r["policy"] == p and r["task"] in tasks]
+        sr = [float(r["success_rate"]) if r.get("status") == "ok" else 0.0 for r in cells]
+        tp = [float(r["task_progress"]) if r.get("status") == "ok" else 0.0 for r in cells]
+        n = max(len(tasks), 1)
+        out.append({"policy": p, "mean_success": sum(sr) / n, "mean_progress": sum(tp) / n, "order": i})
+    out.sort(key=lambda r: (-r["mean_success"], -r["mean_progress"], r["order"]))
+    for r in out:
+        del r["order"]
+    return out
+
+
+def _cache_counts() -> tuple[int, int]:
+    from wamlab.cache import STATS
+
+    return len(STATS.hits), len(STATS.misses)
+
+
+# ----------------------------------------------------------------------------------
+# running
+
+
+def _cell_job(cfg: BenchmarkConfig, policy: str, task: str, stage: str
+              ) -> tuple[dict[str, Any], list[str], list[str], float]:
+    """One cell; returns its row and the cache events it caused."""
+    from wamlab.cache import STATS
+
+    h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
+    try:
+        row = run_cell(cfg, policy, task, stage=stage)
+    except Exception as exc:  # noqa: BLE001 - recorded in the row and reported by claims()
+        row = _error_row(policy, task, stage, exc)
+    return row, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
+
+
+def _seeds_job(task: str, n: int, start: int, image_size: int) -> tuple[list[int], list[str], list[str], float]:
+    from wamlab.cache import STATS
+
+    h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
+    seeds = eval_seeds(task, n, start, image_size=image_size)
+    return seeds, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _pool_map(jobs: Sequence[tuple[Callable[..., Any], tuple]], workers: int,
+              done: Callable[[int, Any], None]) -> None:
+    """Run ``fn(*args)`` for each job in ``workers`` spawn processes of one torch thread each
+    (1: here, with this process's threads), calling
+    ``done(i, result)`` as each finishes; worker cache events are added to this process's."""
+    from wamlab.cache import STATS
+
+    def merge(i: int, out: Any, here: bool) -> None:
+        value, hits, misses, build_s = out
+        if not here:
+            STATS.hits.extend(hits)
+            STATS.misses.extend(misses)
+            STATS.build_s += build_s
+        done(i, value)
+
+    if workers <= 1 or len(jobs) <= 1:
+        for i, (fn, args) in enumerate(jobs):
+            merge(i, fn(*args), True)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        futures = {pool.submit(fn, *args): i for i, (fn, args) in enumerate(jobs)}
+        try:
+            for fut in as_completed(futures):
+                merge(futures[fut], fut.result(), False)
+        except BaseException:
+            for fut in futures:
+                fut.cancel()
+            raise
+
+
+def _run_stage(cfg: BenchmarkConfig, cells: Sequence[tuple[str, str]], stage: str, progress: bool
+               ) -> list[dict[str, Any]]:
+    """Rows of ``cells`` (in order): datasets and segment seeds first, then the cells, the
+    longest rollouts first so that the two processes finish together."""
+    from tqdm.auto import tqdm
+
+    from wamlab.sim.tasks import get_task
+
+    if not cells:
+        return []
+    tasks = list(dict.fromkeys(t for _, t in cells))
+    needed = list(dict.fromkeys((t, p in cfg.tracks_policies) for p, t in cells))
+    cost: dict[str, float] = {}  # the expert's mean length: the cell's rollout cost
+    for t, tracks in needed:  # collected here, with cfg.workers collection processes
+        data = dataset(t, cfg, tracks=tracks, workers=cfg.workers, progress=progress)
+        cost.setdefault(t, expert_mean_length(data))
+    segs = [t for t in tasks if get_task(t).segment_of is not None and get_task(t).segment]
+    _pool_map([(_seeds_job, (t, cfg.n_trials, cfg.eval_seed, cfg.image_size)) for t in segs], cfg.workers,
+              lambda i, v: None)
+    order = sorted(range(len(cells)), key=lambda i: -cost[cells[i][1]])
+    rows: list[dict[str, Any] | None] = [None] * len(cells)
+    bar = tqdm(total=len(cells), desc=f"benchmark ({stage} rungs)", unit="cell", disable=not progress,
+               dynamic_ncols=True)
+
+    def done(j: int, row: dict[str, Any]) -> None:
+        rows[order[j]] = row
+        bar.update(1)
+        if row["status"] == "ok":
+            bar.set_postfix_str(f"{row['policy']}/{row['task']}: {row['k']}/{row['n']}")
+        else:
+            tqdm.write(f"benchmark: {row['policy']} on {row['task']} failed: {row['error']}")
+
+    try:
+        _pool_map([(_cell_job, (cfg, *cells[i], stage)) for i in order], cfg.workers, done)
+    finally:
+        bar.close()
+    return rows  # type: ignore[return-value]
+
+
+def run(cfg: BenchmarkConfig, progress: bool = True) -> BenchmarkResults:
+    """Run the benchmark (see the module docstring); every part is cached, so a second run
+    reads the results back and an interrupted one resumes."""
+    if not isinstance(cfg, BenchmarkConfig):
+        raise TypeError(f"run: cfg must be a BenchmarkConfig, got {type(cfg).__name__}")
+    from wamlab.policy import policy_class
+
+    for p in cfg.policies:
+        policy_class(p)  # ConfigError naming the unknown policy
+    t0 = time.perf_counter()
+    h0, m0 = _cache_counts()
+    short = [(p, t) for t in cfg.short_tasks for p in cfg.policies]
+    rows = _run_stage(cfg, short, "short", progress)
+    ranking = rank_policies(rows, cfg.policies, cfg.short_tasks)
+    promoted = [r["policy"] for r in ranking[:cfg.top_k]]
+    rows += _run_stage(cfg, cfg.long_cells(promoted), "long", progress)
+    h1, m1 = _cache_counts()
+    return BenchmarkResults(config=cfg.to_dict(), rows=rows, ranking=ranking, promoted=promoted,
+                            wall_s=time.perf_counter() - t0, cache={"hits": h1 - h0, "built": m1 - m0})

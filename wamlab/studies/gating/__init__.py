@@ -1,0 +1,163 @@
+"""RISE study: gating traces, transition detection and success by horizon (Fig. 5, 7, Table I).
+
+What :func:`run_study` does (``notebooks/05_gating_transitions.ipynb`` calls it):
+
+1. **Segmented data only** (RISE Sec. V-C): the scripted expert's successful
+   ``MovePickMovePlace`` episodes recorded *per subtask* (``CollectConfig(segmented=True)``:
+   walk to the table / pick / carry to the goal / put in the goal, each from the state the
+   expert reaches there, with the subtask's own instruction), through
+   :func:`wamlab.cache.cached_dataset`. :func:`assert_segmented` checks it before any
+   training: the collection was made in segmented mode, every episode covers exactly one
+   subtask and carries that subtask's instruction, never a long-horizon one.
+2. **Four methods** (Sec. V-D, :data:`METHODS`), each trained through
+   :func:`wamlab.cache.cached` (a rerun reuses the checkpoints; an interrupted training
+   resumes): GR00T (one DiT expert, same backbone), RISE w/o warm-up, RISE energy-guided
+   only, full RISE. Checkpoints every ``train_steps / curve_points`` steps give Fig. 5.
+3. **Long-horizon rollouts** (:func:`wamlab.models.rise.transitions.run_subtask_sequence`)
+   on the 2-, 3- and 4-subtask tasks (``MovePick``, ``PickMovePlace``,
+   ``MovePickMovePlace``), the policy seeing one subtask instruction at a time. GR00T and
+   RISE w/o warm-up advance when the simulator's subtask check first holds (the paper's
+   human operator); the energy-only variant and RISE advance on their own gate
+   (Eq. 23-24). Each rollout is a :func:`wamlab.cache.cached_json` cell, so an
+   interrupted sweep resumes per episode. Evaluation seeds (``eval_seed`` + i) are
+   disjoint from the data seeds.
+4. **Numbers**: success by horizon per method beside the paper's Table I
+   (:func:`success_table`), success vs training steps (:func:`training_curve`),
+   transition-detection precision / recall against the true subtask boundaries
+   (:func:`detection_scores`; closed loop for the gating methods, and the detector run
+   offline on the oracle-driven RISE w/o warm-up gate), the gate per training segment
+   (:func:`specialization`), and one RISE rollout with its gate trace, boundaries,
+   detections and head-camera frames (Fig. 7, :func:`gate_trace`: of RISE's 4-subtask
+   table rollouts, the one that completed most subtasks, first seed on ties) plus a
+   Rerun recording of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+from wamlab.studies.gating.config import GatingConfig
+from wamlab.studies.gating.metrics import (
+    detection_scores,
+    specialization,
+    success_table,
+    summarize_cells,
+    training_curve,
+)
+from wamlab.studies.gating.paper import (
+    HORIZONS,
+    LONG_TASK,
+    METHODS,
+    PAPER_TABLE_I,
+    PAPER_TABLE_I_AVERAGE,
+    PAPER_TABLE_II_AVERAGE,
+    SLUGS,
+    paper_by_horizon,
+)
+from wamlab.studies.gating.rollouts import (
+    curve_jobs,
+    eval_seeds,
+    gate_trace,
+    rollout,
+    run_rollouts,
+    table_jobs,
+)
+from wamlab.studies.gating.training import (
+    assert_segmented,
+    build_frozen_encoder,
+    dataset,
+    policy_config,
+    train_all,
+    train_method,
+    training_data,
+    training_history,
+)
+
+__all__ = [
+    "HORIZONS",
+    "LONG_TASK",
+    "METHODS",
+    "PAPER_TABLE_I",
+    "PAPER_TABLE_I_AVERAGE",
+    "PAPER_TABLE_II_AVERAGE",
+    "SLUGS",
+    "GatingConfig",
+    "assert_segmented",
+    "build_frozen_encoder",
+    "curve_jobs",
+    "dataset",
+    "detection_scores",
+    "eval_seeds",
+    "gate_trace",
+    "paper_by_horizon",
+    "policy_config",
+    "rollout",
+    "run_rollouts",
+    "run_study",
+    "specialization",
+    "success_table",
+    "summarize_cells",
+    "table_jobs",
+    "train_all",
+    "train_method",
+    "training_curve",
+    "training_data",
+    "training_history",
+]
+
+_PLOTS = ("plot_gate_trace", "plot_gate_trace_plotly", "plot_success_table", "plot_training_curve")
+
+
+def __getattr__(name: str) -> Any:
+    """The study's figures (``gating.plot_*``) live in :mod:`wamlab.studies.plots.gating`."""
+    if name in _PLOTS:
+        # imported on first use: the plots module imports this package's constants, so an
+        # import at the top would be circular
+        from wamlab.studies.plots import gating as plots
+
+        return getattr(plots, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def run_study(cfg: GatingConfig, *, rrd: str | os.PathLike | None = None, log=print) -> dict[str, Any]:
+    """Everything the notebook shows (see the module docstring); returns plain data."""
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    root = dataset(cfg)
+    seg = assert_segmented(root)
+    log(f"data: {seg['episodes']} segmented episodes, per subtask {seg['per_subtask']} "
+        f"({time.perf_counter() - t0:.0f} s)")
+    runs = train_all(cfg, root)
+    log(f"trained {len(runs)} methods ({time.perf_counter() - t0:.0f} s)")
+    table_traces = run_rollouts(cfg, table_jobs(cfg), runs)
+    log(f"{len(table_traces)} table rollouts ({time.perf_counter() - t0:.0f} s)")
+    extra = [j for j in curve_jobs(cfg) if j[3] != cfg.train_steps]
+    curve_traces = run_rollouts(cfg, extra, runs)
+    finals = [t for t in table_traces if t["method"] in ("GR00T", "RISE") and t["task"] == cfg.curve_task]
+    log(f"{len(curve_traces)} curve rollouts ({time.perf_counter() - t0:.0f} s)")
+    pcfg = policy_config(cfg, "RISE")
+    # Fig. 7: RISE's table rollout on the longest horizon that got furthest (ties: the first seed)
+    long = [t for t in table_traces if t["method"] == "RISE" and t["task"] == LONG_TASK]
+    shown = min(long, key=lambda t: (-float(t["progress"]), int(t["seed"])))["seed"] if long else None
+    trace = gate_trace(cfg, runs["RISE"], seed=shown, rrd=rrd)
+    return {
+        "config": dataclasses.asdict(cfg),
+        "data": seg,
+        "runs": {m: str(p) for m, p in runs.items()},
+        "histories": {m: training_history(p) for m, p in runs.items()},
+        "traces": table_traces,
+        "table": success_table(table_traces),
+        "curve": training_curve(curve_traces + finals),
+        "detection": detection_scores(table_traces, cfg.tolerance, pcfg.transition_delta, pcfg.transition_window),
+        "specialization": {m: specialization(cfg, runs[m], root) for m in METHODS if m != "GR00T"},
+        "trace": trace,
+        "delta": pcfg.transition_delta,
+        "window": pcfg.transition_window,
+        "wall_s": time.perf_counter() - t0,
+    }

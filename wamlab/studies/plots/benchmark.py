@@ -1,0 +1,93 @@
+"""Figures of the competence benchmark (``notebooks/08_policy_benchmark.ipynb``,
+``wamlab.studies.benchmark.figures``): the policy x task success heatmap and the held-out
+learning curves."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from wamlab.studies.benchmark.ladder import BenchmarkResults
+
+__all__ = ["learning_curves", "success_heatmap"]
+
+
+def success_heatmap(results: BenchmarkResults):
+    """Closed-loop success per policy (rows) and task (columns): successes/trials and the
+    Wilson 95 % interval in each cell, grey where a cell was not run."""
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    pols = [p for p in results.config.get("policies", results.policies) if p in results.policies]
+    tasks = results.tasks
+    vals = np.full((len(pols), len(tasks)), np.nan)
+    for i, p in enumerate(pols):
+        for j, t in enumerate(tasks):
+            r = results.cell(p, t)
+            if r is not None and r.get("status") == "ok":
+                vals[i, j] = r["success_rate"]
+    fig, ax = plt.subplots(figsize=(1.25 * len(tasks) + 2.2, 0.62 * len(pols) + 1.8))
+    cmap = plt.get_cmap("viridis").with_extremes(bad="#dddddd")
+    im = ax.imshow(np.ma.masked_invalid(vals), cmap=cmap, vmin=0, vmax=1, aspect="auto")
+    for i, p in enumerate(pols):
+        for j, t in enumerate(tasks):
+            r = results.cell(p, t)
+            if r is None:
+                txt, dark = "", False
+            elif r.get("status") != "ok":
+                txt, dark = "failed", False
+            else:
+                mark = " †" if r.get("converged") is False else ""
+                txt = f"{r['k']}/{r['n']}{mark}\n[{r['ci_lo']:.2f}, {r['ci_hi']:.2f}]"
+                dark = r["success_rate"] < 0.55
+            ax.text(j, i, txt, ha="center", va="center", fontsize=6.5, color="white" if dark else "black")
+    ax.set_xticks(range(len(tasks)), [f"{t}\n({len(_subtasks(t))})" for t in tasks], fontsize=7, rotation=30,
+                  ha="right")
+    ax.set_yticks(range(len(pols)), pols, fontsize=8)
+    ax.set_xlabel("task (subtasks)")
+    cfg = results.config
+    ax.set_title(f"closed-loop success: successes/trials, Wilson 95 % interval; {cfg.get('n_demos')} demos, "
+                 f"training cap {cfg.get('steps')} steps\n(grey: not run; † training hit its cap while still "
+                 f"improving)", fontsize=8)
+    fig.colorbar(im, ax=ax, shrink=0.8, label="success rate")
+    fig.tight_layout()
+    return fig
+
+
+def _subtasks(task: str) -> list:
+    from wamlab.sim.tasks import get_task
+
+    return get_task(task).subtasks
+
+
+def learning_curves(results: BenchmarkResults):
+    """Held-out loss relative to its first evaluation against step, per cell, one panel per
+    task (None if no cell has a curve): the policies' losses have different scales."""
+    import matplotlib.pyplot as plt
+
+    tasks = [t for t in results.tasks if any(r.get("curve") for r in results.rows if r["task"] == t)]
+    if not tasks:
+        return None
+    ncol = min(4, len(tasks))
+    nrow = math.ceil(len(tasks) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 2.6 * nrow), squeeze=False)
+    for ax, t in zip(axes.flat, tasks):
+        for r in results.rows:
+            pts = [c for c in (r.get("curve") or []) if c.get("val_loss") is not None] if r["task"] == t else []
+            if pts and float(pts[0]["val_loss"]) > 0:
+                ax.plot([c["step"] for c in pts], [float(c["val_loss"]) / float(pts[0]["val_loss"]) for c in pts],
+                        marker=".", ms=3, lw=1,
+                        label=r["policy"] + (" (not converged)" if r.get("converged") is False else ""))
+        ax.set_title(t, fontsize=8)
+        ax.set_xlabel("step", fontsize=7)
+        ax.set_ylabel("held-out loss / first", fontsize=7)
+        ax.set_yscale("log")
+        ax.tick_params(labelsize=6)
+        ax.legend(fontsize=5)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.set_visible(False)
+    fig.suptitle("held-out learning curves, each relative to its first evaluation (dagger in the heatmap: not "
+                 "converged)", fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,131 @@
+"""Figures of the RISE gating study (``notebooks/05_gating_transitions.ipynb``): the gate
+trace with its frames (Fig. 7), success by horizon beside Table I, and the training curve
+(Fig. 5)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from wamlab.studies.gating.paper import METHODS
+
+__all__ = ["plot_gate_trace", "plot_gate_trace_plotly", "plot_success_table", "plot_training_curve"]
+
+
+def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
+    """Fig. 7 analogue (matplotlib): the manipulation gate and its moving average over a
+    rollout, the delta bands, true boundaries, detected transitions, and aligned frames."""
+    import matplotlib.pyplot as plt
+
+    gate = np.asarray(trace["gate"], np.float64)
+    g1 = 1.0 - gate[:, 0]
+    gbar = np.asarray(trace["gbar"], np.float64)
+    frames = trace.get("frames")
+    T = len(g1)
+    fig = plt.figure(figsize=(11, 5.2))
+    ax = fig.add_axes([0.07, 0.42, 0.9, 0.52])
+    t = np.arange(T)
+    ax.axhspan(0, 1 - delta, color="tab:blue", alpha=0.08, label="locomotion-confident")
+    ax.axhspan(delta, 1, color="tab:orange", alpha=0.08, label="manipulation-confident")
+    ax.plot(t, g1, color="0.6", lw=1, label="$g^{(1)}_t$")
+    ax.plot(t, gbar, color="k", lw=1.8, label=r"$\bar g^{(1)}_t$ (moving average)")
+    for i, b in enumerate(trace["boundaries"]):
+        ax.axvline(b, color="tab:green", ls="--", lw=1.2, label="true boundary" if i == 0 else None)
+    for i, d in enumerate(trace["detections"]):
+        ax.axvline(d, color="tab:red", lw=1.2, alpha=0.8, label="detected transition" if i == 0 else None)
+    inst = np.asarray(trace["instruction_index"])
+    for k in range(len(trace["instructions"])):
+        sel = np.flatnonzero(inst == k)
+        if sel.size:
+            ax.text(sel.mean(), 0.97, f"S{k + 1}", ha="center", va="top", fontsize=9, weight="bold",
+                    transform=ax.get_xaxis_transform())
+    ax.set_xlim(0, max(T - 1, 1))
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("control step (20 Hz)")
+    ax.set_ylabel("manipulation gate")
+    ok = "success" if trace["success"] else f"failed (progress {trace['progress']:.2f})"
+    ax.set_title(f"{trace['method']} on {trace['task']} (seed {trace['seed']}): {ok}", fontsize=10)
+    ax.legend(fontsize=7, ncol=3, loc="lower right")
+    if frames is not None and len(frames):
+        idx = np.linspace(0, len(frames) - 1, n_frames).round().astype(int)
+        for j, i in enumerate(idx):
+            fa = fig.add_axes([0.07 + j * 0.9 / n_frames, 0.02, 0.9 / n_frames - 0.01, 0.28])
+            fa.imshow(frames[i])
+            fa.set_xticks([])
+            fa.set_yticks([])
+            k = inst[min(i, len(inst) - 1)]
+            fa.set_title(f"t={i}: {trace['instructions'][k][:22]}", fontsize=7)
+    return fig
+
+
+def plot_gate_trace_plotly(trace: Mapping[str, Any], delta: float):
+    """Interactive version of :func:`plot_gate_trace` (plotly)."""
+    import plotly.graph_objects as go
+
+    gate = np.asarray(trace["gate"], np.float64)
+    t = np.arange(len(gate))
+    fig = go.Figure()
+    fig.add_hrect(y0=0, y1=1 - delta, fillcolor="blue", opacity=0.07, line_width=0)
+    fig.add_hrect(y0=delta, y1=1, fillcolor="orange", opacity=0.07, line_width=0)
+    fig.add_trace(go.Scatter(x=t, y=1.0 - gate[:, 0], name="g1", line={"color": "gray", "width": 1}))
+    fig.add_trace(go.Scatter(x=t, y=trace["gbar"], name="moving average", line={"color": "black"}))
+    text = [trace["instructions"][k] for k in trace["instruction_index"]]
+    fig.add_trace(go.Scatter(x=t, y=[1.02] * len(t), mode="markers", marker={"size": 2, "color": "white"},
+                             text=text, hoverinfo="text", name="instruction"))
+    for b in trace["boundaries"]:
+        fig.add_vline(x=b, line_dash="dash", line_color="green")
+    for d in trace["detections"]:
+        fig.add_vline(x=d, line_color="red")
+    fig.update_layout(title=f"{trace['method']} gate on {trace['task']} (green: true boundaries, red: detected)",
+                      xaxis_title="control step", yaxis_title="manipulation gate", yaxis_range=[0, 1.05])
+    return fig
+
+
+def plot_success_table(table: Sequence[Mapping[str, Any]]):
+    """Bars of SR per horizon and method, ours (solid) beside the paper's Table I (hatched)."""
+    import matplotlib.pyplot as plt
+
+    rows = list(table)
+    methods = list(METHODS)
+    x = np.arange(len(rows))
+    w = 0.8 / (len(methods) + 3)
+    fig, ax = plt.subplots(figsize=(10, 4))
+    colors = ["tab:gray", "tab:blue", "tab:purple", "tab:red"]
+    for i, m in enumerate(methods):
+        ax.bar(x + i * w, [r[m] if r[m] is not None else 0 for r in rows], w, color=colors[i], label=f"{m} (ours)")
+    for j, m in enumerate(["GR00T", "RISE w/o warm-up", "RISE"]):
+        ax.bar(x + (len(methods) + j) * w, [r.get(f"paper {m}", 0) for r in rows], w, color=colors[[0, 1, 3][j]],
+               alpha=0.35, hatch="//", label=f"{m} (paper Table I)")
+    ax.set_xticks(x + 0.4 - w / 2)
+    ax.set_xticklabels([r["horizon"] for r in rows])
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title("Success by subtask horizon (trained on segmented demonstrations only)")
+    return fig
+
+
+def plot_training_curve(curve: Sequence[Mapping[str, Any]], histories: Mapping[str, Sequence[Mapping[str, Any]]]):
+    """Fig. 5 analogue: SR vs training step (left) and the training losses (right)."""
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    for m, c in (("GR00T", "tab:gray"), ("RISE", "tab:red")):
+        rows = [r for r in curve if r["method"] == m]
+        a.plot([r["step"] for r in rows], [r["SR"] for r in rows], "o-", color=c, label=f"{m} SR")
+        a.plot([r["step"] for r in rows], [r["TP"] for r in rows], "s--", color=c, alpha=0.6, label=f"{m} TP")
+    a.set_xlabel("training step")
+    a.set_ylabel("%")
+    a.set_ylim(-3, 103)
+    a.set_title(f"Success vs training steps ({curve[0]['task'] if curve else ''})", fontsize=10)
+    a.legend(fontsize=8)
+    for m, h in histories.items():
+        b.plot([r["step"] for r in h], [r.get("flow", math.nan) for r in h], label=m)
+    b.set_yscale("log")
+    b.set_xlabel("training step")
+    b.set_ylabel("flow loss of the gated mixture")
+    b.legend(fontsize=8)
+    return fig

@@ -1,0 +1,66 @@
+"""Figures of the MIMO alpha x k sweep (``notebooks/04_alpha_k_sensitivity.ipynb``):
+success rate, task progress and held-out L1 over the grid, the paper's stated optimum
+marked."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from wamlab.studies.sensitivity import PAPER_FIG7, heatmap_grid
+
+__all__ = ["heatmap_figures"]
+
+
+def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowing"):
+    """``(matplotlib figure, plotly figure)``: success rate (with trials per cell) and held-out L1
+    over alpha x k, the paper's stated optimum marked."""
+    import matplotlib.pyplot as plt
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    alphas, ks, sr, trials = heatmap_grid(results, "success_rate")
+    _, _, l1, _ = heatmap_grid(results, "heldout_l1")
+    _, _, tp, _ = heatmap_grid(results, "task_progress")
+    fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 0.55 * len(alphas) + 2.2), squeeze=False)
+    panels = [(sr, "success rate", "inferno", (0, 1)), (tp, "task progress", "inferno", (0, 1)),
+              (l1, "held-out L1 (normalised)", "viridis_r", None)]
+    for ax, (vals, title, cmap, lim) in zip(axes[0], panels):
+        im = ax.imshow(vals, cmap=cmap, aspect="auto", origin="lower",
+                       vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
+        ax.set_xticks(range(len(ks)), [str(k) for k in ks])
+        ax.set_yticks(range(len(alphas)), [f"{a:.1f}" for a in alphas])
+        ax.set_xlabel("local window size k")
+        ax.set_ylabel("receptive-field fusion ratio alpha")
+        for i in range(len(alphas)):
+            for j in range(len(ks)):
+                txt = "-" if np.isnan(vals[i, j]) else (f"{vals[i, j]:.2f}" if lim is None
+                                                       else f"{vals[i, j]:.2f}\nn={trials[i, j]}")
+                ax.text(j, i, txt, ha="center", va="center", fontsize=7,
+                        color="white" if (lim is not None and not np.isnan(vals[i, j]) and vals[i, j] < 0.5) else "k")
+        if PAPER_FIG7["best_alpha"] in alphas and PAPER_FIG7["best_k"] in ks:
+            ax.add_patch(plt.Rectangle((ks.index(PAPER_FIG7["best_k"]) - 0.5, alphas.index(PAPER_FIG7["best_alpha"]) - 0.5),
+                                       1, 1, fill=False, ec="cyan", lw=2))
+        ax.set_title(title)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle(f"MIMO alpha x k on {task} (ours; n = trials per cell). Paper Fig. 7: best SR "
+                 f"{PAPER_FIG7['best_success_rate']} at alpha={PAPER_FIG7['best_alpha']}, k={PAPER_FIG7['best_k']} "
+                 f"(cyan box), {PAPER_FIG7['trials_per_cell']} trials per cell", fontsize=9)
+    fig.tight_layout()
+
+    pf = make_subplots(rows=1, cols=3, subplot_titles=("success rate", "task progress", "held-out L1"))
+    hover = [[f"alpha={a}, k={k}<br>trials={trials[i, j]}" for j, k in enumerate(ks)] for i, a in enumerate(alphas)]
+    for col, (vals, _, _cmap, lim) in enumerate(panels, start=1):
+        pf.add_trace(go.Heatmap(z=vals, x=[str(k) for k in ks], y=[f"{a:.1f}" for a in alphas], text=hover,
+                                hovertemplate="%{text}<br>value=%{z:.3f}<extra></extra>",
+                                colorscale="Inferno" if lim else "Viridis", reversescale=lim is None,
+                                zmin=None if lim is None else lim[0], zmax=None if lim is None else lim[1],
+                                showscale=col == 3 or col == 1, colorbar={"x": 1.0 if col == 3 else 0.3}),
+                     row=1, col=col)
+        pf.update_xaxes(title_text="k", row=1, col=col)
+        pf.update_yaxes(title_text="alpha", row=1, col=col)
+    pf.update_layout(title=f"MIMO alpha x k on {task} (ours). Paper: best {PAPER_FIG7['best_success_rate']} "
+                           f"at alpha=0.4, k=6 (50 trials/cell)", height=420, width=1200)
+    return fig, pf
