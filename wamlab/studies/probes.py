@@ -50,6 +50,7 @@ import torch
 
 from wamlab import keys
 from wamlab.cache import policy_module
+from wamlab.seeds import HELD_OUT_SEED
 
 __all__ = [
     "ABLATIONS",
@@ -148,7 +149,7 @@ class ProbeStudy:
     warmup_steps: int = 40
     eval_episodes: int = 8
     eval_max_steps: int = 120
-    eval_seed: int = 100_000
+    eval_seed: int = HELD_OUT_SEED
     probe_batch: int = 64
     probe_stride: int = 3
     workers: int = 2

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from wamlab.cache import policy_module
+from wamlab.seeds import HELD_OUT_SEED
 
 __all__ = [
     "ALPHAS",
@@ -64,7 +65,7 @@ __all__ = [
 ]
 
 ALPHAS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)  # Fig. 7's alpha axis
-EVAL_SEED = 100_000  # evaluation seeds start here; demonstrations use 0 .. episodes - 1
+EVAL_SEED = HELD_OUT_SEED  # evaluation seeds start here; demonstrations use 0 .. episodes - 1
 # what the paper's text states about Fig. 7 (the grid itself is only in the image)
 PAPER_FIG7 = {"best_success_rate": 0.64, "best_alpha": 0.4, "best_k": 6, "trials_per_cell": 50,
               "task": "BoxStowing"}

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from wamlab.errors import ConfigError
+from wamlab.seeds import HELD_OUT_SEED
 from wamlab.studies import findings
 
 POLICIES = ("bc", "act", "diffusion", "flow_dit", "bet", "being", "flomo", "mimo", "last", "rise")
@@ -109,7 +110,7 @@ class BenchmarkConfig:
     policy_overrides: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     rollout_factor: float = 1.5
     rollout_cap_max: int | None = None
-    eval_seed: int = 100_000
+    eval_seed: int = HELD_OUT_SEED
     seed: int = 0
     image_size: int = 64
     workers: int = 2

@@ -101,10 +101,10 @@ def _markdown(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 @suite("policies")
-def bench_policies(quick: bool) -> dict[str, Any]:
+def bench_policies(quick: bool, progress: bool = True) -> dict[str, Any]:
     """``wamlab bench policies [--quick]``: :func:`run` of the full (or quick) config; prints
     the table and returns :func:`summary` (the runner saves it under ``figures/bench``)."""
     cfg = BenchmarkConfig.quick() if quick else BenchmarkConfig.full()
-    results = run(cfg, progress=True)
+    results = run(cfg, progress=progress)
     print(_markdown(table(results)))
     return summary(results)
