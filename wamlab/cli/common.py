@@ -1,0 +1,116 @@
+"""Shared pieces of the ``wamlab`` subcommands: "did you mean" suggestions for unknown names,
+argument checks, the output lock taken before the heavy imports, and ``--randomize`` parsing."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+from collections.abc import Callable, Sequence
+
+from wamlab.errors import ConfigError
+
+
+def nearest_names(word: str, choices: Sequence[str], n: int = 3) -> list[str]:
+    """Up to ``n`` of ``choices`` closest to ``word`` (:func:`difflib.get_close_matches`,
+    case-insensitive; an empty list when none is reasonably close)."""
+    import difflib
+
+    by_lower: dict[str, str] = {}
+    for choice in choices:
+        by_lower.setdefault(choice.lower(), choice)
+    return [by_lower[c] for c in difflib.get_close_matches(word.lower(), list(by_lower), n=n, cutoff=0.6)]
+
+
+def summarise_choices(word: str, choices: Sequence[str], what: str, listing: str | None = None) -> str:
+    """One short clause for an unknown ``word``: the nearest of ``choices`` and how many there are,
+    e.g. ``did you mean 'lr'? (one of 31 train fields; `wamlab list ...` lists them)``."""
+    close = nearest_names(word, choices)
+    where = f"; {listing} lists them" if listing else ""
+    if close:
+        return f"did you mean {' or '.join(repr(c) for c in close)}? (one of {len(choices)} {what}{where})"
+    if len(choices) <= 4:
+        return f"{what}: {', '.join(choices) or 'none'}"
+    return f"none of the {len(choices)} {what} is close ({', '.join(choices[:3])}, ...{where})"
+
+
+def check_task_name(name: str) -> None:
+    """A ConfigError with the nearest task names when ``name`` is not a registered task."""
+    # lazy on purpose: keeps `wamlab --help` fast
+    from wamlab.sim.tasks import TASKS, task_names
+
+    if name not in TASKS:
+        raise ConfigError(f"unknown task {name!r}; "
+                          + summarise_choices(name, task_names(), "tasks", "`wamlab list tasks`"))
+
+
+def check_policy_name(name: str) -> None:
+    """A ConfigError with the nearest policy names when ``name`` is not a known policy."""
+    # lazy on purpose: keeps `wamlab --help` fast
+    from wamlab.policy import policy_class, policy_names
+
+    try:
+        policy_class(name)
+    except ConfigError:
+        raise ConfigError(f"unknown policy {name!r}; "
+                          + summarise_choices(name, policy_names(), "policies", "`wamlab list policies`")
+                          ) from None
+
+
+
+def _as_wamlab_error(fn: Callable[..., int], *a, **kw) -> int:
+    """Run ``fn``; its builtin ValueError / FileNotFoundError (bad arguments, in modules that
+    predate ``wamlab.errors``) become a :class:`~wamlab.errors.ConfigError`."""
+    from wamlab.errors import ConfigError, WamlabError
+
+    try:
+        return fn(*a, **kw)
+    except WamlabError:
+        raise
+    except (ValueError, FileNotFoundError) as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+
+def _at_least(args: argparse.Namespace, minimum: int, *names: str) -> None:
+    """A ConfigError naming the first of ``names`` (argparse dests) set below ``minimum``."""
+    for name in names:
+        value = getattr(args, name, None)
+        if value is not None and value < minimum:
+            raise ConfigError(f"--{name.replace('_', '-')} {value}: must be >= {minimum}")
+
+
+
+def _output_lock(out, what: str):
+    """The output's :class:`~wamlab.lock.OutputLock`, taken before the heavy imports so that a
+    second run on the same folder is refused at once (the library takes it again, re-entrant);
+    nothing when ``out`` is a file (the command reports that itself)."""
+    # lazy on purpose: keeps `wamlab --help` fast
+    import os
+    from pathlib import Path
+
+    from wamlab.lock import OutputLock
+
+    if out is None or (Path(out).exists() and not Path(out).is_dir()) or os.environ.get("RANK", "0") != "0":
+        return contextlib.nullcontext()
+    return OutputLock(out, what=what)
+
+
+
+def _randomize(values: Sequence[str] | None) -> str | None:
+    """The ``--randomize`` occurrences as one comma-separated list (each may itself be a
+    comma-separated list): None when the flag was not given, ``"none"`` when every
+    occurrence is ``none`` (or empty); ``none`` next to an axis is an error."""
+    if values is None:
+        return None
+    axes, none = [], False
+    for value in values:
+        parts = [a.strip() for a in value.split(",") if a.strip()]
+        if not parts or [a.lower() for a in parts] == ["none"]:
+            none = True
+        elif any(a.lower() == "none" for a in parts):
+            raise ConfigError(f"--randomize {value!r}: 'none' cannot be combined with axes")
+        else:
+            axes += parts
+    if none and axes:
+        raise ConfigError(f"--randomize: 'none' cannot be combined with axes {axes}")
+    return ",".join(dict.fromkeys(axes)) if axes else "none"
