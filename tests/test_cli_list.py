@@ -79,15 +79,18 @@ def test_list_tasks_policies_and_presets(capsys):
     for name in task_names():
         (row,) = [line for line in lines if line.split()[:1] == [name]]
         assert int(row.split()[1]) == len(get_task(name).subtasks)
+    # the library's policies (other test modules register test doubles of their own)
+    shipped = [n for n in policy_names() if policy_class(n).__module__.startswith("wamlab.")]
+    assert len(shipped) == 10
     assert cli.main(["list", "policies"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    for name in policy_names():
+    for name in shipped:
         (row,) = [line for line in lines if line.split()[:1] == [name]]
         assert "cpu" in row and len(row.split("  ")[-1].strip()) > 10  # presets and a description
         assert "registered" not in row and "see the module docstring" not in row
     assert cli.main(["list", "presets"]) == 0
     out = capsys.readouterr().out
-    assert all(f"{name} (" in out for name in policy_names())
+    assert all(f"{name} (" in out for name in shipped)
     assert cli.main(["list", "presets", "bc"]) == 0
     out = capsys.readouterr().out
     for preset, values in policy_class("bc").config_class.PRESETS.items():

@@ -314,3 +314,16 @@ def test_a_tiny_benchmark_runs_end_to_end_and_resumes_from_the_cache(tmp_cache):
     assert again.cache["built"] == 0 and again.cache["hits"] >= 3
     strip = lambda r: {k: v for k, v in r.items() if not k.endswith("wall_s")}  # noqa: E731
     assert [strip(r) for r in again.rows] == [strip(r) for r in res.rows]
+
+
+def test_a_restricted_run_judges_the_paper_models_against_the_whole_ladder():
+    # a run of one rung only: 18/30 there, the other three rungs of the ladder never run
+    part = B.BenchmarkConfig.full().restricted(["PushToMark"])
+    rows = [_row("flomo", "PushToMark", 18, 30), _row("being", "PushToMark", 0, 30)]
+    by = _by_what(B.claims(_results(rows, cfg=part)))
+    assert by["flomo: short rungs at >= 0.60"].verdict == NOT_COMPARABLE
+    assert by["being: short rungs at >= 0.60"].verdict == NOT_COMPARABLE
+    # the same rows with every other rung run and failed badly disagree
+    rows += [_row(p, t, 0, 30) for p in ("flomo", "being") for t in ("CloseCabinet", "PutInBowl", "MovePick")]
+    by = _by_what(B.claims(_results(rows, cfg=part)))
+    assert by["flomo: short rungs at >= 0.60"].verdict == DISAGREES

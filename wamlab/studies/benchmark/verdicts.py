@@ -63,8 +63,6 @@ def claims(results: BenchmarkResults, include_timing: bool = True) -> list[Claim
     A cell that was not run, or failed, makes its claim "not comparable".
     """
     T = TARGETS
-    cfg = results.config
-    short = list(cfg.get("short_tasks", SHORT_TASKS))
     out: list[Claim] = []
     src = "benchmark target"
 
@@ -75,8 +73,9 @@ def claims(results: BenchmarkResults, include_timing: bool = True) -> list[Claim
             verdict = threshold_verdict((row["ci_lo"], row["ci_hi"]), T["baseline_rate"]) if ok else NOT_COMPARABLE
             out.append(Claim(f"{p} success on {t}", _rate_text(row), f">= {T['baseline_rate']:.2f}", verdict, src))
 
+    ladder = list(SHORT_TASKS)  # the target counts the ladder's rungs, whatever part of it was run
     for p in PAPER_MODELS:
-        cells = [(t, results.cell(p, t)) for t in short]
+        cells = [(t, results.cell(p, t)) for t in ladder]
         run_ = [(t, r) for t, r in cells if r is not None and r.get("status") == "ok"]
         if not run_:
             out.append(Claim(f"{p}: short rungs at >= {T['paper_rate']:.2f}", "not run" if all(
@@ -87,7 +86,7 @@ def claims(results: BenchmarkResults, include_timing: bool = True) -> list[Claim
         text = f"{agree} sure, {possible} possible of {len(run_)}: " + "; ".join(
             f"{t} {_rate_text(r)}" for t, r in run_)
         verdict = _count_verdict(agree, possible, T["paper_rungs"])
-        if len(run_) < len(short) and verdict == DISAGREES and possible + len(short) - len(run_) >= T["paper_rungs"]:
+        if verdict == DISAGREES and possible + len(ladder) - len(run_) >= T["paper_rungs"]:
             verdict = NOT_COMPARABLE  # the missing rungs could still make it
         out.append(Claim(f"{p}: short rungs at >= {T['paper_rate']:.2f}", text, f">= {T['paper_rungs']} rungs",
                          verdict, src))
