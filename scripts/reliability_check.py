@@ -50,16 +50,20 @@ WAMLAB = [sys.executable, "-m", "wamlab.cli"]
 # processes and ports
 
 
-def _listening_ports(pids: set[int]) -> set[int]:
-    inodes = set()
-    for pid in pids:
-        try:
-            for fd in os.listdir(f"/proc/{pid}/fd"):
-                link = os.readlink(f"/proc/{pid}/fd/{fd}")
-                if link.startswith("socket:["):
-                    inodes.add(link[8:-1])
-        except OSError:
-            continue
+def _listening_ports(pids: set[int] | None = None) -> set[int]:
+    """Ports of the listening TCP sockets (``/proc/net/tcp*``), only those owned by ``pids``
+    when given."""
+    inodes = None
+    if pids is not None:
+        inodes = set()
+        for pid in pids:
+            try:
+                for fd in os.listdir(f"/proc/{pid}/fd"):
+                    link = os.readlink(f"/proc/{pid}/fd/{fd}")
+                    if link.startswith("socket:["):
+                        inodes.add(link[8:-1])
+            except OSError:
+                continue
     ports = set()
     for table in ("/proc/net/tcp", "/proc/net/tcp6"):
         try:
@@ -67,23 +71,9 @@ def _listening_ports(pids: set[int]) -> set[int]:
         except OSError:
             continue
         for line in lines:
-            f = line.split()
-            if f[3] == "0A" and f[9] in inodes:
-                ports.add(int(f[1].split(":")[1], 16))
-    return ports
-
-
-def _all_listening() -> set[int]:
-    ports = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = Path(table).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            f = line.split()
-            if f[3] == "0A":
-                ports.add(int(f[1].split(":")[1], 16))
+            fields = line.split()
+            if fields[3] == "0A" and (inodes is None or fields[9] in inodes):
+                ports.add(int(fields[1].split(":")[1], 16))
     return ports
 
 
@@ -229,7 +219,7 @@ def _viewer_cmd(kind: str) -> tuple[list[str], str]:
 def check_viewer(kind: str, how: str, log=print, wait_s: float = 5.0) -> dict[str, Any]:
     """Start a viewer CLI, wait until it serves, stop it with ``how``; check what is left."""
     cmd, ready_text = _viewer_cmd(kind)
-    before = _all_listening()
+    before = _listening_ports()
     proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     t0 = time.perf_counter()
@@ -260,10 +250,10 @@ def check_viewer(kind: str, how: str, log=print, wait_s: float = 5.0) -> dict[st
         out, err = proc.communicate()
         problems.append(f"the CLI did not exit within 30 s of {how}")
     deadline = time.perf_counter() + wait_s
-    left, still = _alive(kids), ports & _all_listening()
+    left, still = _alive(kids), ports & _listening_ports()
     while (left or still) and time.perf_counter() < deadline:
         time.sleep(0.1)
-        left, still = _alive(kids), ports & _all_listening()
+        left, still = _alive(kids), ports & _listening_ports()
     gone_after = round(time.perf_counter() - (deadline - wait_s), 2)
     if left:
         problems.append(f"processes {sorted(left)} outlived the CLI by {wait_s} s")
