@@ -201,3 +201,93 @@ def test_executed_notebooks_carry_no_random_ids_or_addresses(tmp_path):
                  for o in c.get("outputs", []) if "data" in o]
         assert shown == ["<object at 0x...>"]
     assert [c.id for c in copies[0].cells] == [c.id for c in copies[1].cells]
+
+
+def test_notebooks_run_on_their_own_kernel_else_this_interpreter_and_say_so(tmp_path, capsys):
+    """The project's notebooks name the `wamlab` kernel (installed by `make venv`); a notebook whose
+    kernel is missing runs on ipykernel's native kernel (this interpreter), with a note."""
+    import sys
+    from pathlib import Path
+
+    from jupyter_client.kernelspec import NATIVE_KERNEL_NAME, KernelSpecManager
+
+    installed = set(KernelSpecManager().find_kernel_specs())
+    repo = Path(__file__).resolve().parents[1]
+    for path in sorted((repo / "notebooks").glob("*.ipynb")):
+        want = (figures.KERNEL, None) if figures.KERNEL in installed else (NATIVE_KERNEL_NAME,)
+        assert figures.notebook_kernel(path)[:len(want)] == want, path.name
+    nb_dir = tmp_path / "nb"
+    nb_dir.mkdir()
+    missing = _notebook(["print('ran')"])
+    missing.metadata["kernelspec"] = {"name": "zz_no_such_kernel", "display_name": "gone", "language": "python"}
+    nbformat.write(missing, nb_dir / "01_missing.ipynb")
+    kernel, note = figures.notebook_kernel(nb_dir / "01_missing.ipynb")
+    assert kernel == NATIVE_KERNEL_NAME and "'zz_no_such_kernel' is not installed" in note and sys.executable in note
+    if figures.KERNEL in installed:
+        own = _notebook(["print('ran')"])
+        own.metadata["kernelspec"] = {"name": figures.KERNEL, "display_name": "wamlab (.venv)", "language": "python"}
+        nbformat.write(own, nb_dir / "02_own.ipynb")
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=tmp_path / "fig", progress=False) == 0
+    assert "note: 01_missing.ipynb: its kernel 'zz_no_such_kernel' is not installed" in capsys.readouterr().out
+    rows = {r["name"]: r for r in json.loads((tmp_path / "fig" / "index.json").read_text())["notebooks"]}
+    assert rows["01_missing"]["kernel"] == NATIVE_KERNEL_NAME
+    if figures.KERNEL in installed:
+        assert rows["02_own"]["kernel"] == figures.KERNEL
+        ran = nbformat.read(tmp_path / "fig" / "02_own" / "02_own.ipynb", as_version=4)
+        assert ran.metadata["kernelspec"]["name"] == figures.KERNEL
+
+
+def test_executed_copies_keep_their_relative_links_and_anchors_match_headings(tmp_path):
+    src, copy = tmp_path / "notebooks", tmp_path / "figures" / "01_x"
+    md = ("[copy](../figures/01_x/01_x.ipynb), [folder](../figures/01_x/), [gallery](../figures/README.md#01_x), "
+          "[paper](../papers/p.md), [web](https://example.org/a), [here](#finding)")
+    assert figures.rebase_links(md, src, copy) == (
+        "[copy](01_x.ipynb), [folder](./), [gallery](../README.md#01_x), [paper](../../papers/p.md), "
+        "[web](https://example.org/a), [here](#finding)")
+    assert figures.heading_anchor("00_tour") == "00_tour"  # GitHub keeps underscores
+    assert figures.heading_anchor(" Not produced yet ") == "not-produced-yet"
+
+
+def test_gallery_captions_name_committed_figures_and_win_over_titles(tmp_path):
+    """Every GALLERY_CAPTIONS entry names a figure its notebook records; the gallery shows the
+    entry rather than the recorded title (a legend fragment such as 'overview')."""
+    from pathlib import Path
+
+    repo_figures = Path(__file__).resolve().parents[1] / "figures"
+    for stem, entries in figures.GALLERY_CAPTIONS.items():
+        recorded = json.loads((repo_figures / stem / "figures.json").read_text())
+        assert set(entries) <= set(recorded), (stem, set(entries) - set(recorded))
+        assert all(len(c) > 60 for c in entries.values()), stem
+    out = tmp_path / "00_tour"
+    out.mkdir()
+    nbformat.write(_notebook([]), out / "00_tour.ipynb")
+    (out / "world_cameras.png").write_bytes(b"png")
+    (out / "figures.json").write_text(json.dumps({"world_cameras": {"files": ["world_cameras.png"],
+                                                                    "caption": "overview"}}))
+    gallery = figures.write_gallery(tmp_path).read_text()
+    want = figures.GALLERY_CAPTIONS["00_tour"]["world_cameras"]
+    assert f"*{want}*" in gallery and "*overview*" not in gallery
+    assert "[`00_tour`](#00_tour)" in gallery
+
+
+def test_committed_gallery_captions_say_what_each_figure_shows():
+    """figures/README.md: no legend-fragment captions, one caption per sample-frame figure (robot and
+    human told apart), a section per executed notebook (08 included), table links to headings."""
+    import re
+    from pathlib import Path
+
+    repo_figures = Path(__file__).resolve().parents[1] / "figures"
+    text = (repo_figures / "README.md").read_text()
+    shown = re.findall(r"^!\[(.*)\]\(([^)]+\.png)\)$", text, re.M)  # (caption, file) per image
+    caps, by_file = {c for c, _ in shown}, {f: c for c, f in shown}
+    assert shown
+    for fragment in ("overview", "eight_gaussians", "gray: two data samples (floor)", "head view (t=0)"):
+        assert fragment not in caps, fragment
+    robot, human = by_file["00_tour/sample_frames_robot.png"], by_file["00_tour/sample_frames_human.png"]
+    assert robot != human and "robot embodiment" in robot and "human embodiment" in human
+    assert "PutInBowl" in robot and "PutInBowl" in human
+    executed = sorted(p.name for p in repo_figures.iterdir() if (p / f"{p.name}.ipynb").is_file())
+    assert "08_policy_benchmark" in executed
+    headings = {figures.heading_anchor(h) for h in re.findall(r"^## (.+)$", text, re.M)}
+    for stem in executed:
+        assert f"## {stem}" in text and f"[`{stem}`](#{stem})" in text and stem in headings

@@ -1,5 +1,6 @@
 """Notebooks run outside ``wamlab figures`` write to a scratch folder, open on the project's
-kernel unmodified, and the library's progress bars are notebook-aware."""
+kernel unmodified, link their executed copies, and the library's progress bars are
+notebook-aware."""
 
 import json
 import re
@@ -28,6 +29,37 @@ def test_notebook_opens_on_the_wamlab_kernel_with_language_info(path):
     assert meta["kernelspec"] == {"display_name": "wamlab (.venv)", "language": "python", "name": KERNEL}
     info = meta["language_info"]
     assert info["name"] == "python" and info["file_extension"] == ".py" and info["version"]
+
+
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def _heading_anchors(md: Path) -> set[str]:
+    from wamlab.figures import heading_anchor
+
+    return {heading_anchor(ln.lstrip("#")) for ln in md.read_text().splitlines() if ln.startswith("#")}
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_first_cell_links_the_executed_copy_and_its_figures(path):
+    """The committed notebooks carry no outputs; their first markdown cell links the copy
+    `wamlab figures` executed and its figure folder, paths that exist in the repository."""
+    nb = nbformat.read(str(path), as_version=4)
+    first = next(c for c in nb.cells if c.cell_type == "markdown")
+    targets = [t for t in LINK.findall(first.source) if not re.match(r"[A-Za-z][\w+.-]*:", t)]
+    resolved = {}
+    for t in targets:
+        file, _, anchor = t.partition("#")
+        where = (path.parent / file).resolve()
+        assert where.exists(), f"{path.name}: first cell links {t}, which does not exist"
+        assert REPO in where.parents and not _ignored(where), f"{path.name}: {t} is not in the repository"
+        if anchor and where.suffix == ".md":
+            assert anchor in _heading_anchors(where), f"{path.name}: {where.name} has no heading #{anchor}"
+        resolved[where] = t
+    executed = REPO / "figures" / path.stem / f"{path.stem}.ipynb"
+    assert executed in resolved, f"{path.name}: the first cell does not link {executed.relative_to(REPO)}"
+    assert executed.parent in resolved, f"{path.name}: the first cell does not link figures/{path.stem}/"
+    assert not any(c.get("outputs") for c in nb.cells if c.cell_type == "code")  # outputs live in the copy
 
 
 def _setup_lines(path: Path) -> tuple[str, str]:

@@ -1,7 +1,9 @@
 """Regenerate every figure: execute the study notebooks (``wamlab figures``).
 
 Each notebook in ``notebooks/`` is executed with papermill, receiving the parameters
-``QUICK`` (small budgets), ``SEED`` and ``FIGURE_DIR``. The executed copy and
+``QUICK`` (small budgets), ``SEED`` and ``FIGURE_DIR``, on the kernel it names (``wamlab``,
+which ``make venv`` installs into the venv; :func:`notebook_kernel` falls back to the
+interpreter running ``wamlab figures`` and says so when it is not installed). The executed copy and
 everything the notebook saves through :mod:`wamlab.viz.save` land in
 ``figures/<notebook stem>/`` (``figures/_quick/<stem>/`` with ``--quick``, so a smoke
 run never overwrites the committed figures). A summary ``figures/index.json`` records what ran, how
@@ -14,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -38,6 +41,123 @@ EXPECTED_STUDIES: dict[str, str] = {
 }
 
 
+# Gallery captions of figures whose notebook saves them without a caption (their recorded one is a
+# panel title or a legend fragment): what each shows, for which embodiment, model and task. Figures
+# drawn by library plotting functions carry their captions themselves (wamlab.viz.save.set_caption)
+# and have no entry here; an entry goes once its notebook passes save_figure(..., caption=...).
+GALLERY_CAPTIONS: dict[str, dict[str, str]] = {
+    "00_tour": {
+        "samples_and_trajectories": (
+            "Flow-matching toy trained with the shared core (wamlab.nn.flow: a velocity MLP, uniform "
+            "training time, no shift), one panel per 2-D distribution (eight_gaussians, two_moons, "
+            "checkerboard): held-out data (grey), 300 samples generated with N = 16 Euler steps from "
+            "tau = 1 to 0 (red) and the paths of every sixth sample (blue)."),
+        "sampling_sweep": (
+            "Flow-matching toy: sliced 2-Wasserstein distance to held-out data against the number of "
+            "Euler steps N, for each 2-D distribution, training-time schedule (uniform or Beta(1.5, 1)) "
+            "and timestep shift (solid: 1, dashed: 3); grey lines: each distribution's finite-sample "
+            "floor (the distance between two data samples). The interactive version has one panel per "
+            "schedule."),
+        "world_cameras": (
+            "The simulated kitchen of the PutInBowl task with the robot embodiment (Unitree G1), seed 0 "
+            "after 20 scripted-expert steps: the overview camera and the robot's head, left-wrist and "
+            "right-wrist cameras."),
+    },
+    "01_attention_share": {
+        "attention_share_by_layer": (
+            "FLOMO w/ Video (cpu preset), trained on robot and human PutInBowl episodes (mid-training, "
+            "then fine-tuning), on held-out windows of the robot (Unitree G1): the share of the action "
+            "queries' attention by layer over the image / video / motion tokens (left; the paper's "
+            "Fig. 5 groups) and over all key groups, the action tokens included (right); bands: min..max "
+            "over the seeds. The interactive version draws each seed."),
+        "scene_flow_tokens": (
+            "FLOMO w/ Video on one held-out PutInBowl window of the robot (Unitree G1): the head view at "
+            "t = 0 and the cumulative scene flow as RGB at three future frames, ground truth (top), after "
+            "the flow tokenizer's encode -> decode (middle) and predicted by the trained model (bottom); "
+            "R, G, B = the flow along the head camera's x, y, z as in 00_tour's colour key, clipped to "
+            "the tokenizer's range."),
+    },
+    "02_ridge_probes": {
+        "probe_error_and_success": (
+            "LaST 1.0 (cpu preset) on PushToMark with the robot (Unitree G1), per latent target: error of "
+            "a ridge probe from the predicted future latents (and from the true target latents) to the "
+            "end-effector-to-object position on held-out demonstrations (left; dashed: predicting the "
+            "mean), the paper's Table III (RLBench, middle), and closed-loop success rate against probe "
+            "error (right)."),
+        "probe_table_interactive": (
+            "Interactive: LaST 1.0 on PushToMark (robot, Unitree G1), probe error per latent target "
+            "(ours: predicted and true latents; the paper's Table III) and success rate per variant "
+            "(ours; the paper's Fig. 3a)."),
+        "probe_error_per_step": (
+            "LaST 1.0 on PushToMark (robot, Unitree G1): probe error of the predicted latents at each "
+            "future step (offset delta_f, frames at 20 Hz), per latent target, on held-out "
+            "demonstrations."),
+        "probe_error_vs_open_loop": (
+            "LaST 1.0 on PushToMark (robot, Unitree G1), per variant: probe error of the predicted "
+            "latents ('none': of the action tokens) against the open-loop action MSE on held-out "
+            "episodes (normalised actions)."),
+        "ablations": (
+            "LaST 1.0 ablations on PushToMark (robot, Unitree G1): probe error of the predicted latents "
+            "per ablation (left) and closed-loop success rate of the ablations with rollouts, ours "
+            "beside the paper's Table IV / Fig. 3 (right)."),
+    },
+    "03_inverse_dynamics_scaling": {
+        "id_scaling": (
+            "The FLOMO network as an inverse-dynamics probe on robot (Unitree G1) PutInBowl and "
+            "PushToMark episodes with randomised appearance: the minimum held-out action error "
+            "(flow-matching loss) from the ground-truth future scene flow (motion) or future RGB (video) "
+            "against the share of robot training windows (1 / 10 / 100 %; mean +- std over seeds, left), "
+            "and the held-out curves of the first seed (right)."),
+    },
+    "04_alpha_k_sensitivity": {
+        "encoder_scaling": (
+            "MIMO's ECM-Net encoder beside softmax-attention, Fastformer and SwiftFormer encoders "
+            "(model only, random inputs): forward time against sequence length N, log-log (x, dashed: "
+            "the token-mixing step alone), with the fitted exponents b in the legend (targets: ECM <= "
+            "1.15, softmax ~ 2); a timing on the shared 2-core CPU, different on every run."),
+        "table1_subtask_success": (
+            "MIMO Table I analogue on the robot's (Unitree G1) BoxStowing, BoxTransport and "
+            "ObjectSorting tasks: for each method (BeT, DP, ACT, ECM-Net only, MRF-Net only, MIMO) the "
+            "share of trials that completed each subtask, ours (bars) beside the paper's (black ticks)."),
+    },
+    "06_being_latent_wam": {
+        "table1_bars": (
+            "Being-M0.7 Table 1 analogue on the robot's (Unitree G1) MovePick and PickMovePlace tasks, "
+            "held-out seeds: closed-loop success rate (left) and task progress (right) of the flow-DiT "
+            "baseline (GR00T-like), Being without pretraining, Being without the human and motion-only "
+            "data, and Being-M0.7 (cpu preset)."),
+        "motion_prediction_paths": (
+            "Being-M0.7's prior (cpu preset) on three held-out robot (Unitree G1) windows, one per panel "
+            "(titled by the instruction): the predicted future head path g(m) seen from above against "
+            "the ground truth (black; grey: context frames), for Being without pretraining, without the "
+            "human and motion-only data, and the full model."),
+        "motion_prediction_hands": (
+            "Interactive: the predicted local hand positions (forward axis, head frame) of Being-M0.7's "
+            "prior variants against the ground truth over the prior's frames (5 Hz), on the first "
+            "held-out robot (Unitree G1) window."),
+        "cached_prior_timing": (
+            "Being-M0.7 (cpu preset) inference cost per call on the shared 2-core CPU, one thread: an "
+            "action-expert query with the cached prior, one with the prior recomputed, and a prior "
+            "refresh alone (log scale); dashed: the paper's 10 ms (RTX 4090). A timing, different on "
+            "every run."),
+    },
+    "07_flomo_ood": {
+        "ood_success": (
+            "FLOMO Tables 1 and 5 analogue, closed loop on the robot (Unitree G1): success rate (left) "
+            "and task progress (right) of BC, Joint Video-Action, FLOMO w/ Video, FLOMO and FLOMO "
+            "without human video, in distribution (PutInBowl with the apple) and on three axes seen only "
+            "in the human video (unseen object: the cup; unseen motion primitive: CloseCabinet; unseen "
+            "task: PushToMark)."),
+    },
+}
+
+KERNEL = "wamlab"
+"""The kernel every notebook names in its kernelspec."""
+KERNEL_INSTALL = ('`make venv`, or `python -m ipykernel install --sys-prefix --name wamlab '
+                  '--display-name "wamlab (.venv)"` with the venv\'s python')
+"""How the ``wamlab`` kernel is installed (the Makefile's ``venv`` target does it)."""
+
+
 @dataclass
 class NotebookResult:
     name: str
@@ -47,6 +167,7 @@ class NotebookResult:
     error: str | None = None
     files: list[str] = field(default_factory=list)
     cache: dict[str, float] = field(default_factory=dict)  # hits / built / build_s, all processes
+    kernel: str = ""  # the Jupyter kernel it ran on
 
     def cache_line(self) -> str:
         if not self.cache:
@@ -76,13 +197,35 @@ def missing_studies(notebooks: list[Path]) -> dict[str, str]:
     return {k: v for k, v in EXPECTED_STUDIES.items() if not any(s.startswith(k) for s in stems)}
 
 
+def notebook_kernel(path: str | os.PathLike) -> tuple[str, str | None]:
+    """``(kernel name, note)``: the kernel to execute the notebook ``path`` on.
+
+    The kernel its kernelspec names (``wamlab`` for the project's notebooks) when Jupyter
+    finds it installed, with ``note`` None. Otherwise ipykernel's native ``python3`` kernel,
+    which jupyter_client starts with the interpreter running this function (the venv's under
+    ``make figures``), and a ``note`` that says so and how to install the named one.
+    """
+    import nbformat
+    from jupyter_client.kernelspec import NATIVE_KERNEL_NAME, KernelSpecManager
+
+    path = Path(path)
+    nb = nbformat.read(str(path), as_version=4)
+    wanted = (nb.metadata.get("kernelspec") or {}).get("name") or NATIVE_KERNEL_NAME
+    if wanted in KernelSpecManager().find_kernel_specs():
+        return wanted, None
+    how = f" ({KERNEL_INSTALL})" if wanted == KERNEL else ""
+    return NATIVE_KERNEL_NAME, (f"{path.name}: its kernel {wanted!r} is not installed{how}; running it on "
+                                f"{NATIVE_KERNEL_NAME!r}, i.e. {sys.executable}")
+
+
 def execute_notebook(
     path: Path, figures_dir: Path, *, quick: bool, seed: int, timeout_s: int | None, progress: bool = True
 ) -> NotebookResult:
     """Execute one notebook with papermill into ``figures/<stem>/<stem>.ipynb`` (``progress``:
-    papermill's per-cell bar)."""
+    papermill's per-cell bar), on :func:`notebook_kernel`'s kernel."""
     import papermill
 
+    kernel, _ = notebook_kernel(path)
     out_dir = (figures_dir / path.stem).resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
     output = out_dir / f"{path.stem}.ipynb"
@@ -90,11 +233,11 @@ def execute_notebook(
     start = time.perf_counter()
     params = {"QUICK": bool(quick), "SEED": int(seed), "FIGURE_DIR": str(out_dir)}
     with _cache_events() as stats:
-        res = _execute(papermill, path, partial, params, timeout_s, start, progress)
-    res.cache = stats
+        res = _execute(papermill, path, partial, params, timeout_s, start, progress, kernel)
+    res.cache, res.kernel = stats, kernel
     if res.status != "ok":
         return res
-    _stabilise(partial)
+    _stabilise(partial, path.parent)
     os.replace(partial, output)
     res.output = str(output)
     res.files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
@@ -102,15 +245,38 @@ def execute_notebook(
 
 
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+>")
+_LINK = re.compile(r"(\]\()([^)\s]+)(\))")
 
 
-def _stabilise(nb_path: Path) -> None:
+def rebase_links(markdown: str, source_dir: str | os.PathLike, copy_dir: str | os.PathLike) -> str:
+    """``markdown`` of a notebook in ``source_dir`` with its relative link targets rewritten for
+    a copy of it in ``copy_dir`` (URLs, absolute paths and ``#anchors`` are left as they are)."""
+    src, dst = Path(source_dir).resolve(), Path(copy_dir).resolve()
+
+    def fix(m: re.Match) -> str:
+        target = m.group(2)
+        path, sep, anchor = target.partition("#")
+        if not path or path.startswith("/") or re.match(r"[A-Za-z][\w+.-]*:", path):
+            return m.group(0)
+        new = Path(os.path.relpath(src / path, dst)).as_posix()
+        if path.endswith("/"):
+            new = new.rstrip("/") + "/"
+        return f"{m.group(1)}{new}{sep}{anchor}{m.group(3)}"
+
+    return _LINK.sub(fix, markdown)
+
+
+def _stabilise(nb_path: Path, source_dir: Path | None = None) -> None:
     """Make an executed notebook depend only on what it computed: papermill gives the injected
-    parameters cell a random id, and reprs print object addresses (`<IFrame at 0x7f...>`)."""
+    parameters cell a random id, and reprs print object addresses (`<IFrame at 0x7f...>`).
+    With ``source_dir`` (the folder of the notebook that ran) its markdown's relative links are
+    rebased to the copy's folder, so they still lead where they did (:func:`rebase_links`)."""
     import nbformat
 
     nb = nbformat.read(str(nb_path), as_version=4)
     for cell in nb.cells:
+        if cell.cell_type == "markdown" and source_dir is not None:
+            cell.source = rebase_links(cell.source, source_dir, nb_path.parent)
         if "injected-parameters" in cell.get("metadata", {}).get("tags", []):
             cell["id"] = "injected-parameters"
         for out in cell.get("outputs", []):
@@ -143,13 +309,13 @@ def _cache_events():
 
 
 def _execute(papermill, path: Path, partial: Path, params: dict, timeout_s: int | None,
-             start: float, progress: bool = True) -> NotebookResult:
+             start: float, progress: bool = True, kernel: str = KERNEL) -> NotebookResult:
     try:
         papermill.execute_notebook(
             str(path),
             str(partial),
             parameters=params,
-            kernel_name="python3",
+            kernel_name=kernel,
             cwd=str(path.parent.resolve()),
             progress_bar=progress,
             execution_timeout=timeout_s,
@@ -241,6 +407,10 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     print(f"wamlab figures: {len(notebooks)} notebook(s) in {nb_dir}/ "
           f"({'quick' if quick else 'full'} budgets, seed {seed}"
           f"{', fresh artifacts' if fresh else ''})")
+    for nb in notebooks:  # a notebook whose kernel is missing runs on this interpreter: say so
+        note = notebook_kernel(nb)[1]
+        if note:
+            print(f"wamlab figures: note: {note}")
     results: list[NotebookResult] = []
     if jobs == 1 or len(notebooks) <= 1:
         for nb in notebooks:
@@ -311,9 +481,15 @@ def _markdown_cells(nb_path: Path) -> list[str]:
     return [c.source for c in nb.cells if c.cell_type == "markdown" and c.source.strip()]
 
 
+def heading_anchor(heading: str) -> str:
+    """The anchor GitHub (and JupyterLab) give a Markdown heading: lower case, punctuation other
+    than ``-`` and ``_`` dropped, spaces as ``-`` (``## 00_tour`` -> ``#00_tour``)."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
 def write_gallery(fig_dir: str | os.PathLike) -> Path:
     """Write ``<fig_dir>/README.md``: per executed notebook its figures (with captions from
-    ``figures.json``), its closing finding cell (which states the paper's number beside
+    :data:`GALLERY_CAPTIONS`, else ``figures.json``), its closing finding cell (which states the paper's number beside
     ours), its wall time and the command that regenerates it. Built only from files on disk."""
     from wamlab.io import load_json
 
@@ -334,7 +510,7 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
         wall, c = walls.get(stem), caches.get(stem, {})
         wall_text = "" if wall is None else f"{wall / 60:.1f} min"
         cache_text = f"{int(c['hits'])} / {int(c['built'])}" if c else ""
-        lines.append(f"| [`{stem}`](#{stem.replace('_', '-')}) | {EXPECTED_STUDIES.get(stem, '')} | "
+        lines.append(f"| [`{stem}`](#{heading_anchor(stem)}) | {EXPECTED_STUDIES.get(stem, '')} | "
                      f"{wall_text} | {cache_text} |")
     lines.append("")
     for stem in stems:
@@ -352,7 +528,7 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
             files = [f for f in entry.get("files", []) if (folder / f).is_file()]
             pngs = [f for f in files if f.endswith(".png")]
             htmls = [f for f in files if f.endswith(".html")]
-            cap = entry.get("caption") or name
+            cap = GALLERY_CAPTIONS.get(stem, {}).get(name) or entry.get("caption") or name
             for f in pngs:
                 lines += [f"![{cap}]({stem}/{f})", ""]
             links = ", ".join(f"[interactive]({stem}/{f})" for f in htmls)
@@ -483,5 +659,6 @@ def compare_files(a: str | os.PathLike, b: str | os.PathLike) -> list[str]:
 if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(run())
 
-__all__ = ["EXPECTED_STUDIES", "run", "discover", "missing_studies", "execute_notebook",
-           "write_gallery", "compare_numbers", "compare_files", "TIMING_KEY"]
+__all__ = ["EXPECTED_STUDIES", "GALLERY_CAPTIONS", "KERNEL", "TIMING_KEY", "compare_files", "compare_numbers",
+           "discover", "execute_notebook", "heading_anchor", "missing_studies", "notebook_kernel", "rebase_links",
+           "run", "write_gallery"]

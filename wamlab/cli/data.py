@@ -4,7 +4,6 @@ looking at tasks and recorded episodes."""
 from __future__ import annotations
 
 import argparse
-import contextlib
 
 from wamlab.cli.common import _as_wamlab_error, _at_least, _output_lock, _randomize, check_task_name
 
@@ -69,21 +68,21 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 def _cmd_view_episode(args: argparse.Namespace) -> int:
     # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab.viz.episode import stop_viewer, view_episode
+    from wamlab.viz.episode import view_episode
+    from wamlab.viz.rerun_log import close_live
 
     out = view_episode(args.dir, args.episode, save=args.save, serve=args.serve)
-    if out["viewer"] is not None:
-        import time
+    if out["viewer"] is None:
+        return 0
+    import time
 
-        proc = out["viewer"][0]
-        print("rerun: the viewer stays up until Ctrl-C", flush=True)
-        try:
-            while proc.poll() is None:
-                time.sleep(1.0)
-        finally:
-            rec = out.get("recording")
-            if rec is not None:  # close the gRPC sink while the viewer still answers: no ERROR lines
-                with contextlib.suppress(Exception):
-                    rec.disconnect()
-            stop_viewer(proc)
-    return 0
+    proc = out["viewer"][0]
+    print("rerun: the viewer stays up until Ctrl-C", flush=True)
+    try:
+        while proc.poll() is None:
+            time.sleep(1.0)
+    finally:  # Ctrl-C / SIGTERM: the recording is flushed and closed while the viewer still answers
+        close_live(out.get("recording"), proc)
+    from wamlab.errors import ViewerError
+
+    raise ViewerError(f"the rerun viewer exited by itself (code {proc.returncode})")

@@ -34,7 +34,9 @@ from wamlab.viz.rerun_log import stop_viewer
 __all__ = [
     "camera_grid",
     "dataset_flow_percentiles",
+    "episode_label",
     "episode_streams",
+    "flow_colour_key",
     "flow_figure",
     "flow_rgb_window",
     "frames_figure",
@@ -133,8 +135,9 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
     """Log episode ``episode`` of the dataset ``root`` to ``save`` (.rrd) and/or a live viewer.
 
     Without either, saves ``<dataset folder name>_episode<i>.rrd`` in the working directory.
-    Returns ``{"frames", "rrd", "viewer": (process, grpc_url, web_url) or None}``; the caller
-    owns the viewer process (terminate it when done).
+    Returns ``{"frames", "rrd", "viewer": (process, grpc_url, web_url) or None, "recording"}``;
+    the caller owns the viewer process and the recording streaming to it: end both with
+    :func:`wamlab.viz.rerun_log.close_live` (recording first, so Rerun prints no ERROR lines).
     """
     from wamlab.data import WamDataset
     from wamlab.viz import rerun_log
@@ -147,6 +150,7 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
     if save is not None and Path(save).suffix != ".rrd":
         raise ConfigError(f"--save {save}: Rerun recordings end in .rrd")
     viewer = rerun_log.serve_viewer() if serve else None
+    rec = None
     try:
         app = f"wamlab-{Path(root).resolve().name}-episode{int(episode)}"
         if save is not None and viewer is not None:  # both sinks at once
@@ -161,9 +165,9 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
         rec.flush()
         if viewer is None:
             rec.disconnect()  # closes the .rrd file
-    except BaseException:
+    except BaseException:  # Ctrl-C while logging too: what is queued reaches the viewer first
         if viewer is not None:
-            stop_viewer(viewer[0])
+            rerun_log.close_live(rec, viewer[0])
         raise
     if save is not None:
         log(f"episode {episode} of {root}: {n} frames -> {save}")
@@ -202,9 +206,37 @@ def camera_grid(task: str, *, seed: int = 0, embodiment: str = "robot", size: in
     return grid, images
 
 
+BODY_NAMES = {"unitree_g1": "Unitree G1", "cmu_humanoid": "CMU humanoid"}
+"""Display names of the datasets' ``robot_type`` (``meta/info.json``)."""
+
+
+def episode_label(ds, episode: int) -> str:
+    """Which embodiment, task and dataset episode ``episode`` of ``ds`` is, for captions:
+    ``"robot embodiment (Unitree G1), task PutInBowl, episode 0 of PutInBowl-robot"``."""
+    from wamlab.data.collect import COLLECTION_FILE, read_collection
+
+    settings = read_collection(ds.root).get("settings", {}) if (Path(ds.root) / COLLECTION_FILE).is_file() else {}
+    embodiment = settings.get("embodiment")
+    if embodiment is None and keys.EMBODIMENT in ds.features:
+        embodiment = str(np.asarray(ds.episode(episode, [keys.EMBODIMENT])[keys.EMBODIMENT])[0])
+    body = BODY_NAMES.get(ds.robot_type, ds.robot_type) if ds.robot_type else None
+    who = f"{embodiment} embodiment" if embodiment else "embodiment"
+    who = f"{who} ({body})" if body else who
+    task = f", task {settings['task']}" if settings.get("task") else ""
+    return f"{who}{task}, episode {int(episode)} of {Path(ds.root).resolve().name}"
+
+
+def _instruction(ds, episode: int) -> str:
+    tasks = ds.episode_tasks(episode)
+    return tasks[0] if tasks else ""
+
+
 def frames_figure(ds, episode: int, n: int = 6):
-    """Matplotlib figure: the three cameras (rows) at ``n`` evenly spaced frames (columns)."""
+    """Matplotlib figure: the three cameras (rows) at ``n`` evenly spaced frames (columns),
+    captioned (:func:`wamlab.viz.save.set_caption`) with the embodiment, task and episode."""
     import matplotlib.pyplot as plt
+
+    from wamlab.viz.save import set_caption
 
     T = ds.episode_length(episode)
     idx = np.unique(np.linspace(0, T - 1, n).round().astype(int))
@@ -226,18 +258,23 @@ def frames_figure(ds, episode: int, n: int = 6):
                 ax.set_title(f"t={t}{sub}", fontsize=8)
             if j == 0:
                 ax.set_ylabel(c, fontsize=8)
-    fig.suptitle(f"episode {episode}: {ds.episode_tasks(episode)[0] if ds.episode_tasks(episode) else ''}",
-                 fontsize=9)
+    instruction = _instruction(ds, episode)
+    fig.suptitle(f"episode {episode}: {instruction}", fontsize=9)
     fig.tight_layout()
-    return fig
+    sub = ", sub = subtask index" if keys.SUBTASK_INDEX in data else ""
+    return set_caption(fig, f"Camera frames of the {episode_label(ds, episode)}: the {', '.join(cams)} "
+                            f"camera{'s' if len(cams) > 1 else ''} (rows) at {len(idx)} evenly spaced frames "
+                            f"(columns; t = frame index{sub}). Instruction: \"{instruction}\"")
 
 
 def motion_figure(ds, episode: int):
     """Matplotlib figure of the 22D motion representation of one episode and its decoding:
-    the head trajectory g(m) seen from above and the local hand / foot positions l(m)."""
+    the head trajectory g(m) seen from above and the local hand / foot positions l(m)
+    (captioned with the embodiment, task and episode)."""
     import matplotlib.pyplot as plt
 
     from wamlab.sim.motion import MotionSpec, decode_head_position, decode_local_ee
+    from wamlab.viz.save import set_caption
 
     m = np.asarray(ds.episode(episode, [keys.OBS_MOTION])[keys.OBS_MOTION], np.float64)
     t = np.arange(len(m)) / float(ds.fps)
@@ -264,7 +301,10 @@ def motion_figure(ds, episode: int):
     for ax in axes[:3]:
         ax.set_xlabel("s")
     fig.tight_layout()
-    return fig
+    return set_caption(fig, f"Unified head-root motion representation (Being-M0.7 §3.2) of the "
+                            f"{episode_label(ds, episode)}, against time: root planar velocity, height "
+                            "and yaw rate; head tilt (6D rotation); l(m), the hands and feet in the head "
+                            "frame; and g(m), the decoded head path seen from above (canonical frame).")
 
 
 def _flow_windows(ds, episodes: Sequence[int] | None = None):
@@ -323,16 +363,45 @@ def flow_rgb_window(ds, episode: int, window: int = 0, lo=None, hi=None
     return frames, rgb.reshape(T, g, g, 3), valid.reshape(T, g, g)
 
 
+FLOW_AXES = ("x (right)", "y (down)", "z (forward)")
+"""The head camera's axes (OpenCV) that the R, G, B channels of a scene-flow image encode."""
+
+
+def flow_colour_key(axes: Sequence[Any], lo, hi) -> None:
+    """Draw the colour key of :func:`wamlab.sim.sceneflow.flow_to_rgb` on three matplotlib
+    axes: for each channel, the colour of a flow along that camera axis alone, from ``lo`` to
+    ``hi`` (metres; the other two components zero)."""
+    from wamlab.sim.sceneflow import flow_to_rgb
+
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    for c, ax in enumerate(axes):
+        f = np.zeros((1, 256, 3))
+        f[0, :, c] = np.linspace(lo[c], hi[c], 256)
+        ax.imshow(flow_to_rgb(f, lo, hi), aspect="auto", extent=(lo[c], hi[c], 0, 1), interpolation="nearest")
+        ax.set_yticks([])
+        ax.set_xticks([lo[c], hi[c]], [f"{lo[c]:+.2f}", f"{hi[c]:+.2f}"], fontsize=6)
+        if lo[c] < 0 < hi[c]:
+            ax.axvline(0.0, color="k", lw=0.6)
+        ax.set_title(f"{'RGB'[c]}: {FLOW_AXES[c]}, m", fontsize=7, pad=2)
+
+
 def flow_figure(ds, episode: int, window: int | None = None, n: int = 6, lo=None, hi=None):
     """Head frames (top) beside the scene flow as RGB (bottom) of one track window
-    (default: :func:`largest_flow_window`)."""
+    (default: :func:`largest_flow_window`), with the colour key (:func:`flow_colour_key`)
+    at the right, captioned with the embodiment, task and episode."""
     import matplotlib.pyplot as plt
+
+    from wamlab.viz.save import set_caption
 
     if window is None:
         window = largest_flow_window(ds, episode)
+    if lo is None or hi is None:
+        lo, hi = dataset_flow_percentiles(ds)
     frames, rgb, _ = flow_rgb_window(ds, episode, window, lo, hi)
     idx = np.unique(np.linspace(0, len(frames) - 1, n).round().astype(int))
-    fig, axes = plt.subplots(2, len(idx), figsize=(1.8 * len(idx), 3.8), squeeze=False)
+    fig = plt.figure(figsize=(1.8 * (len(idx) + 1), 3.8))
+    grid = fig.add_gridspec(2, len(idx) + 1, width_ratios=[1.0] * len(idx) + [1.15])
+    axes = np.array([[fig.add_subplot(grid[r, j]) for j in range(len(idx))] for r in range(2)])
     for j, t in enumerate(idx):
         axes[0, j].imshow(frames[t])
         axes[1, j].imshow(rgb[t], interpolation="nearest")
@@ -342,10 +411,20 @@ def flow_figure(ds, episode: int, window: int | None = None, n: int = 6, lo=None
             axes[r, j].set_yticks([])
     axes[0, 0].set_ylabel("head RGB", fontsize=8)
     axes[1, 0].set_ylabel("flow (RGB)", fontsize=8)
+    note = fig.add_subplot(grid[0, -1])
+    note.set_axis_off()
+    note.text(0.0, 0.5, "colour key (below):\nflow along one camera\naxis, clipped to the\ndataset's 1st-99th\n"
+              "percentiles;\nblack: no visible point", fontsize=6.5, va="center", ha="left")
+    key = grid[1, -1].subgridspec(3, 1, hspace=1.6)
+    flow_colour_key([fig.add_subplot(key[c]) for c in range(3)], lo, hi)
     fig.suptitle(f"episode {episode}, track window {window}: cumulative scene flow F_t = p_t - p_0 "
                  "(head frame of the window's first frame)", fontsize=8)
     fig.tight_layout()
-    return fig
+    return set_caption(fig, f"Cumulative scene flow F_t = p_t - p_0 (FLOMO §3.3) of the {episode_label(ds, episode)}, "
+                            f"track window {window}, in the head camera frame of the window's first frame: "
+                            "head RGB (top) and the flow as RGB (bottom) at frame offsets +t; R, G, B = the "
+                            "flow along the camera's x (right), y (down), z (forward), each clipped to the "
+                            "dataset's 1st-99th percentiles (colour key at the right); black: no visible point.")
 
 
 def largest_flow_window(ds, episode: int) -> int:

@@ -33,6 +33,8 @@ out the 3D view, the cameras, the time series and the events; :func:`log_episode
 Sinks: :func:`open_recording` writes an ``.rrd`` file (``save=``) and/or streams to a
 viewer served by the ``rerun`` CLI bound to 127.0.0.1 (:func:`serve_viewer`). Rerun's
 Python ``serve_web_viewer`` listens on every interface, so it is never used here.
+:func:`close_live` ends a live session without Rerun's transport ``ERROR`` lines (flush and
+disconnect first, then stop the viewer).
 
 Viewer faults: a recording streaming to a live viewer can be wrapped in
 :class:`GuardedRecording` (``open_recording(..., guard=True)``): when the viewer dies or
@@ -196,17 +198,20 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL, **popen_kwargs(),
     )
     deadline = time.monotonic() + wait_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise ViewerError(f"rerun viewer exited with code {proc.returncode}")
-        try:
-            with socket.create_connection((bind, grpc_port), timeout=0.5):
-                break
-        except OSError:
-            time.sleep(0.2)
-    else:
+    try:
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise ViewerError(f"rerun viewer exited with code {proc.returncode}")
+            try:
+                with socket.create_connection((bind, grpc_port), timeout=0.5):
+                    break
+            except OSError:
+                time.sleep(0.2)
+        else:
+            raise ViewerError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
+    except BaseException:  # also Ctrl-C while it starts: no viewer is left behind
         stop_viewer(proc)
-        raise ViewerError(f"rerun viewer did not open port {grpc_port} on {bind} within {wait_s} s")
+        raise
     return proc, f"rerun+http://{bind}:{grpc_port}/proxy", f"http://{bind}:{web_port}"
 
 
@@ -230,6 +235,26 @@ def stop_viewer(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
     from wamlab.viz.process import stop_process_group
 
     stop_process_group(proc, timeout_s)
+
+
+def close_live(rec, proc: subprocess.Popen | None, *, flush_timeout_s: float = 10.0) -> None:
+    """End a live session: flush ``rec`` into the viewer ``proc`` while it still runs, close the
+    recording's sinks (an ``.rrd`` file among them gets its footer), then :func:`stop_viewer`.
+
+    In that order Rerun prints nothing. Stopped the other way round, the recording's gRPC
+    client writes into a closed socket and Rerun logs ``ERROR ... transport error`` lines, then
+    ``Failed to flush ...`` when the recording is dropped at exit. A viewer that has already
+    exited is not flushed to: what Rerun then reports is a real fault. The viewer is stopped
+    even when flushing fails (a flush that takes over ``flush_timeout_s`` raises).
+    """
+    try:
+        if rec is not None:
+            if proc is None or proc.poll() is None:
+                rec.flush(timeout_sec=flush_timeout_s)
+            rec.disconnect()
+    finally:
+        if proc is not None:
+            stop_viewer(proc)
 
 
 def _safe(name: str) -> str:

@@ -39,6 +39,25 @@ def figure_title(fig: Any) -> str:
     return str(title or "").strip()
 
 
+CAPTION_ATTR = "_wamlab_caption"
+
+
+def set_caption(fig: Any, caption: str) -> Any:
+    """Attach ``caption`` to ``fig`` and return ``fig``: the gallery caption a plotting function
+    knows best, saying what the figure shows and for which embodiment, model and task (a
+    figure's title is often a panel's or a legend's). :func:`save_figure` records it unless it
+    is given a ``caption`` of its own."""
+    if not isinstance(caption, str) or not caption.strip():
+        raise ValueError(f"set_caption: caption must be a non-empty string, got {caption!r}")
+    object.__setattr__(fig, CAPTION_ATTR, " ".join(caption.split()))
+    return fig
+
+
+def figure_caption(fig: Any) -> str:
+    """The caption attached by :func:`set_caption`, else :func:`figure_title`."""
+    return getattr(fig, CAPTION_ATTR, None) or figure_title(fig)
+
+
 FIGURE_INDEX = "figures.json"
 
 
@@ -67,7 +86,8 @@ def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int 
                 caption: str | None = None, timing: bool = False) -> list[Path]:
     """Save a matplotlib figure as PNG, or a plotly figure as HTML (plotly.js shared, offline).
 
-    ``caption`` (default: the figure's title) is recorded with the file names in
+    ``caption`` (default: the caption attached by :func:`set_caption`, else the figure's
+    title) is recorded with the file names in
     ``<figure_dir>/figures.json``, which the README gallery of ``wamlab figures`` reads.
     ``timing=True`` marks a figure that plots measured wall times: its bytes change on every
     run, so ``wamlab compare-figures`` does not compare them.
@@ -95,7 +115,7 @@ def save_figure(fig: Any, name: str, figure_dir: str | os.PathLike, *, dpi: int 
         written.append(path)
     else:
         raise TypeError(f"save_figure({name!r}): expected a matplotlib or plotly figure, got {type(fig)}")
-    _record(out, name, written, figure_title(fig) if caption is None else caption, timing)
+    _record(out, name, written, figure_caption(fig) if caption is None else caption, timing)
     return written
 
 

@@ -5,19 +5,25 @@ trace with its frames (Fig. 7), success by horizon beside Table I, and the train
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from wamlab.studies.gating.paper import METHODS
+from wamlab.viz.save import set_caption
+
+EMBODIMENT = "Unitree G1 robot"
+"""The RISE study trains and evaluates on the robot only (segmented robot demonstrations)."""
 
 __all__ = ["plot_gate_trace", "plot_gate_trace_plotly", "plot_success_table", "plot_training_curve"]
 
 
 def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
     """Fig. 7 analogue (matplotlib): the manipulation gate and its moving average over a
-    rollout, the delta bands, true boundaries, detected transitions, and aligned frames."""
+    rollout, the delta bands, true boundaries, detected transitions, and aligned frames
+    titled with their instruction (wrapped, never cut); the legend sits above the trace."""
     import matplotlib.pyplot as plt
 
     gate = np.asarray(trace["gate"], np.float64)
@@ -25,8 +31,8 @@ def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
     gbar = np.asarray(trace["gbar"], np.float64)
     frames = trace.get("frames")
     T = len(g1)
-    fig = plt.figure(figsize=(11, 5.2))
-    ax = fig.add_axes([0.07, 0.42, 0.9, 0.52])
+    fig = plt.figure(figsize=(11, 5.8))
+    ax = fig.add_axes([0.07, 0.45, 0.9, 0.44])
     t = np.arange(T)
     ax.axhspan(0, 1 - delta, color="tab:blue", alpha=0.08, label="locomotion-confident")
     ax.axhspan(delta, 1, color="tab:orange", alpha=0.08, label="manipulation-confident")
@@ -47,18 +53,28 @@ def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
     ax.set_xlabel("control step (20 Hz)")
     ax.set_ylabel("manipulation gate")
     ok = "success" if trace["success"] else f"failed (progress {trace['progress']:.2f})"
-    ax.set_title(f"{trace['method']} on {trace['task']} (seed {trace['seed']}): {ok}", fontsize=10)
-    ax.legend(fontsize=7, ncol=3, loc="lower right")
+    ax.set_title(f"{trace['method']} on {trace['task']} (seed {trace['seed']}): {ok}", fontsize=10, pad=22)
+    # above the axes, clear of the trace (inside it, it covered the gate's low stretches)
+    ax.legend(fontsize=7, ncol=6, loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False,
+              handlelength=1.6, columnspacing=1.2)
     if frames is not None and len(frames):
         idx = np.linspace(0, len(frames) - 1, n_frames).round().astype(int)
         for j, i in enumerate(idx):
-            fa = fig.add_axes([0.07 + j * 0.9 / n_frames, 0.02, 0.9 / n_frames - 0.01, 0.28])
+            fa = fig.add_axes([0.07 + j * 0.9 / n_frames, 0.01, 0.9 / n_frames - 0.01, 0.25])
             fa.imshow(frames[i])
             fa.set_xticks([])
             fa.set_yticks([])
             k = inst[min(i, len(inst) - 1)]
-            fa.set_title(f"t={i}: {trace['instructions'][k][:22]}", fontsize=7)
-    return fig
+            title = textwrap.fill(f"t={i}: {trace['instructions'][k]}", width=28, max_lines=2, placeholder=" ...")
+            fa.set_title(title, fontsize=7, pad=2)
+    outcome = "succeeded" if trace["success"] else f"failed, task progress {trace['progress']:.2f}"
+    shown = (", with head-camera frames titled by the instruction being followed"
+             if frames is not None and len(frames) else "")
+    return set_caption(fig, f"{trace['method']}'s manipulation gate over one closed-loop {trace['task']} rollout "
+                            f"of the {EMBODIMENT} (seed {trace['seed']}, {outcome}): the raw gate g(1) and its "
+                            f"moving average against control steps, the delta = {delta:g} confidence bands, the true "
+                            f"subtask boundaries (green, dashed) and the detected transitions (red){shown} "
+                            "(RISE Fig. 7 analogue).")
 
 
 def plot_gate_trace_plotly(trace: Mapping[str, Any], delta: float):
@@ -81,7 +97,9 @@ def plot_gate_trace_plotly(trace: Mapping[str, Any], delta: float):
         fig.add_vline(x=d, line_color="red")
     fig.update_layout(title=f"{trace['method']} gate on {trace['task']} (green: true boundaries, red: detected)",
                       xaxis_title="control step", yaxis_title="manipulation gate", yaxis_range=[0, 1.05])
-    return fig
+    return set_caption(fig, f"Interactive: {trace['method']}'s manipulation gate over the same {trace['task']} "
+                            f"rollout of the {EMBODIMENT} (seed {trace['seed']}); hover for the instruction "
+                            "being followed; green: true subtask boundaries, red: detected transitions.")
 
 
 def plot_success_table(table: Sequence[Mapping[str, Any]]):
@@ -100,12 +118,18 @@ def plot_success_table(table: Sequence[Mapping[str, Any]]):
         ax.bar(x + (len(methods) + j) * w, [r.get(f"paper {m}", 0) for r in rows], w, color=colors[[0, 1, 3][j]],
                alpha=0.35, hatch="//", label=f"{m} (paper Table I)")
     ax.set_xticks(x + 0.4 - w / 2)
-    ax.set_xticklabels([r["horizon"] for r in rows])
+    ax.set_xticklabels([r["horizon"] + (f"\n{r['task']}" if r.get("task") else "") for r in rows])
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncol=2)
+    # beside the axes: inside, it covered the paper's tallest bars
+    ax.legend(fontsize=7, ncol=1, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     ax.set_title("Success by subtask horizon (trained on segmented demonstrations only)")
-    return fig
+    fig.tight_layout()
+    tasks = [r["task"] for r in rows if r.get("task")]
+    on = f" ({', '.join(tasks)})" if tasks else ""
+    return set_caption(fig, f"Closed-loop success rate by subtask horizon{on} of the {EMBODIMENT}, per method "
+                            f"({', '.join(methods)}), all trained on segmented single-subtask demonstrations only: "
+                            "ours (solid) beside the paper's Table I (hatched).")
 
 
 def plot_training_curve(curve: Sequence[Mapping[str, Any]], histories: Mapping[str, Sequence[Mapping[str, Any]]]):
@@ -120,12 +144,19 @@ def plot_training_curve(curve: Sequence[Mapping[str, Any]], histories: Mapping[s
     a.set_xlabel("training step")
     a.set_ylabel("%")
     a.set_ylim(-3, 103)
-    a.set_title(f"Success vs training steps ({curve[0]['task'] if curve else ''})", fontsize=10)
+    task = curve[0]["task"] if curve else ""
+    a.set_title(f"Success vs training steps ({task})", fontsize=10)
     a.legend(fontsize=8)
     for m, h in histories.items():
         b.plot([r["step"] for r in h], [r.get("flow", math.nan) for r in h], label=m)
     b.set_yscale("log")
     b.set_xlabel("training step")
     b.set_ylabel("flow loss of the gated mixture")
+    b.set_title("Training loss (every method)", fontsize=10)
     b.legend(fontsize=8)
-    return fig
+    fig.tight_layout()  # the right panel's y label clear of the left panel
+    on = f" on {task}" if task else ""
+    return set_caption(fig, f"Left: closed-loop success rate (SR) and task progress (TP){on} of the {EMBODIMENT} "
+                            "against training steps, the single-expert GR00T baseline vs RISE (RISE Fig. 5 analogue); right: "
+                            f"the flow-matching loss of each method's gated mixture ({', '.join(histories)}) during "
+                            "training.")

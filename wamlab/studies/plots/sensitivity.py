@@ -10,8 +10,13 @@ from typing import Any
 import numpy as np
 
 from wamlab.studies.sensitivity import PAPER_FIG7, heatmap_grid
+from wamlab.viz.save import set_caption
 
 __all__ = ["heatmap_figures"]
+
+PLOTLY_WIDTH = 1200  # px
+PLOTLY_SPACING = 0.11  # between the plotly panels, as a share of the width: room for a colour bar
+COLORBAR_PX = 12
 
 
 def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowing"):
@@ -50,17 +55,30 @@ def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowin
                  f"(cyan box), {PAPER_FIG7['trials_per_cell']} trials per cell", fontsize=9)
     fig.tight_layout()
 
-    pf = make_subplots(rows=1, cols=3, subplot_titles=("success rate", "task progress", "held-out L1"))
+    pf = make_subplots(rows=1, cols=3, subplot_titles=("success rate", "task progress", "held-out L1"),
+                       horizontal_spacing=PLOTLY_SPACING)
     hover = [[f"alpha={a}, k={k}<br>trials={trials[i, j]}" for j, k in enumerate(ks)] for i, a in enumerate(alphas)]
     for col, (vals, _, _cmap, lim) in enumerate(panels, start=1):
+        # each panel's colour bar just right of it, inside the gap before the next panel
+        # (one bar at x = 0.3 sat on top of the second panel)
+        domain = pf.layout[f"xaxis{col if col > 1 else ''}"].domain
         pf.add_trace(go.Heatmap(z=vals, x=[str(k) for k in ks], y=[f"{a:.1f}" for a in alphas], text=hover,
                                 hovertemplate="%{text}<br>value=%{z:.3f}<extra></extra>",
                                 colorscale="Inferno" if lim else "Viridis", reversescale=lim is None,
                                 zmin=None if lim is None else lim[0], zmax=None if lim is None else lim[1],
-                                showscale=col == 3 or col == 1, colorbar={"x": 1.0 if col == 3 else 0.3}),
+                                colorbar={"x": domain[1] + 0.005, "xanchor": "left", "thickness": COLORBAR_PX,
+                                          "len": 0.9, "tickfont": {"size": 10}}),
                      row=1, col=col)
         pf.update_xaxes(title_text="k", row=1, col=col)
-        pf.update_yaxes(title_text="alpha", row=1, col=col)
+        if col == 1:  # the panels share alpha: one title, and the gaps keep room for the colour bars
+            pf.update_yaxes(title_text="alpha", row=1, col=col)
     pf.update_layout(title=f"MIMO alpha x k on {task} (ours). Paper: best {PAPER_FIG7['best_success_rate']} "
-                           f"at alpha=0.4, k=6 (50 trials/cell)", height=420, width=1200)
+                           f"at alpha=0.4, k=6 (50 trials/cell)", height=420, width=PLOTLY_WIDTH)
+    caption = (f"MIMO (ECM-Net encoder, MRF-Net decoder; CVAE) on the {task} task of the Unitree G1 robot: "
+               "closed-loop success rate, task progress and held-out L1 (normalised) over the receptive-field "
+               "fusion ratio alpha and the local window size k (n = trials per cell); cyan box: the paper's "
+               f"Fig. 7 optimum (alpha = {PAPER_FIG7['best_alpha']}, k = {PAPER_FIG7['best_k']}, SR "
+               f"{PAPER_FIG7['best_success_rate']} over {PAPER_FIG7['trials_per_cell']} trials per cell).")
+    set_caption(fig, caption)
+    set_caption(pf, caption)  # saved under the same name: the gallery shows one caption for both
     return fig, pf
