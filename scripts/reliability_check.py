@@ -42,6 +42,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 SAMPLE = ROOT / "data_samples" / "PutInBowl-robot"
 
 from kill_resume_all import SCENARIOS, _env, descendants, run_all  # noqa: E402
+from listening_ports import listening  # noqa: E402
 
 WAMLAB = [sys.executable, "-m", "wamlab.cli"]
 
@@ -51,30 +52,8 @@ WAMLAB = [sys.executable, "-m", "wamlab.cli"]
 
 
 def _listening_ports(pids: set[int] | None = None) -> set[int]:
-    """Ports of the listening TCP sockets (``/proc/net/tcp*``), only those owned by ``pids``
-    when given."""
-    inodes = None
-    if pids is not None:
-        inodes = set()
-        for pid in pids:
-            try:
-                for fd in os.listdir(f"/proc/{pid}/fd"):
-                    link = os.readlink(f"/proc/{pid}/fd/{fd}")
-                    if link.startswith("socket:["):
-                        inodes.add(link[8:-1])
-            except OSError:
-                continue
-    ports = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = Path(table).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            fields = line.split()
-            if fields[3] == "0A" and (inodes is None or fields[9] in inodes):
-                ports.add(int(fields[1].split(":")[1], 16))
-    return ports
+    """Ports of the listening TCP sockets, only those owned by ``pids`` when given."""
+    return set(listening(pids))
 
 
 def _alive(pids: set[int]) -> set[int]:

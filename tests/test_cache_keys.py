@@ -95,6 +95,116 @@ def test_closure_includes_parent_packages_and_imported_submodules(package_copy):
     assert closure == ["wamlab", "wamlab.extra", "wamlab.extra.leaf", "wamlab.extra.other", "wamlab.extra.user"]
 
 
+def test_a_package_only_run_as_a_parent_is_not_followed_into_its_functions(package_copy):
+    """``from pkg.sub import x`` runs ``pkg/__init__.py``: its module-level imports are followed,
+    the imports inside its functions (a lazy ``__getattr__``) only when the package is named."""
+    (package_copy / "lazy").mkdir()
+    (package_copy / "lazy" / "__init__.py").write_text(
+        "from wamlab.lazy import eager\n"
+        "def __getattr__(name):\n"
+        "    from wamlab.lazy import heavy\n"
+        "    return getattr(heavy, name)\n"
+    )
+    for name in ("eager", "heavy", "light", "other"):
+        (package_copy / "lazy" / f"{name}.py").write_text("VALUE = 1\n")
+    (package_copy / "lazy" / "by_attribute.py").write_text("from wamlab.lazy import VALUE\n")
+    (package_copy / "lazy" / "by_submodule.py").write_text("def f():\n    from wamlab.lazy import light, other\n")
+    (package_copy / "lazy" / "plain.py").write_text("import wamlab.lazy.light\n")
+    (package_copy / "lazy" / "aliased.py").write_text("import wamlab.lazy.light as light\n")
+    tree = SourceTree({"wamlab": package_copy})
+    closure = lambda root: set(module_closure([f"wamlab.lazy.{root}"], tree))  # noqa: E731
+    parent = {"wamlab", "wamlab.lazy", "wamlab.lazy.eager"}
+    assert closure("light") == parent | {"wamlab.lazy.light"}
+    assert closure("by_submodule") == parent | {"wamlab.lazy.by_submodule", "wamlab.lazy.light", "wamlab.lazy.other"}
+    assert closure("aliased") == parent | {"wamlab.lazy.aliased", "wamlab.lazy.light"}
+    # an attribute of the package, or ``import a.b.c`` (which binds ``a``): the package is used
+    assert "wamlab.lazy.heavy" in closure("by_attribute")
+    assert "wamlab.lazy.heavy" in closure("plain")
+
+
+def test_display_code_is_followed_only_from_display_code(package_copy):
+    (package_copy / "viz" / "extra_view.py").write_text("from wamlab.viz import save\n")
+    (package_copy / "live_user.py").write_text(
+        "def show(live):\n"
+        "    if live:\n"
+        "        from wamlab.viz.extra_view import draw\n"
+    )
+    tree = SourceTree({"wamlab": package_copy})
+    assert module_closure(["wamlab.live_user"], tree) == ["wamlab", "wamlab.live_user"]
+    assert {"wamlab.viz", "wamlab.viz.extra_view", "wamlab.viz.save"} <= set(
+        module_closure(["wamlab.viz.extra_view"], tree))  # a root is followed, display or not
+    assert "wamlab.viz.extra_view" in module_closure(["wamlab.live_user"], tree, display=())
+
+
+# ----------------------------------------------------------------------------------
+# the benchmark's cells: keyed by what trains and evaluates, not by the report or the CLI
+
+ACT_CELL_EXCLUDES = ("wamlab.figures", "wamlab.viz", "wamlab.studies.plots", "wamlab.export",
+                     "wamlab.studies.benchmark.report", "wamlab.studies.benchmark.verdicts",
+                     "wamlab.studies.benchmark.ladder", "wamlab.cli")
+ACT_CELL_INCLUDES = ("wamlab.train", "wamlab.policy", "wamlab.models.baselines.act", "wamlab.sim.world",
+                     "wamlab.evaluate")
+
+
+def _act_cell_code() -> tuple[str, ...]:
+    from wamlab.studies.benchmark import cells
+
+    return cells._cell_code("act")
+
+
+def test_the_act_cell_closure_holds_what_it_runs_and_no_display_report_or_cli():
+    closure = cache.code_modules(_act_cell_code())
+    assert closure == module_closure(_act_cell_code())
+    leaked = [m for m in closure if any(m == p or m.startswith(p + ".") for p in ACT_CELL_EXCLUDES)]
+    assert not leaked, f"the act cell's key depends on {leaked}"
+    assert set(ACT_CELL_INCLUDES) | {"wamlab.train_entry", "wamlab.prepare"} <= set(closure)
+
+
+@pytest.mark.parametrize("edited", [*ACT_CELL_INCLUDES, "wamlab.studies.plots.benchmark", "wamlab.figures"])
+def test_the_act_cell_key_follows_its_code_only(monkeypatch, package_copy, edited):
+    import wamlab.codekey as codekey
+    from wamlab.studies.benchmark.config import KIND_RUN
+
+    code = _act_cell_code()
+    config = {"policy": "act", "steps": 1}
+    key = lambda: cache.artifact_key(f"{KIND_RUN}/act", config, code=code)  # noqa: E731
+    tree = SourceTree({"wamlab": package_copy})
+    monkeypatch.setattr(codekey, "SourceTree", lambda: tree)
+    before = key()
+    _append(tree.source_file(edited))
+    assert (key() != before) == (edited in ACT_CELL_INCLUDES)
+
+
+_LAZY_SCRIPT = """
+import sys
+from wamlab import bench
+from wamlab.studies.benchmark import cells
+print(sorted(m for m in sys.modules if m.startswith("wamlab.studies.benchmark.")), "policies" in bench.SUITES)
+"""
+
+
+def test_the_benchmark_package_offers_its_api_lazily():
+    from wamlab.studies import benchmark
+    from wamlab.studies.benchmark import ladder, report
+
+    assert benchmark.run is ladder.run and benchmark.figures is report.figures
+    assert set(benchmark.__all__) <= set(dir(benchmark))
+    with pytest.raises(AttributeError, match="no_such_name"):
+        benchmark.no_such_name  # noqa: B018
+    # a cell's process imports no report; `wamlab bench policies` is registered all the same
+    out = subprocess.run([sys.executable, "-c", _LAZY_SCRIPT], check=True, capture_output=True, text=True).stdout
+    assert out.strip().splitlines()[-1] == "['wamlab.studies.benchmark.cells', 'wamlab.studies.benchmark.config'] True"
+
+
+def test_train_cli_lives_outside_the_cli_package():
+    from wamlab import cli, train_entry
+    from wamlab.cli import train as cli_train
+
+    assert cli.train_cli is cli_train.train_cli is train_entry.train_cli
+    assert cli.parse_overrides is train_entry.parse_overrides
+    assert not any(m.startswith("wamlab.cli") for m in module_closure(["wamlab.train_entry"]))
+
+
 def test_artifact_key_follows_the_roots_closure(monkeypatch, package_copy):
     import wamlab.codekey as codekey
 

@@ -23,12 +23,7 @@ SHORT_TASK = "Pick"  # one subtask, ~30 control steps for the expert
 STATE_DIM, ACTION_DIM = 35, 16  # G1 proprioception, "joint" actions
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 # ----------------------------------------------------------------------------- metrics

@@ -9,10 +9,12 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import time
 import warnings
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -25,37 +27,13 @@ from wamlab.viz.meshcat_view import GuardedVisualizer, MeshcatView, ViewerWarnin
 XML = """<mujoco><worldbody><geom type="plane" size="1 1 .1"/>
 <body name="b" pos="0 0 1"><freejoint/><geom type="box" size=".1 .1 .1"/></body></worldbody></mujoco>"""
 TASK = "Pick"  # ~30 expert control steps
+ROOT = Path(__file__).resolve().parents[1]
 
 
-def listening(pids: set[int] | None = None) -> dict[int, set[str]]:
-    """port -> local addresses (hex, as in /proc/net/tcp*) of every listening TCP socket,
-    optionally only of sockets owned by ``pids``."""
-    inodes = None
-    if pids is not None:
-        inodes = set()
-        for pid in pids:
-            try:
-                for fd in os.listdir(f"/proc/{pid}/fd"):
-                    link = os.readlink(f"/proc/{pid}/fd/{fd}")
-                    if link.startswith("socket:["):
-                        inodes.add(link[8:-1])
-            except OSError:
-                continue
-    out: dict[int, set[str]] = {}
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = open(table).read().splitlines()[1:]
-        except FileNotFoundError:
-            continue
-        for line in lines:
-            f = line.split()
-            addr, port = f[1].split(":")
-            if f[3] == "0A" and (inodes is None or f[9] in inodes):
-                out.setdefault(int(port, 16), set()).add(addr)
-    return out
-
-
-LOOPBACK = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+# the listening-socket scan of scripts/reliability_check.py (a script, so loaded by path)
+_spec = importlib.util.spec_from_file_location("listening_ports", ROOT / "scripts" / "listening_ports.py")
+ports = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ports)
 
 
 def _group(pid: int) -> set[int]:
@@ -78,9 +56,9 @@ def test_meshcat_server_listens_on_loopback_only():
     view = MeshcatView(model)
     try:
         proc = view.server[0]
-        socks = listening(_group(proc.pid))
+        socks = ports.listening(_group(proc.pid))
         assert len(socks) == 2, socks  # ZeroMQ + web server
-        assert all(addrs <= LOOPBACK for addrs in socks.values()), socks
+        assert all(addrs <= ports.LOOPBACK for addrs in socks.values()), socks
         assert view.url().startswith("http://127.0.0.1:")
         view.update(mujoco.MjData(model))
         assert view.alive
@@ -95,8 +73,8 @@ def test_rerun_viewer_listens_on_loopback_only():
     proc, grpc_url, web_url = rerun_log.serve_viewer()
     try:
         time.sleep(0.5)
-        socks = listening(_group(proc.pid))
-        assert socks and all(addrs <= LOOPBACK for addrs in socks.values()), socks
+        socks = ports.listening(_group(proc.pid))
+        assert socks and all(addrs <= ports.LOOPBACK for addrs in socks.values()), socks
         assert grpc_url.startswith("rerun+http://127.0.0.1:") and web_url.startswith("http://127.0.0.1:")
     finally:
         rerun_log.stop_viewer(proc)

@@ -73,12 +73,7 @@ ENCODER_TOL = 1e-5  # frozen-encoder outputs, cached (batches of 64) vs online (
 PER_FRAME = ("bc", "act", "diffusion", "flow_dit", "bet", "mimo", "last", "rise")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

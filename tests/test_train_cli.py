@@ -16,10 +16,10 @@ import pytest
 import torch
 
 from wamlab import cache, cli, keys
+from wamlab.cli import train_cli
 from wamlab.policy import make_policy, policy_class, policy_names
 from wamlab.prepare import PrepareRequest, feature_key, frame_features, prepare_data, split_episodes
 from wamlab.sim.assets import cache_dir
-from wamlab.cli import train_cli
 from wamlab.train import latest_checkpoint
 
 SAMPLES = Path(__file__).resolve().parents[1] / "data_samples"

@@ -7,7 +7,8 @@ One home for "build it once, reuse it on the next ``make figures``":
   and the source files of every module the *roots* named in ``code`` depend on. A build
   names as roots the module that defines it (and any module it reaches only by name,
   e.g. a policy through the registry: :func:`policy_module`); :mod:`wamlab.codekey`
-  follows their imports -- in function bodies too -- to the full set. Editing any module
+  follows their imports -- in function bodies too, not into display code or into the
+  functions of a package that only runs as a parent -- to the full set. Editing any module
   of that set, or changing the config, gives a new key; editing an unrelated module does not.
 * :func:`cached` -- ``cached(kind, config, build, code=[__name__]) -> Path``. If
   ``<cache>/artifacts/<kind>/<key>/`` holds a finished artifact (``_artifact.json``
@@ -118,8 +119,8 @@ def config_json(config: Any) -> str:
 def code_version(code: Iterable[str | ModuleType] = ()) -> str:
     """SHA-256 (16 hex) of wamlab's version and the source of every module the *root*
     modules ``code`` depend on (:func:`wamlab.codekey.module_closure`: the roots, their parent
-    packages and everything they import, inside functions too). ``code=()`` hashes the
-    version only."""
+    packages and what they import, inside functions too, by the rules of its docstring).
+    ``code=()`` hashes the version only."""
     import wamlab
     from wamlab.codekey import code_digest
 

@@ -1,7 +1,7 @@
 """Preparing a collected dataset for a policy: the prepare hooks of ``wamlab train``, and
 the cached frozen-encoder features they share.
 
-``wamlab train NAME --data DIR`` (:func:`wamlab.train.train_cli`) takes every policy down
+``wamlab train NAME --data DIR`` (:func:`wamlab.train_entry.train_cli`) takes every policy down
 one path: it splits the dataset's episodes into training and held-out episodes
 (:func:`split_episodes`), asks the policy's **prepare hook** for what to train on
 (:func:`prepare_data`), and trains that with :func:`wamlab.train.train`.
@@ -122,7 +122,7 @@ _SPLIT_STREAM = 0x5E1EC7
 
 @dataclasses.dataclass
 class PrepareRequest:
-    """What a prepare hook gets (built by :func:`wamlab.train.train_cli`).
+    """What a prepare hook gets (built by :func:`wamlab.train_entry.train_cli`).
 
     Attributes:
         policy_class: the registered policy class (``wamlab.policy.policy_class(name)``).

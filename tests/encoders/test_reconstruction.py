@@ -8,14 +8,7 @@ import torch
 
 from wamlab.encoders import reconstruction as R
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: the 2 shared cores are busy, and tiny models run faster so."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _shapes(n: int, size: int, seed: int = 0) -> torch.Tensor:

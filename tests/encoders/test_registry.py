@@ -13,14 +13,7 @@ from wamlab.encoders import semantic as S
 from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames
 from wamlab.sim.assets import cache_dir
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: the 2 shared cores are busy, and tiny models run faster so."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture

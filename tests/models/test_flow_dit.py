@@ -14,12 +14,7 @@ from wamlab.policy import make_policy
 H, A, S, IMG = 4, 3, 5, 16
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy(**kw):

@@ -5,15 +5,7 @@ import torch
 
 from wamlab.nn.vision import ConvEncoder, SpatialSoftmax
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Intra-op threads = 1: on the shared 2-core machine a busy second core makes every
-    OpenMP region wait for it (tiny models ran ~70x slower with 2 threads under load)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.mark.parametrize("pooling", ["spatial_softmax", "avg"])

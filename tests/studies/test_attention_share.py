@@ -16,13 +16,7 @@ from wamlab.models.flomo.model import GROUPS, FlomoPolicy
 from wamlab.nn.attention import capture_attention
 from wamlab.studies import attention_share as A
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy():

@@ -10,13 +10,7 @@ from wamlab import keys
 from wamlab.models.being import data as bd
 from wamlab.studies import being as study
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _episode(T, seed, robot=True, P=5, D=96):

@@ -17,13 +17,7 @@ from wamlab.models.flomo.data import LatentWindows, WeightedStepSampler
 from wamlab.models.flomo.pipeline import action_normalizer, train_policy
 from wamlab.studies import id_scaling as I
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _windows(n=12, c=None):

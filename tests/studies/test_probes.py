@@ -2,17 +2,10 @@
 
 import numpy as np
 import pytest
-import torch
 
 from wamlab.studies import probes
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _episodes(n_eps=6, T=30, F=4, seed=0):

@@ -10,6 +10,11 @@ This module builds the parser and runs it (:func:`main`); the handlers live by t
 ``figures``, ``compare-figures``, ``bench``), with their shared checks in
 :mod:`wamlab.cli.common`. Every handler imports what it runs on inside its body, so that
 ``wamlab --help`` starts without torch or the simulator.
+
+What a subcommand does that code also calls lives outside this package, so that code (and
+a cached build, :mod:`wamlab.codekey`) does not import every handler: ``wamlab train`` is
+:func:`wamlab.train_entry.train_cli` (also ``wamlab.cli.train_cli``), ``wamlab eval`` is
+:func:`wamlab.evaluate.eval_cli`.
 """
 
 from __future__ import annotations

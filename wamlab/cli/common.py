@@ -1,5 +1,6 @@
-"""Shared pieces of the ``wamlab`` subcommands: "did you mean" suggestions for unknown names,
-argument checks, the output lock taken before the heavy imports, and ``--randomize`` parsing."""
+"""Shared pieces of the ``wamlab`` subcommands: argument checks (with the "did you mean"
+suggestions of :mod:`wamlab.suggest`, importable from here too), the output lock taken before
+the heavy imports, and ``--randomize`` parsing."""
 
 from __future__ import annotations
 
@@ -8,29 +9,9 @@ import contextlib
 from collections.abc import Callable, Sequence
 
 from wamlab.errors import ConfigError
+from wamlab.suggest import nearest_names, summarise_choices
 
-
-def nearest_names(word: str, choices: Sequence[str], n: int = 3) -> list[str]:
-    """Up to ``n`` of ``choices`` closest to ``word`` (:func:`difflib.get_close_matches`,
-    case-insensitive; an empty list when none is reasonably close)."""
-    import difflib
-
-    by_lower: dict[str, str] = {}
-    for choice in choices:
-        by_lower.setdefault(choice.lower(), choice)
-    return [by_lower[c] for c in difflib.get_close_matches(word.lower(), list(by_lower), n=n, cutoff=0.6)]
-
-
-def summarise_choices(word: str, choices: Sequence[str], what: str, listing: str | None = None) -> str:
-    """One short clause for an unknown ``word``: the nearest of ``choices`` and how many there are,
-    e.g. ``did you mean 'lr'? (one of 31 train fields; `wamlab list ...` lists them)``."""
-    close = nearest_names(word, choices)
-    where = f"; {listing} lists them" if listing else ""
-    if close:
-        return f"did you mean {' or '.join(repr(c) for c in close)}? (one of {len(choices)} {what}{where})"
-    if len(choices) <= 4:
-        return f"{what}: {', '.join(choices) or 'none'}"
-    return f"none of the {len(choices)} {what} is close ({', '.join(choices[:3])}, ...{where})"
+__all__ = ["check_policy_name", "check_task_name", "nearest_names", "summarise_choices"]
 
 
 def check_task_name(name: str) -> None:

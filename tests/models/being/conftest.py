@@ -8,11 +8,8 @@ from wamlab.policy import make_policy
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+def _one_thread_here(one_thread):
+    """Every test of this folder runs with one torch thread (tests/conftest.py)."""
 
 
 class FakeEncoder(torch.nn.Module):

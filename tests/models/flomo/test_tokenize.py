@@ -7,13 +7,7 @@ import torch
 from wamlab.encoders.reconstruction import PRESETS, ConvAutoencoder
 from wamlab.models.flomo.tokenize import FlowTokenizer, flow_grid, patchify, unpatchify
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _flows(seed=0, n=5000):

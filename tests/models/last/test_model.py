@@ -22,13 +22,7 @@ from wamlab.models.last.model import (
 from wamlab.nn.rope import LAST_4D_BASES, MultiAxisRoPE, apply_rope, last_4d_rope
 from wamlab.policy import make_policy
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _policy(**kw) -> LaSTPolicy:

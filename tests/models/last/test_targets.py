@@ -11,13 +11,7 @@ from wamlab.data.windows import WindowDataset, collate
 from wamlab.models.last.model import FUTURE_LATENT
 from wamlab.models.last.targets import LatentTable, LatentWindows, _pool_grid, encode_frames
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

@@ -12,12 +12,7 @@ from wamlab.nn.attention import capture_attention
 KINDS = ("ecm", "softmax", "fastformer", "swiftformer")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_additive_attention_matches_the_papers_steps_in_a_loop():

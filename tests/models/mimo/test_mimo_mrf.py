@@ -10,13 +10,7 @@ from wamlab.models.mimo.config import MIMOConfig
 from wamlab.models.mimo.mrf import MRFAttention, TokenMap, pool_matrix, window_ids
 from wamlab.nn.attention import Attention, attention, capture_attention
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 D, HEADS = 20, 5

@@ -24,7 +24,7 @@ One cell = (policy, task)
    and shared by every policy; the policies of ``tracks_policies`` (FLOMO, which learns
    scene flow) train on the same episodes collected with point tracks.
 2. **Training**: the path of ``wamlab train NAME --data DIR`` --
-   :func:`wamlab.train.train_cli` with the policy's ``preset``, at most ``steps`` optimizer
+   :func:`wamlab.train_entry.train_cli` with the policy's ``preset``, at most ``steps`` optimizer
    steps, the overrides ``train_overrides`` + ``policy_overrides[NAME]`` +
    ``train.seed=<seed>``, into a cached run folder (:func:`trained_policy`;
    ``wamlab.cache.cached`` keyed by the policy, preset, dataset, step cap, overrides and the
@@ -86,65 +86,69 @@ about 8 min per cell -- and by its datasets (about 45k frames): about 75 min mor
 run is therefore about 2.5 h on this machine, twice the 75-minute target; training is about a
 third of it, so a smaller step cap buys little: fewer long rungs or a smaller ``top_k`` do.
 The run's own wall time and cache use are in :attr:`BenchmarkResults.wall_s` / ``cache``.
+
+Modules
+-------
+:mod:`~wamlab.studies.benchmark.config` (the ladder, targets and :class:`BenchmarkConfig`),
+:mod:`~wamlab.studies.benchmark.cells` (one cell and its cached builds),
+:mod:`~wamlab.studies.benchmark.ladder` (:func:`run`), :mod:`~wamlab.studies.benchmark.report`
+(table, figures, ``wamlab bench policies``) and :mod:`~wamlab.studies.benchmark.verdicts`
+(:func:`claims`). The names of ``__all__`` are imported from them on first use, so that a
+cached cell depends on what it runs (``cells``, ``config`` and what they import) and not on
+the report, its plots or the verdicts (:mod:`wamlab.codekey`: this file runs whenever a
+submodule is imported, but only its imports at module level run with it).
 """
 
 from __future__ import annotations
 
-from wamlab.studies.benchmark.cells import (
-    dataset,
-    dataset_config,
-    eval_seeds,
-    expert_mean_length,
-    rollout_cap,
-    run_cell,
-    trained_policy,
-    training_info,
-)
-from wamlab.studies.benchmark.config import (
-    BENCH_FILE,
-    FLOW_HEADS,
-    LONG_TASKS,
-    OWN_TASKS,
-    PAPER_MODELS,
-    POLICIES,
-    SEGMENTS,
-    SHORT_TASKS,
-    TARGETS,
-    WITHIN_NOISE,
-    BenchmarkConfig,
-)
-from wamlab.studies.benchmark.ladder import BenchmarkResults, rank_policies, run
-from wamlab.studies.benchmark.report import bench_policies, bench_record, figures, summary, table
-from wamlab.studies.benchmark.verdicts import claims, threshold_verdict
+from typing import Any
 
-__all__ = [
-    "BENCH_FILE",
-    "LONG_TASKS",
-    "OWN_TASKS",
-    "PAPER_MODELS",
-    "POLICIES",
-    "SEGMENTS",
-    "SHORT_TASKS",
-    "TARGETS",
-    "WITHIN_NOISE",
-    "FLOW_HEADS",
-    "BenchmarkConfig",
-    "BenchmarkResults",
-    "bench_policies",
-    "bench_record",
-    "claims",
-    "dataset",
-    "dataset_config",
-    "eval_seeds",
-    "expert_mean_length",
-    "figures",
-    "rank_policies",
-    "rollout_cap",
-    "run",
-    "run_cell",
-    "summary",
-    "table",
-    "threshold_verdict",
-    "trained_policy",
-    "training_info",
-]
+from wamlab.bench import SUITES, suite
+
+_NAMES = {
+    "cells": ("dataset", "dataset_config", "eval_seeds", "expert_mean_length", "rollout_cap", "run_cell",
+              "trained_policy", "training_info"),
+    "config": ("BENCH_FILE", "FLOW_HEADS", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "SEGMENTS",
+               "SHORT_TASKS", "TARGETS", "WITHIN_NOISE", "BenchmarkConfig"),
+    "ladder": ("BenchmarkResults", "rank_policies", "run"),
+    "report": ("bench_policies", "bench_record", "figures", "summary", "table"),
+    "verdicts": ("claims", "threshold_verdict"),
+}
+"""The submodule that defines each name of the package's API."""
+
+__all__ = sorted(name for names in _NAMES.values() for name in names)
+
+
+def __getattr__(name: str) -> Any:
+    """``benchmark.NAME`` for the names of ``__all__``, from the submodule that defines it;
+    ``bench_policies`` is the suite registered for ``wamlab bench policies`` (this package's
+    :func:`_bench_policies` until the report registers its own on import)."""
+    if name == "bench_policies":
+        return SUITES["policies"]
+    if name in _NAMES["cells"]:
+        from wamlab.studies.benchmark import cells as module
+    elif name in _NAMES["config"]:
+        from wamlab.studies.benchmark import config as module
+    elif name in _NAMES["ladder"]:
+        from wamlab.studies.benchmark import ladder as module
+    elif name in _NAMES["report"]:
+        from wamlab.studies.benchmark import report as module
+    elif name in _NAMES["verdicts"]:
+        from wamlab.studies.benchmark import verdicts as module
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(module, name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+@suite("policies")
+def _bench_policies(quick: bool, progress: bool = True) -> dict[str, Any]:
+    """``wamlab bench policies``: :func:`wamlab.studies.benchmark.report.bench_policies`,
+    registered when ``wamlab.bench`` imports this package (``_SUITE_MODULES``) without
+    importing the report."""
+    from wamlab.studies.benchmark.report import bench_policies
+
+    return bench_policies(quick, progress=progress)

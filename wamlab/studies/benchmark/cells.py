@@ -102,7 +102,7 @@ def trained_policy(policy: str, data: str | os.PathLike, *, steps: int, preset: 
               "overrides": [str(x) for x in overrides], "seed": int(seed)}
 
     def build(work: Path) -> dict[str, Any]:
-        from wamlab.cli import train_cli
+        from wamlab.train_entry import train_cli
 
         items = [*config["overrides"], f"train.seed={int(seed)}", f"train.progress={'true' if progress else 'false'}"]
         res = train_cli(policy, data, preset=preset, steps=int(steps), out_dir=work, overrides=items)
