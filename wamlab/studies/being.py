@@ -206,39 +206,16 @@ def _spawn():
 
 def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder_preset: str = "cpu",
                   pool: int = 2, source: str = "") -> list[bd.Episode]:
-    """A dataset's episodes with cached frozen latents (``being/latents`` artifact)."""
+    """A dataset's episodes with the frozen encoder's latents, pooled to ``pool`` (the
+    tokens of every frame are cached once per (dataset, encoder) by
+    :func:`wamlab.prepare.frame_features`, shared with ``wamlab train being``)."""
     from wamlab.data import WamDataset
     from wamlab.encoders.registry import effective_preset
+    from wamlab.models.being.prepare import dataset_episodes
+    from wamlab.prepare import frame_features
 
-    ds = WamDataset(path)
-    conf = {"dataset": str(Path(path).resolve()), "encoder": encoder,
-            "preset": effective_preset(encoder_preset), "pool": pool}
-
-    def build(work: Path) -> dict[str, Any]:
-        from wamlab.encoders.registry import get_encoder
-
-        torch.set_num_threads(1)
-        enc = get_encoder(encoder, encoder_preset, train_if_missing=True)
-        for i in range(ds.num_episodes):
-            imgs = ds.episode(i, keys=[keys.image_key("head")])[keys.image_key("head")]
-            np.save(work / f"latents_{i:04d}.npy", bd.encode_frames(enc, imgs, pool).numpy())
-        return {"episodes": ds.num_episodes}
-
-    lat_dir = cached("being/latents", conf, build, code=("wamlab.models.being.data", "wamlab.encoders"))
-    out = []
-    for i in range(ds.num_episodes):
-        want = [keys.OBS_MOTION, keys.TASK, keys.ACTION, keys.ACTION_AVAILABLE]
-        if keys.OBS_STATE in ds.features:
-            want.append(keys.OBS_STATE)
-        e = ds.episode(i, keys=want)
-        robot = bool(np.asarray(e[keys.ACTION_AVAILABLE]).all())
-        out.append(bd.Episode(
-            latents=np.load(lat_dir / f"latents_{i:04d}.npy"),
-            keypoints=bd.episode_keypoints(e[keys.OBS_MOTION]),
-            state=np.asarray(e[keys.OBS_STATE], np.float32) if robot else None,
-            action=np.asarray(e[keys.ACTION], np.float32) if robot else None,
-            task=str(e[keys.TASK][0]), length=int(len(e[keys.TASK])), source=source))
-    return out
+    tokens = frame_features(path, encoder, "head", preset=effective_preset(encoder_preset), progress=False)
+    return dataset_episodes(WamDataset(path), tokens, pool, source=source)
 
 
 _CORPUS: dict[Any, dict[str, list[bd.Episode]]] = {}
@@ -280,7 +257,8 @@ def windows(episodes: Sequence[bd.Episode], pc, *, with_query: bool, stride: int
     return bd.BeingWindows(eps, context=pc.context, future=pc.future, decimation=pc.decimation,
                            horizon=pc.chunk_size, query_offsets=offsets, progress_horizon=pc.progress_horizon,
                            latent_shape=(pc.tokens_per_frame, pc.latent_dim), state_dim=pc.state_dim,
-                           action_dim=pc.action_dim, stride=stride)
+                           action_dim=pc.action_dim, stride=stride,
+                           query_pool=None if pc.query_grid == pc.visual_pool else pc.query_grid)
 
 
 def compute_stats(streams: dict[str, list[bd.Episode]], pc, max_windows: int = 3000) -> dict[str, Any]:

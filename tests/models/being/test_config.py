@@ -32,7 +32,7 @@ def _expected_params(c: BeingConfig) -> dict[str, int]:
     blk = (e * 3 * e + 3 * e) + (e * e + e) + 2 * d + 2 * (d * e + e) + 2 * (e * e + e)
     blk += int(e * c.expert_ffn_ratio) * (2 * e + 1) + e + (e * 6 * e + 6 * e)
     expert = c.expert_layers * blk
-    expert += (A * e + e) + H * e + (256 * e + e + e * e + e) + (Dz * e + e) + P * e + (S * e + e) + 2 * e
+    expert += (A * e + e) + H * e + (256 * e + e + e * e + e) + (Dz * e + e) + c.query_tokens * e + (S * e + e) + 2 * e
     expert += (44 * e + e) + 4 * e + (e * 2 * e + 2 * e) + (e * A + A)
     return {"prior": prior, "expert": expert}
 
@@ -61,6 +61,7 @@ def test_paper_preset_has_table_2_sizes_and_its_parameter_count():
 
 def test_cpu_preset_count_matches_the_formula():
     c = BeingConfig.from_preset("cpu")
+    assert (c.tokens_per_frame, c.query_tokens) == (5, 65)  # prior frames pooled 2 x 2, the expert's 8 x 8
     torch.manual_seed(0)
     pol = make_policy("being", c, device="cpu")
     want = _expected_params(c)

@@ -1,6 +1,7 @@
 """Training windows: frame layout, padding, query offsets, window-canonical motion, pooling."""
 
 import numpy as np
+import pytest
 import torch
 
 from wamlab import keys
@@ -98,3 +99,31 @@ def test_encode_frames_pools_the_patch_grid():
     torch.testing.assert_close(out[:, 1], x.mean((2, 3)))  # mean of the 4 cells = image mean
     full = bd.encode_frames(_FakeEncoder(), imgs, pool=2)
     torch.testing.assert_close(full[:, 1:], torch.nn.functional.avg_pool2d(x, 2).flatten(2).transpose(1, 2))
+
+
+def test_query_latent_is_the_query_frame_pooled_to_the_expert_grid(h):
+    """``query_pool``: the expert's current-frame latent is that frame's unpooled encoder
+    tokens pooled to its own grid, written out by hand here (a 4 x 4 grid -> 2 x 2 means)."""
+    T, D = 30, 3
+    rng = np.random.default_rng(0)
+    tokens = rng.normal(size=(T, 1 + 16, D)).astype(np.float32)
+    ep = _episode(h=h)
+    ep.tokens = tokens
+    w = _windows([ep], query_pool=2)
+    i = int(np.flatnonzero((w.index[:, 1] == 10) & (w.index[:, 2] == 3))[0])
+    got = w[i][bd.QUERY_LATENT].numpy()
+    q = 13
+    grid = tokens[q, 1:].reshape(4, 4, D)
+    want = [tokens[q, 0]] + [grid[2 * r:2 * r + 2, 2 * c:2 * c + 2].mean((0, 1)) for r in range(2) for c in range(2)]
+    np.testing.assert_allclose(got, np.stack(want), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(w[i][bd.WINDOW_LATENTS][:, 0, 0].numpy(), [6, 8, 10, 12, 14, 16, 18])  # the prior's own
+    assert _windows([ep])[i][bd.QUERY_LATENT].shape == (2, D)  # without query_pool: the prior's pooled latents
+    no_video = _windows([ep.without(video=True)], query_pool=2)[0]
+    assert no_video[bd.QUERY_LATENT].shape == (5, D) and not no_video[bd.QUERY_LATENT].any()
+
+
+def test_query_pool_without_encoder_tokens_names_the_episode(h):
+    ep = _episode(h=h)
+    ep.source = "robot/PushToMark"
+    with pytest.raises(ValueError, match=r"episode 0 \(robot/PushToMark\) has no encoder tokens"):
+        _windows([ep], query_pool=2)

@@ -19,7 +19,8 @@ Presets:
         over the 20 Hz sim (``decimation=4``), chunk 16 queried every 8 steps (0.4 s as
         in the paper), prior refreshed every 24 steps (1.2 s, 3 expert queries per
         refresh; the paper reuses one prior rollout for ~9), CLS + 2 x 2 pooled patch
-        tokens of the cpu semantic encoder (96-d).
+        tokens of the cpu semantic encoder (96-d) per prior frame, and its whole 8 x 8
+        grid (+ CLS) for the expert's current frame (``query_pool``).
     ``"test"``: tiny, for unit tests.
 """
 
@@ -67,6 +68,10 @@ class BeingConfig(PolicyConfig):
         latent_dim: width of the encoder's tokens (cpu semantic: 96).
         visual_pool: the patch grid is average-pooled to ``visual_pool**2`` tokens; with
             the CLS token a frame has ``P = 1 + visual_pool**2`` visual tokens.
+        query_pool: the grid of the expert's current-frame latent in ``O_q`` (CLS +
+            ``query_pool**2`` pooled patch tokens); ``None``: the prior's ``visual_pool``.
+            The paper says neither; the cpu preset keeps the encoder's whole 8 x 8 grid
+            there (see the model's deviations).
         motion_dim: 22 (the unified head-root motion of ``wamlab.sim.motion``).
         prior_dim, prior_layers, prior_heads: the MoT prior.
         video_ffn_ratio, motion_ffn_ratio: per-modality FFN expansion (Table 2: 6 and 2).
@@ -101,6 +106,7 @@ class BeingConfig(PolicyConfig):
             **FLOW_HEAD_REMEDY,  # the proprioception remedy (wamlab.policy)
             "chunk_size": 16, "n_action_steps": 8, "action_dim": 16, "state_dim": 35,
             "context": 3, "future": 6, "decimation": 4, "latent_dim": 96, "visual_pool": 2,
+            "query_pool": 8,
             "prior_dim": 64, "prior_layers": 4, "prior_heads": 4,
             "expert_dim": 64, "expert_layers": 2, "expert_heads": 4,
             "num_inference_steps": 10, "refresh_every": 24, "text_encoder": "auto",
@@ -132,6 +138,7 @@ class BeingConfig(PolicyConfig):
     encoder_preset: str = "cpu"
     latent_dim: int = 96
     visual_pool: int = 2
+    query_pool: int | None = None
     motion_dim: int = 22
     prior_dim: int = 64
     prior_layers: int = 4
@@ -163,6 +170,8 @@ class BeingConfig(PolicyConfig):
                   "expert_layers", "expert_heads", "num_inference_steps", "refresh_every",
                   "progress_horizon"):
             self._check_int(f, minimum=1)
+        if self.query_pool is not None:
+            self._check_int("query_pool", minimum=1)
         if self.motion_dim != 22:
             raise ValueError(f"{self._where('motion_dim')} must be 22 (wamlab.sim.motion), got {self.motion_dim}")
         for dim_f, heads_f in (("prior_dim", "prior_heads"), ("expert_dim", "expert_heads")):
@@ -210,6 +219,16 @@ class BeingConfig(PolicyConfig):
     def tokens_per_frame(self) -> int:
         """P: CLS + pooled patch tokens per frame."""
         return 1 + self.visual_pool ** 2
+
+    @property
+    def query_grid(self) -> int:
+        """The pooled patch grid of the expert's current-frame latent."""
+        return self.visual_pool if self.query_pool is None else self.query_pool
+
+    @property
+    def query_tokens(self) -> int:
+        """CLS + pooled patch tokens of the expert's current-frame latent."""
+        return 1 + self.query_grid ** 2
 
     @property
     def layers_connected(self) -> tuple[int, ...]:

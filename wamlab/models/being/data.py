@@ -24,7 +24,8 @@ query time q within the prediction interval").
 Sample keys (beside ``observation.state``, ``action``, ``action_is_pad``, ``task`` and
 the ``mask.*`` modality masks of :mod:`wamlab.keys`): :data:`WINDOW_LATENTS` ``[T, P, D]``,
 :data:`WINDOW_MOTION` ``[T, 22]``, :data:`WINDOW_PAD` ``[T]`` (future frames past the
-episode end), :data:`QUERY_LATENT` ``[P, D]``, :data:`QUERY_OFFSET` (``k``, float),
+episode end), :data:`QUERY_LATENT` ``[Pq, D]`` (the query frame's tokens pooled to the
+expert's grid, ``query_pool``), :data:`QUERY_OFFSET` (``k``, float),
 :data:`PROGRESS` (``q / progress_horizon``), :data:`FEEDBACK` ``[22]``.
 """
 
@@ -162,11 +163,13 @@ class Episode:
     task: str
     length: int
     source: str = ""
+    tokens: np.ndarray | None = None  # [T, 1 + g*g, D]: the encoder's unpooled tokens (a memmap view)
 
     def without(self, *, video: bool = False, motion: bool = False) -> Episode:
         """A copy with the video and/or motion stream removed (video-only / motion-only data)."""
         return Episode(None if video else self.latents, None if motion else self.keypoints,
-                       self.state, self.action, self.task, self.length, self.source)
+                       self.state, self.action, self.task, self.length, self.source,
+                       None if video else self.tokens)
 
 
 class BeingWindows(Dataset):
@@ -182,12 +185,21 @@ class BeingWindows(Dataset):
         progress_horizon: control steps that map to execution progress 1.
         latent_shape, state_dim, action_dim: zero-filled shapes of missing streams.
         stride: use every ``stride``-th window start ``r``.
+        query_pool: the query frame's latent is the episode's ``tokens`` at that frame
+            pooled to this grid (:func:`pool_tokens`; the policy's ``query_grid``); None:
+            its ``latents`` at that frame (the prior's pooling).
     """
 
     def __init__(self, episodes: Sequence[Episode], *, context: int, future: int, decimation: int,
                  horizon: int, query_offsets: Sequence[int] = (0,), progress_horizon: int = 300,
-                 latent_shape: tuple[int, int], state_dim: int, action_dim: int, stride: int = 1):
+                 latent_shape: tuple[int, int], state_dim: int, action_dim: int, stride: int = 1,
+                 query_pool: int | None = None):
         self.episodes = list(episodes)
+        self.query_pool = None if query_pool is None else int(query_pool)
+        for e, ep in enumerate(self.episodes):
+            if self.query_pool is not None and ep.latents is not None and ep.tokens is None:
+                raise ValueError(f"BeingWindows: episode {e} ({ep.source or 'no source'}) has no encoder tokens; "
+                                 f"query_pool={self.query_pool} pools the query frame from them")
         self.K, self.F, self.d, self.H = int(context), int(future), int(decimation), int(horizon)
         self.offsets = tuple(int(k) for k in query_offsets)
         self.progress_horizon = int(progress_horizon)
@@ -218,10 +230,11 @@ class BeingWindows(Dataset):
         out: dict[str, Any] = {}
         if ep.latents is not None:
             out[WINDOW_LATENTS] = torch.from_numpy(ep.latents[idx])
-            out[QUERY_LATENT] = torch.from_numpy(ep.latents[q])
+            out[QUERY_LATENT] = self._query_latent(ep, q)
         else:
             out[WINDOW_LATENTS] = torch.zeros(K + Fu, P, D)
-            out[QUERY_LATENT] = torch.zeros(P, D)
+            Pq = P if self.query_pool is None else 1 + self.query_pool ** 2
+            out[QUERY_LATENT] = torch.zeros(Pq, D)
         if ep.keypoints is not None:
             kp = select_keypoints(ep.keypoints, idx)
             out[WINDOW_MOTION] = torch.from_numpy(window_motion(kp))
@@ -249,3 +262,8 @@ class BeingWindows(Dataset):
         out[keys.MASK_ACTION] = torch.tensor(ep.action is not None)
         out[keys.TASK] = ep.task
         return out
+
+    def _query_latent(self, ep: Episode, q: int) -> Tensor:
+        if self.query_pool is None:
+            return torch.from_numpy(ep.latents[q])
+        return pool_tokens(torch.from_numpy(np.array(ep.tokens[q:q + 1])), self.query_pool)[0]

@@ -120,7 +120,7 @@ class BeingRuntime:
         t0 = time.perf_counter()
         images = obs[keys.image_key("head")]
         current = images[:, -1] if images.ndim == 5 else images
-        latent = bd.encode_frames(pol.visual_encoder(), current, c.visual_pool)
+        latent = bd.encode_frames(pol.visual_encoder(), current, c.query_grid)
         state = obs[keys.OBS_STATE]
         state = (state[:, -1] if state.ndim == 3 else state).float()
         progress = torch.tensor([min(1.0, self.step / c.progress_horizon)])

@@ -53,6 +53,14 @@ Read top to bottom; each part cites the paper (../shared/papers/being-m0.7_laten
 Deviations (stated in the notebook): no dropout (Table 2: 0.1); MiniLM / hashing text
 features instead of DistilBERT; tokens per frame pooled (the paper does not say).
 
+Deviation of the "cpu" preset (the expert's eyes): the prior's frames are pooled to 2 x 2
+patch tokens (+ CLS), but the expert's current frame in ``O_q`` keeps the encoder's whole
+8 x 8 grid (``query_pool``, 65 tokens, what RISE's backbone reads from the same encoder).
+The push hand and the reach target depend on where the block lies in the image; through
+5 pooled tokens of the weak cpu encoder the expert's arm actions along expert trajectories
+are about 3x further from the expert's than the flow DiT's (``figures/bench/being_eyes.json``).
+The prior keeps its pooling: its cost grows with the square of its sequence.
+
 Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
 Being-M0.7 App. A feeds the action expert the proprioceptive state (joint positions, velocities, gravity) and samples from noise; the cpu preset drops the state for half of the training samples
 (``state_dropout``) and integrates the action ODE from the prior's mean (``noise_scale
@@ -293,7 +301,8 @@ class ExpertBlock(nn.Module):
 class ActionExpert(nn.Module):
     """Future-conditioned flow transformer over the noisy action chunk (§3.3).
 
-    Observation tokens ``O_q`` (:meth:`obs_tokens`): ``P`` current-latent tokens, one
+    Observation tokens ``O_q`` (:meth:`obs_tokens`): ``Pq`` current-latent tokens
+    (``config.query_tokens``: the current frame pooled to ``query_grid``), one
     proprioception token, one progress token and (``motion_feedback``) one motion
     feedback token; each with a learned type embedding.
     """
@@ -306,7 +315,7 @@ class ActionExpert(nn.Module):
         self.action_pos = nn.Parameter(torch.randn(c.chunk_size, d) * 0.02)
         self.time_embed = TimestepEmbedder(d)
         self.latent_in = nn.Linear(c.latent_dim, d)
-        self.slot_embed = nn.Parameter(torch.randn(c.tokens_per_frame, d) * 0.02)
+        self.slot_embed = nn.Parameter(torch.randn(c.query_tokens, d) * 0.02)
         self.state_in = nn.Linear(c.state_dim, d)
         self.progress_in = nn.Linear(1, d)
         self.feedback_in = nn.Linear(2 * bd.FEEDBACK_DIM, d) if c.motion_feedback else None
@@ -318,7 +327,7 @@ class ActionExpert(nn.Module):
         self.out = _zero_linear(d, c.action_dim)
 
     def obs_tokens(self, latent: Tensor, state: Tensor, progress: Tensor) -> Tensor:
-        """``[B, P + 2, dim]`` from the current latent ``[B, P, D]`` (standardised), state
+        """``[B, Pq + 2, dim]`` from the current latent ``[B, Pq, D]`` (standardised), state
         ``[B, S]`` and progress ``[B]``."""
         toks = [self.latent_in(latent) + self.slot_embed + self.type_embed[0],
                 (self.state_in(state) + self.type_embed[1]).unsqueeze(1),

@@ -6,7 +6,9 @@ runs):
 1. **Latents** (§3.2 ``Z = E(V)``): the frozen ``encoder`` (``semantic``) tokens of every
    head frame, once per (dataset, encoder) and shared with every model that uses the
    same encoder (``wamlab.prepare.frame_features``), pooled per frame to the CLS token
-   plus ``visual_pool x visual_pool`` patch tokens (:func:`~.data.pool_tokens`).
+   plus ``visual_pool x visual_pool`` patch tokens (:func:`~.data.pool_tokens`); the
+   expert's query frame is pooled from the same cached tokens to its own grid
+   (``query_pool``) when a sample is drawn.
    ``latent_dim`` is the encoder's token width, ``encoder_preset`` the preset actually
    used (``$WAMLAB_ENCODER_PRESET`` may replace ``cpu``), so the checkpoint names the
    encoder its evaluation must load.
@@ -55,7 +57,7 @@ def dataset_episodes(dataset: Any, features: np.ndarray, pool: int, source: str 
             latents=latents, keypoints=bd.episode_keypoints(e[keys.OBS_MOTION]),
             state=np.asarray(e[keys.OBS_STATE], np.float32) if robot else None,
             action=np.asarray(e[keys.ACTION], np.float32) if robot else None,
-            task=str(e[keys.TASK][0]), length=len(rows), source=source))
+            task=str(e[keys.TASK][0]), length=len(rows), source=source, tokens=features[rows.start:rows.stop]))
     return out
 
 
@@ -70,7 +72,8 @@ def window_dataset(episodes: Sequence[bd.Episode], config: Any, *, stride: int =
                            horizon=config.chunk_size, query_offsets=offsets,
                            progress_horizon=config.progress_horizon,
                            latent_shape=(config.tokens_per_frame, config.latent_dim), state_dim=config.state_dim,
-                           action_dim=config.action_dim, stride=stride)
+                           action_dim=config.action_dim, stride=stride,
+                           query_pool=None if config.query_grid == config.visual_pool else config.query_grid)
 
 
 def standardization_stats(episodes: Sequence[bd.Episode], config: Any, max_windows: int = 3000
