@@ -64,15 +64,16 @@ def test_editing_an_unrelated_module_keeps_the_digest(package_copy):
 
 
 def test_closure_follows_function_local_imports(package_copy):
-    # wamlab.sim.assets imports nothing of wamlab at module level; cache_root() reaches it
-    # only from inside a function
+    # no module wamlab.cache imports at module level imports the recorder; cached_dataset()
+    # reaches it only from inside a function
     source = (PACKAGE_DIR / "cache.py").read_text()
-    assert "    from wamlab.sim.assets import cache_dir" in source
-    assert "wamlab.sim.assets" in imported_modules("wamlab.cache")
-    assert {"wamlab.sim.assets", "wamlab.lock", "wamlab.codekey"} <= set(module_closure(["wamlab.cache"]))
+    assert "    from wamlab.data.collect import collect" in source
+    assert "wamlab.data.collect" in imported_modules("wamlab.cache")
+    assert {"wamlab.data.collect", "wamlab.sim.assets", "wamlab.lock", "wamlab.codekey"} <= set(
+        module_closure(["wamlab.cache"]))
     tree = SourceTree({"wamlab": package_copy})
     before = code_digest(["wamlab.cache"], tree)
-    _append(package_copy / "sim" / "assets.py")
+    _append(package_copy / "data" / "collect.py")
     assert code_digest(["wamlab.cache"], tree) != before
 
 
@@ -160,6 +161,16 @@ def test_the_act_cell_closure_holds_what_it_runs_and_no_display_report_or_cli():
     assert set(ACT_CELL_INCLUDES) | {"wamlab.train_entry", "wamlab.prepare"} <= set(closure)
 
 
+def test_the_act_cell_closure_holds_no_other_baseline_nor_the_verdict_vocabulary():
+    # the registry imports wamlab.models.baselines.act, which runs the package's light __init__;
+    # the benchmark's config has no constant from wamlab.studies.findings, and its package no suite
+    closure = set(module_closure(["wamlab.studies.benchmark.cells", cache.policy_module("act")]))
+    others = {f"wamlab.models.baselines.{name}" for name in ("bc", "bet", "diffusion", "flow_dit")}
+    assert {"wamlab.models.baselines", "wamlab.models.baselines.act"} <= closure
+    assert not closure & others, f"the act cell's key depends on {sorted(closure & others)}"
+    assert not closure & {"wamlab.studies.findings", "wamlab.bench"}
+
+
 @pytest.mark.parametrize("edited", [*ACT_CELL_INCLUDES, "wamlab.studies.plots.benchmark", "wamlab.figures"])
 def test_the_act_cell_key_follows_its_code_only(monkeypatch, package_copy, edited):
     import wamlab.codekey as codekey
@@ -191,9 +202,9 @@ def test_the_benchmark_package_offers_its_api_lazily():
     assert set(benchmark.__all__) <= set(dir(benchmark))
     with pytest.raises(AttributeError, match="no_such_name"):
         benchmark.no_such_name  # noqa: B018
-    # a cell's process imports no report; `wamlab bench policies` is registered all the same
+    # a cell's process imports no report (which registers `wamlab bench policies` when the runner imports it)
     out = subprocess.run([sys.executable, "-c", _LAZY_SCRIPT], check=True, capture_output=True, text=True).stdout
-    assert out.strip().splitlines()[-1] == "['wamlab.studies.benchmark.cells', 'wamlab.studies.benchmark.config'] True"
+    assert out.strip().splitlines()[-1] == "['wamlab.studies.benchmark.cells', 'wamlab.studies.benchmark.config'] False"
 
 
 def test_train_cli_lives_outside_the_cli_package():

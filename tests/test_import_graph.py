@@ -1,11 +1,17 @@
 """The module-level import graph of ``wamlab``: no cycles among the simulator's modules, and no
-simulator module over 800 lines.
+simulator module over 800 lines; and every import inside a function says why it is lazy.
 
 Edges come from top-level ``import`` / ``from`` statements (also inside top-level ``try`` /
 ``if`` blocks), read with ``ast`` without importing anything. Imports inside functions and
 under ``if TYPE_CHECKING`` are not edges: they do not run when the module is imported. The
 simulator is also checked with its ``TYPE_CHECKING`` imports counted, so a type annotation
 cannot hide a dependency loop there either.
+
+An import inside a function body runs only when the function is called. That is kept for a
+reason -- a heavy or optional dependency a fast path does not need (``wamlab --help``, ``wamlab
+list``), display code, a cycle -- and the reason is written next to it: a ``# lazy:`` comment on
+the import's line or in the comment lines right above it, which also covers the imports that
+follow it in the same block with only blank lines between them.
 """
 
 from __future__ import annotations
@@ -15,6 +21,16 @@ from pathlib import Path
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1] / "wamlab"
 SIM_MAX_LINES = 800
+LAZY = "# lazy:"
+UNMARKED_LAZY_IMPORTS = frozenset({
+    # being is being reworked elsewhere (issue 18); its function-local imports are not yet marked
+    "wamlab/models/being/bench.py",
+    "wamlab/models/being/inference.py",
+    "wamlab/models/being/model.py",
+    "wamlab/models/being/prepare.py",
+    "wamlab/studies/being.py",
+})
+"""Files whose function-local imports may still lack a ``# lazy:`` comment (path from the repository root)."""
 
 
 def module_name(path: Path) -> str:
@@ -138,6 +154,94 @@ def cycle_in(graph: dict[str, set[str]], component: list[str]) -> list[str]:
                     nxt.append(w)
         frontier = nxt
     raise AssertionError(f"{component} is not strongly connected")
+
+
+def _says_lazy(lines: list[str], node: ast.stmt) -> bool:
+    """``# lazy:`` on the statement's first line or in the comment lines right above it."""
+    if LAZY in lines[node.lineno - 1]:
+        return True
+    i = node.lineno - 2
+    while i >= 0 and lines[i].strip().startswith("#"):
+        if lines[i].strip().startswith(LAZY):
+            return True
+        i -= 1
+    return False
+
+
+def unmarked_lazy_imports(source: str) -> list[int]:
+    """Lines of the imports inside function bodies that no ``# lazy:`` comment explains (see
+    the module docstring: the comment covers the imports after it in the same block, blank
+    lines between them allowed)."""
+    lines = source.splitlines()
+    missing: list[int] = []
+
+    def block(body: list[ast.stmt], in_function: bool) -> None:
+        covered, prev = False, None
+        for stmt in body:
+            if isinstance(stmt, (ast.Import, ast.ImportFrom)) and in_function:
+                follows = (prev is not None and isinstance(prev, (ast.Import, ast.ImportFrom))
+                           and not any(line.strip() for line in lines[prev.end_lineno:stmt.lineno - 1]))
+                covered = _says_lazy(lines, stmt) or (covered and follows)
+                if not covered:
+                    missing.append(stmt.lineno)
+            else:
+                covered = False
+                visit(stmt, in_function)
+            prev = stmt
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        inside = in_function or isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
+        for name in ("body", "orelse", "finalbody"):
+            value = getattr(node, name, None)
+            if isinstance(value, list) and value and isinstance(value[0], ast.stmt):
+                block(value, inside)
+        for handler in getattr(node, "handlers", ()):
+            block(handler.body, inside)
+        for case in getattr(node, "cases", ()):
+            block(case.body, inside)
+
+    block(ast.parse(source).body, False)
+    return missing
+
+
+def test_unmarked_lazy_imports_are_found():
+    source = "\n".join([
+        "import os",                        # 1 module level: fine
+        "def f():",                         # 2
+        "    import json",                  # 3 unmarked
+        "    # lazy: torch is heavy",       # 4
+        "    import torch",                 # 5 marked above
+        "",                                 # 6
+        "    from wamlab import nn",        # 7 same block after a blank line: covered
+        "    x = 1",                        # 8
+        "    import numpy",                 # 9 after a statement: unmarked again
+        "    if x:",                        # 10
+        "        import re  # lazy: why",   # 11 marked on its line
+        "        import csv",               # 12 covered by the line above's import
+        "    class C:",                     # 13
+        "        import abc",               # 14 a class body inside a function still runs late
+        "    try:",                         # 15
+        "        import zmq",               # 16 unmarked
+        "    except ImportError:",          # 17
+        "        import sys",               # 18 unmarked
+        "class K:",                         # 19
+        "    import enum",                  # 20 class body at import time: not lazy
+    ])
+    assert unmarked_lazy_imports(source) == [3, 9, 14, 16, 18]
+
+
+def test_function_local_imports_say_why_they_are_lazy():
+    missing, stale = [], []
+    for path in sorted(PACKAGE_ROOT.rglob("*.py")):
+        rel = path.relative_to(PACKAGE_ROOT.parent).as_posix()
+        lines = unmarked_lazy_imports(path.read_text())
+        if rel in UNMARKED_LAZY_IMPORTS:
+            stale += [] if lines else [rel]
+        else:
+            missing += [f"{rel}:{n}" for n in lines]
+    assert not missing, (f"imports inside functions without a `{LAZY} <why>` comment (move them to the "
+                         "top of the module, or say why they wait): " + ", ".join(missing))
+    assert not stale, f"no unmarked lazy imports left in {stale}: remove them from UNMARKED_LAZY_IMPORTS"
 
 
 def test_graph_reads_known_edges():

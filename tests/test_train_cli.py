@@ -218,12 +218,13 @@ def test_being_windows_hold_the_pooled_latents_of_their_frames(lab):
     enc = get_encoder(c.encoder, c.encoder_preset)
     head = ds.episode(0, [keys.image_key("head")])[keys.image_key("head")]
     want_all = bd.encode_frames(enc, head, c.visual_pool)  # the study's path, frame by frame
+    want_query = bd.encode_frames(enc, head, c.query_grid)  # the expert's current frame, on its own grid
     for i in (0, len(prep.train) // 2, len(prep.train) - 1):
         e, r, k = (int(v) for v in prep.train.index[i])
         idx = np.clip(r + c.decimation * (np.arange(c.window) - (c.context - 1)), 0, len(head) - 1)
         s = prep.train[i]
         torch.testing.assert_close(s[bd.WINDOW_LATENTS], want_all[idx], atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(s[bd.QUERY_LATENT], want_all[min(r + k, len(head) - 1)], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(s[bd.QUERY_LATENT], want_query[min(r + k, len(head) - 1)], atol=1e-5, rtol=1e-5)
     assert {int(e) for e, _, _ in prep.val.index} == {0}  # the held-out dataset is episode 1's, renumbered
     # the standardisation stats come from the training episode's latents
     lat = want_all.reshape(-1, want_all.shape[-1])

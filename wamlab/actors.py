@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.data.recording import _env_state
 from wamlab.errors import ConfigError
 from wamlab.processor import ObservationAdapter
 
@@ -101,10 +102,6 @@ class PolicyActor:
     def act(self, env, obs, info) -> np.ndarray:
         extra = None
         if self.adapter.needs_env_state:
-            from wamlab.data.recording import (
-                _env_state,  # the recorded privileged vector (one home)
-            )
-
             extra = {keys.OBS_ENV_STATE: _env_state(env.world, info["privileged"])}
         batch = self.adapter(obs, extra)
         cuda = self.device.type == "cuda"

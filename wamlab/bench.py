@@ -15,7 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from wamlab.io import save_json
+from wamlab.info import environment_report
 
 SuiteFn = Callable[[bool], dict[str, Any]]
 SUITES: dict[str, SuiteFn] = {}
@@ -31,7 +31,7 @@ _SUITE_MODULES = {
     "mimo": "wamlab.models.mimo.bench",
     "last": "wamlab.models.last.bench",
     "rise": "wamlab.models.rise.bench",
-    "policies": "wamlab.studies.benchmark",
+    "policies": "wamlab.studies.benchmark.report",
 }
 
 
@@ -60,6 +60,7 @@ def timeit(fn: Callable[[], Any], *, repeats: int, warmup: int = 2) -> dict[str,
 @suite("nn")
 def bench_nn(quick: bool) -> dict[str, Any]:
     """Attention (SDPA vs probability-capturing path) and transformer training steps/s."""
+    # lazy: torch is not needed for the parser's suite names (`wamlab --help` imports this module)
     import torch
 
     from wamlab.nn.attention import attention
@@ -105,7 +106,8 @@ def run(name: str, *, out_dir: str | Path = "figures/bench", quick: bool = False
 
     ``progress`` goes to the suites that take it (a ``progress`` parameter); with
     ``progress=False`` a suite that does not take it is named, as its bars stay on."""
-    from wamlab.info import environment_report
+    # lazy: wamlab.io imports torch, which `wamlab --help` does not need
+    from wamlab.io import save_json
 
     names = sorted(_SUITE_MODULES) if name == "all" else [name]
     for n in names:

@@ -40,7 +40,7 @@ def check_device(device, what: str = "--device") -> str | None:
     """
     if device is None or (isinstance(device, str) and device.strip().lower() == "auto"):
         return device
-    import torch
+    import torch  # lazy: only a device name needs torch; the CLI's error path imports this module
 
     try:
         dev = torch.device(device)

@@ -40,6 +40,7 @@ import contextlib
 import hashlib
 import json
 import os
+import random
 import shutil
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -48,15 +49,22 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from wamlab.io import atomic_write
+import numpy as np
+import torch
+
+import wamlab
+from wamlab.codekey import code_digest, module_closure
+from wamlab.errors import CheckpointNotFoundError, ConfigError
+from wamlab.io import atomic_write, load_json
+from wamlab.lock import OutputLock
+from wamlab.policy import policy_class
+from wamlab.sim.assets import cache_dir
 
 MANIFEST = "_artifact.json"
 
 
 def cache_root() -> Path:
     """``$WAMLAB_CACHE`` or ``~/.cache/wamlab``."""
-    from wamlab.sim.assets import cache_dir
-
     return cache_dir()
 
 
@@ -104,8 +112,6 @@ def _canonical(obj: Any, root: str = "") -> Any:
         return _canonical(obj.item(), root)
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
-    from wamlab.errors import ConfigError
-
     raise ConfigError(f"cache config: cannot hash value of type {type(obj).__name__}: {obj!r}")
 
 
@@ -121,9 +127,6 @@ def code_version(code: Iterable[str | ModuleType] = ()) -> str:
     modules ``code`` depend on (:func:`wamlab.codekey.module_closure`: the roots, their parent
     packages and what they import, inside functions too, by the rules of its docstring).
     ``code=()`` hashes the version only."""
-    import wamlab
-    from wamlab.codekey import code_digest
-
     h = hashlib.sha256(f"wamlab {wamlab.__version__}".encode())
     roots = [m if isinstance(m, str) else m.__name__ for m in code]
     if roots:
@@ -133,8 +136,6 @@ def code_version(code: Iterable[str | ModuleType] = ()) -> str:
 
 def code_modules(code: Iterable[str | ModuleType] = ()) -> list[str]:
     """The modules whose source :func:`code_version` hashes for the roots ``code``."""
-    from wamlab.codekey import module_closure
-
     roots = [m if isinstance(m, str) else m.__name__ for m in code]
     return module_closure(roots) if roots else []
 
@@ -142,8 +143,6 @@ def code_modules(code: Iterable[str | ModuleType] = ()) -> list[str]:
 def policy_module(name: str) -> str:
     """The module that defines the policy registered as ``name``: a root for a build that
     reaches its model only by name (through the policy registry or a checkpoint)."""
-    from wamlab.policy import policy_class
-
     return policy_class(name).__module__
 
 
@@ -218,8 +217,6 @@ def _check_kind(kind: str) -> None:
     parts = kind.split("/")
     if not kind or any(p in ("", ".", "..") or not all(c.isalnum() or c in "-_." for c in p)
                        for p in parts):
-        from wamlab.errors import ConfigError
-
         raise ConfigError(f"cache kind must be '/'-separated names of [A-Za-z0-9-_.], got {kind!r}")
 
 
@@ -270,22 +267,12 @@ def _seeded_from(key: str):
     and give the caller its own streams back afterwards. A build is then a function of its
     config and code only -- not of what the process drew before (e.g. which other artifacts a
     pool worker built first) -- and building on a cache miss does not shift the caller."""
-    import random
-
-    import numpy as np
-
     seed = int(key, 16) % (2**32)
     py_state, np_state = random.getstate(), np.random.get_state()  # noqa: NPY002
-    try:
-        import torch
-    except ImportError:  # pragma: no cover - torch is a dependency
-        torch = None
-    ctx = torch.random.fork_rng(devices=[]) if torch is not None else contextlib.nullcontext()
-    with ctx:
+    with torch.random.fork_rng(devices=[]):
         random.seed(seed)
         np.random.seed(seed)  # noqa: NPY002 - the legacy global stream is what code draws from
-        if torch is not None:
-            torch.manual_seed(seed)
+        torch.manual_seed(seed)
         try:
             yield
         finally:
@@ -297,8 +284,6 @@ def _seeded_from(key: str):
 def _locked(path: Path):
     """Hold the build lock ``<key>.lock`` (:class:`wamlab.lock.OutputLock`, waiting for
     another process's build instead of refusing; the file stays, as older versions expect)."""
-    from wamlab.lock import OutputLock
-
     with OutputLock(path.with_suffix(""), what="the cache", wait=True, remove=False, lock_file=path):
         yield
 
@@ -345,12 +330,8 @@ def _build(kind: str, config: Any, build: Callable[[Path], Any], code: list, fin
 
 def manifest(path: str | os.PathLike) -> dict[str, Any]:
     """The manifest of a finished artifact folder (config, code version, build time, result)."""
-    from wamlab.io import load_json
-
     p = Path(path) / MANIFEST
     if not p.is_file():
-        from wamlab.errors import CheckpointNotFoundError
-
         raise CheckpointNotFoundError(f"{path} is not a finished cache artifact (no {MANIFEST})")
     return load_json(p)
 
@@ -363,8 +344,6 @@ def cached_json(kind: str, config: Any, compute: Callable[[], Any], *,
         value = compute()
         with atomic_write(work / "result.json", "w") as f:
             json.dump(value, f)
-
-    from wamlab.io import load_json
 
     path = cached(kind, config, build, code=code, fresh=fresh)
     return load_json(path / "result.json")
@@ -383,6 +362,7 @@ def cached_dataset(cfg: Any, *, workers: int = 1, progress: bool = True,
     built with ``wamlab.data.collect.collect`` into the artifact folder
     (``<artifact>/data``), which resumes an interrupted collection.
     """
+    # lazy: the recorder (simulator, pyarrow) only when a dataset is built
     from wamlab.data.collect import collect
 
     def build(work: Path) -> dict[str, Any]:

@@ -68,6 +68,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file, save
 from torch import Tensor
 
 from wamlab.distributed import Dist, gather
@@ -184,8 +186,6 @@ def _sorted_header(data: bytes) -> bytes:
 
 
 def _write_safetensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict) -> None:
-    from safetensors.torch import save
-
     data = _sorted_header(save(tensors, metadata=metadata))
     with atomic_write(path, "wb") as f:
         f.write(data)
@@ -282,8 +282,6 @@ def _swap_in_directory(new: Path, target: Path) -> None:
 
 
 def _read_safetensors(path: Path, device: str | torch.device) -> tuple[dict, dict[str, str]]:
-    from safetensors import safe_open
-
     if not path.is_file():
         raise CheckpointNotFoundError(f"checkpoint file not found: {path}")
     try:
@@ -479,8 +477,6 @@ def _check_policy_matches(ckpt: Path, saved: Mapping[str, Any], policy: Policy) 
 
 
 def _safetensors_bytes(tensors: Mapping[str, Tensor]) -> bytes:
-    from safetensors.torch import save
-
     return save({k: v.detach().cpu().contiguous() for k, v in tensors.items()})
 
 
@@ -524,8 +520,6 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
     cfg = dataclasses.replace(cfg, **changes) if changes else cfg
     policy = make_policy(rec["name"], cfg)
     if use_ema and (path / EMA_FILE).is_file():
-        from safetensors.torch import load_file
-
         state = load_file(os.fspath(path / EMA_FILE))
     sd = policy.state_dict()
     try:
@@ -625,8 +619,6 @@ def restore_training_checkpoint(ckpt: Path, policy: Policy, optimizer, scheduler
                                f"training state: {type(exc).__name__}: {exc}") from None
     if ema is not None:
         if (ckpt / EMA_FILE).is_file():
-            from safetensors.torch import load_file
-
             try:
                 ema_state = load_file(os.fspath(ckpt / EMA_FILE))
             except Exception as exc:  # safetensors raises its own types

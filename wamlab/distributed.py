@@ -9,6 +9,7 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from torch import Tensor
 
 __all__ = ["Dist", "barrier", "gather", "setup_distributed", "to_device"]
@@ -27,8 +28,6 @@ class Dist:
 
 
 def setup_distributed(device: torch.device) -> tuple[Dist, torch.device]:
-    import torch.distributed as dist
-
     if dist.is_available() and dist.is_initialized():
         info = Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0)), False)
     else:
@@ -52,8 +51,6 @@ def setup_distributed(device: torch.device) -> tuple[Dist, torch.device]:
 def gather(obj: Any, d: Dist) -> list[Any]:
     if d.world == 1:
         return [obj]
-    import torch.distributed as dist
-
     out: list[Any] = [None] * d.world
     dist.all_gather_object(out, obj)
     return out
@@ -61,8 +58,6 @@ def gather(obj: Any, d: Dist) -> list[Any]:
 
 def barrier(d: Dist) -> None:
     if d.world > 1:
-        import torch.distributed as dist
-
         dist.barrier()
 
 

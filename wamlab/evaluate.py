@@ -64,21 +64,30 @@ live view).
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import hashlib
 import logging
+import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from wamlab.actors import EXPERT, ExpertActor, PolicyActor
+from wamlab.bounds import check_device, cpu_cores, path_errors
+from wamlab.checkpoint import best_checkpoint, latest_checkpoint, load_policy
 from wamlab.errors import CheckpointError, CheckpointNotFoundError, ConfigError
+from wamlab.io import load_json
+from wamlab.lock import OutputLock
 from wamlab.metrics import (
     EpisodeRecord,
     EvalResult,
@@ -88,10 +97,14 @@ from wamlab.metrics import (
     wilson_interval,
     within_noise,
 )
+from wamlab.policy import Policy, make_policy, policy_class, policy_names, resolve_device
 from wamlab.processor import IDENTITY, ObservationAdapter, as_normalizer
 from wamlab.rng import mix_seed, seed_all
 from wamlab.seeds import COLLECT_SEED, HELD_OUT_SEED, seed_range
+from wamlab.sim.env import WamEnv
 from wamlab.sim.rollout import SETTLE_STEPS, RolloutHooks, rollout
+from wamlab.sim.tasks import get_task
+from wamlab.sim.world import CONTROL_DT, RANDOMIZATION_AXES
 
 __all__ = [
     "EXPERT",
@@ -121,8 +134,6 @@ def _checkpoint_dir(path: str | os.PathLike) -> Path:
     """``path`` if it is a checkpoint folder; for a run folder its best checkpoint
     (lowest held-out loss, :func:`wamlab.checkpoint.best_checkpoint`) when it has one, else
     its newest step checkpoint."""
-    from wamlab.checkpoint import best_checkpoint, latest_checkpoint
-
     path = Path(path)
     if not path.exists():
         raise CheckpointNotFoundError(f"checkpoint not found: {path}")
@@ -147,10 +158,6 @@ def load_for_eval(path: str | os.PathLike, *, device: str | torch.device | None 
     dict to override). A checkpoint of a policy that is not registered raises ValueError
     naming the checkpoint and the policy.
     """
-    from wamlab.checkpoint import load_policy
-    from wamlab.io import load_json
-    from wamlab.policy import policy_class, policy_names, resolve_device
-
     ckpt = _checkpoint_dir(path)
     try:
         config = load_json(ckpt / "config.json")
@@ -214,6 +221,7 @@ class _LiveHooks:
         self.viewer = None
         self.streams = None  # wamlab.viz.rerun_log.RolloutStreams of the episode being rolled out
         if rerun_save is not None or live == "rerun":
+            # lazy: display code (rerun-sdk), only for a recording or a live view
             from wamlab.viz.rerun_log import open_recording
 
             if rerun_save is not None:
@@ -228,8 +236,7 @@ class _LiveHooks:
         try:
             return fn(*args)
         except Exception as exc:  # noqa: BLE001 - a viewer fault must not stop the rollouts
-            import warnings
-
+            # lazy: display code, only when a live view failed
             from wamlab.viz.rerun_log import ViewerWarning
 
             warnings.warn(f"live view {self.live!r} failed ({type(exc).__name__}: {exc}); "
@@ -240,8 +247,7 @@ class _LiveHooks:
             return None
 
     def _start_rerun(self) -> None:
-        import atexit
-
+        # lazy: display code (rerun-sdk), only for a live view
         from wamlab.viz.rerun_log import open_recording, serve_viewer, stop_viewer
 
         self.viewer, connect, web = serve_viewer()
@@ -251,6 +257,7 @@ class _LiveHooks:
         self.live_rec.flush_timeout_s = 5.0  # per episode: a local viewer takes well under 1 s
 
     def _reset_meshcat(self, env) -> None:
+        # lazy: display code (meshcat), only for a live view
         from wamlab.sim.view import _Markers, subtask_targets
         from wamlab.viz.meshcat_view import MeshcatView
 
@@ -272,6 +279,7 @@ class _LiveHooks:
         if self.live == "meshcat":
             self._live(self._reset_meshcat, env)
         if self.rec is not None or self.live_rec is not None:
+            # lazy: display code (rerun-sdk), only when recording
             from wamlab.viz.rerun_log import RolloutStreams
 
             self.streams = RolloutStreams(env)  # the 3D scene, cameras, state, motion, actions
@@ -321,8 +329,6 @@ class _RunConfig:
 
 
 def _make_env(actor, rc: _RunConfig):
-    from wamlab.sim.env import WamEnv
-
     kw = actor.env_kwargs()
     return WamEnv(rc.task, embodiment=rc.embodiment, action_mode=kw["action_mode"], randomize=rc.randomize,
                   cameras=kw["cameras"], image_size=rc.image_size, depth=kw["depth"], max_steps=rc.max_steps,
@@ -411,8 +417,6 @@ def _actor_from_spec(spec: Mapping[str, Any]):
         policy, _, _ = load_for_eval(spec["path"], device=spec["device"], use_ema=spec["use_ema"],
                                      config_overrides=spec["config_overrides"], normalizer="identity")
     else:
-        from wamlab.policy import make_policy
-
         policy = make_policy(spec["name"], spec["config"])
         policy.load_state_dict(spec["state_dict"])
         policy.eval()
@@ -436,9 +440,6 @@ def _worker_episode(rc: _RunConfig, index: int) -> EpisodeRecord:
 
 
 def _task_axes(task: str, randomize: Sequence[str] | str | None) -> tuple[str, ...]:
-    from wamlab.sim.tasks import get_task
-    from wamlab.sim.world import RANDOMIZATION_AXES
-
     try:
         spec = get_task(task)  # ValueError listing the known tasks
     except (ValueError, TypeError) as exc:
@@ -513,12 +514,7 @@ def evaluate(
         raise ConfigError(f"max_steps must be a positive int or None, got {max_steps!r}")
     axes = _task_axes(task, randomize)
     if device is not None and not isinstance(device, torch.device):
-        from wamlab.bounds import check_device
-
         check_device(device, "device")
-
-    from wamlab.policy import Policy
-    from wamlab.sim.tasks import get_task
 
     checkpoint = None
     restore_training = None
@@ -553,8 +549,6 @@ def evaluate(
                     image_size=int(image_size), seed=int(seed))
     tspec = get_task(task)
     subs = tspec.subtasks
-    from tqdm.auto import tqdm
-
     bar = tqdm(total=episodes, desc=f"eval {actor.name} {task}", unit="ep", disable=not progress,
                dynamic_ncols=True)
     records: list[EpisodeRecord] = []
@@ -568,15 +562,10 @@ def evaluate(
     try:
         if workers == 1:
             if live is not None or rerun_save is not None:
-                from wamlab.sim.world import CONTROL_DT
-
                 hooks = _LiveHooks(live, rerun_save, vis, log_fn, fps=1.0 / CONTROL_DT)
             for i in range(episodes):
                 done(_run_episode(actor, rc, i, hooks))
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-
             with ProcessPoolExecutor(min(workers, episodes), mp_context=mp.get_context("spawn"),
                                      initializer=_worker_init, initargs=(spec,)) as pool:
                 futures = [pool.submit(_worker_episode, rc, i) for i in range(episodes)]
@@ -622,8 +611,6 @@ def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int
     The ``out`` file is locked for the run
     (:class:`wamlab.lock.OutputLock`): a second eval writing it at the same time is refused.
     """
-    from wamlab.bounds import check_device, cpu_cores
-
     check_device(device)
     if isinstance(workers, int) and not isinstance(workers, bool) and workers > cpu_cores():
         print(f"wamlab eval: --workers {workers} lowered to {cpu_cores()} (the CPU cores)", file=sys.stderr)
@@ -634,9 +621,6 @@ def eval_cli(ckpt: str, task: str, *, episodes: int, workers: int = 1, seed: int
     if out is None:
         return _eval_cli(ckpt, task, episodes, workers, seed, live, None, embodiment, randomize, max_steps,
                          image_size, rerun_save, device, progress, normalizer)
-    from wamlab.bounds import path_errors
-    from wamlab.lock import OutputLock
-
     with path_errors("--out"), OutputLock(out, what="wamlab eval", is_file=True):
         return _eval_cli(ckpt, task, episodes, workers, seed, live, out, embodiment, randomize, max_steps,
                          image_size, rerun_save, device, progress, normalizer)
@@ -657,8 +641,6 @@ def _checked_image_size(ckpt: str | os.PathLike, image_size: int | None) -> int 
     """The image size to render for ``ckpt``: its training images' (``extra.json`` "data"
     "image_hw", written by ``wamlab train``) when ``image_size`` is None; a ConfigError when
     ``image_size`` differs from it. Unknown (older checkpoints): ``image_size`` as given."""
-    from wamlab.io import load_json
-
     try:
         extra = load_json(_checkpoint_dir(ckpt) / "extra.json")
     except CheckpointError:

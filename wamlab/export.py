@@ -23,7 +23,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from safetensors.torch import load_file, save
+
+from wamlab.checkpoint import EMA_FILE, load_checkpoint
 from wamlab.errors import CheckpointError, ConfigError
+from wamlab.evaluate import _checkpoint_dir
+from wamlab.io import atomic_write, dumps_json, load_json
+from wamlab.policy import policy_class
 
 __all__ = ["LEROBOT_CONFIG", "LEROBOT_TYPE_PREFIX", "LEROBOT_WEIGHTS", "LeRobotExport", "export_lerobot",
            "read_lerobot_export"]
@@ -45,8 +51,6 @@ class LeRobotExport(NamedTuple):
 
 
 def _policy_record(ckpt: Path) -> tuple[str, dict[str, Any]]:
-    from wamlab.io import load_json
-
     config = load_json(ckpt / "config.json")
     rec = config.get("policy") if isinstance(config, Mapping) else None
     if not isinstance(rec, Mapping) or not isinstance(rec.get("name"), str) or not isinstance(rec.get("config"), Mapping):
@@ -58,10 +62,6 @@ def _policy_record(ckpt: Path) -> tuple[str, dict[str, Any]]:
 def _weights(ckpt: Path, use_ema: bool) -> tuple[dict[str, Any], bool]:
     """The checkpoint's weights (its EMA weights, cast to the model's dtypes, when asked for
     and saved) and whether they are the EMA ones."""
-    from safetensors.torch import load_file
-
-    from wamlab.checkpoint import EMA_FILE, load_checkpoint
-
     weights, _, _ = load_checkpoint(ckpt)
     ema_path = ckpt / EMA_FILE
     if not (use_ema and ema_path.is_file()):
@@ -83,12 +83,6 @@ def export_lerobot(run_or_checkpoint: str | os.PathLike, out: str | os.PathLike,
     only if it is empty or holds an earlier export (those two files); the files are written
     atomically.
     """
-    from safetensors.torch import save
-
-    from wamlab.evaluate import _checkpoint_dir
-    from wamlab.io import atomic_write, dumps_json
-    from wamlab.policy import policy_class
-
     ckpt = _checkpoint_dir(run_or_checkpoint)
     name, config = _policy_record(ckpt)
     try:
@@ -115,10 +109,6 @@ def export_lerobot(run_or_checkpoint: str | os.PathLike, out: str | os.PathLike,
 
 def read_lerobot_export(folder: str | os.PathLike) -> tuple[str, dict[str, Any], dict[str, Any]]:
     """``(policy name, policy config dict, weights)`` of an :func:`export_lerobot` folder."""
-    from safetensors.torch import load_file
-
-    from wamlab.io import load_json
-
     folder = Path(folder)
     config = dict(load_json(folder / LEROBOT_CONFIG))
     kind = config.pop("type", None)

@@ -14,6 +14,9 @@ notebook yet — those are reported as missing, never faked.
 from __future__ import annotations
 
 import contextlib
+import csv
+import hashlib
+import json
 import os
 import re
 import sys
@@ -23,8 +26,10 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from wamlab.cache import EVENTS_ENV, collected_stats
 from wamlab.errors import ConfigError
-from wamlab.io import save_json
+from wamlab.io import atomic_write, load_json, save_json
+from wamlab.lock import OutputLock
 from wamlab.studies.findings import FINDING_MD
 
 # Study notebooks the project is committed to (stem prefix -> what it reproduces).
@@ -205,6 +210,7 @@ def notebook_kernel(path: str | os.PathLike) -> tuple[str, str | None]:
     which jupyter_client starts with the interpreter running this function (the venv's under
     ``make figures``), and a ``note`` that says so and how to install the named one.
     """
+    # lazy: nbformat and jupyter_client only when notebooks run (not for compare-figures)
     import nbformat
     from jupyter_client.kernelspec import NATIVE_KERNEL_NAME, KernelSpecManager
 
@@ -223,7 +229,7 @@ def execute_notebook(
 ) -> NotebookResult:
     """Execute one notebook with papermill into ``figures/<stem>/<stem>.ipynb`` (``progress``:
     papermill's per-cell bar), on :func:`notebook_kernel`'s kernel."""
-    import papermill
+    import papermill  # lazy: papermill only when notebooks run
 
     kernel, _ = notebook_kernel(path)
     out_dir = (figures_dir / path.stem).resolve()
@@ -271,7 +277,7 @@ def _stabilise(nb_path: Path, source_dir: Path | None = None) -> None:
     parameters cell a random id, and reprs print object addresses (`<IFrame at 0x7f...>`).
     With ``source_dir`` (the folder of the notebook that ran) its markdown's relative links are
     rebased to the copy's folder, so they still lead where they did (:func:`rebase_links`)."""
-    import nbformat
+    import nbformat  # lazy: nbformat only when notebooks are read
 
     nb = nbformat.read(str(nb_path), as_version=4)
     for cell in nb.cells:
@@ -290,8 +296,6 @@ def _stabilise(nb_path: Path, source_dir: Path | None = None) -> None:
 def _cache_events():
     """Point ``$WAMLAB_CACHE_EVENTS`` at a fresh file while a notebook runs (its kernel and the
     kernel's worker processes inherit it); yields a dict filled with the totals afterwards."""
-    from wamlab.cache import EVENTS_ENV, collected_stats
-
     totals: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="wamlab-cache-events-") as tmp:
         events = Path(tmp) / "events.jsonl"
@@ -392,8 +396,6 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
         fig_dir = fig_dir / "_quick"
     notebooks = discover(nb_dir, only)
     missing = missing_studies(discover(nb_dir))
-    from wamlab.lock import OutputLock
-
     with OutputLock(fig_dir, what="wamlab figures"):
         return _run_locked(notebooks, missing, quick=quick, only=only, jobs=jobs, seed=seed, nb_dir=nb_dir,
                            fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh, progress=progress)
@@ -443,8 +445,6 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     summary["wall_s"] = time.perf_counter() - t_run
     index_path = fig_dir / "index.json"
     if only is not None and index_path.is_file():  # a partial run updates its notebooks' rows
-        from wamlab.io import load_json
-
         prev = load_json(index_path)
         ran = {r.name for r in results}
         kept = [r for r in prev.get("notebooks", []) if r.get("name") not in ran]
@@ -475,7 +475,7 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
 
 
 def _markdown_cells(nb_path: Path) -> list[str]:
-    import nbformat
+    import nbformat  # lazy: nbformat only when notebooks are read
 
     nb = nbformat.read(str(nb_path), as_version=4)
     return [c.source for c in nb.cells if c.cell_type == "markdown" and c.source.strip()]
@@ -491,8 +491,6 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
     """Write ``<fig_dir>/README.md``: per executed notebook its figures (with captions from
     :data:`GALLERY_CAPTIONS`, else ``figures.json``), its closing finding cell (which states the paper's number beside
     ours), its wall time and the command that regenerates it. Built only from files on disk."""
-    from wamlab.io import load_json
-
     fig_dir = Path(fig_dir)
     index = load_json(fig_dir / "index.json") if (fig_dir / "index.json").is_file() else {}
     walls = {r["name"]: r.get("wall_s") for r in index.get("notebooks", [])}
@@ -541,8 +539,6 @@ def write_gallery(fig_dir: str | os.PathLike) -> Path:
     if missing:
         lines += ["## Not produced yet", ""] + [f"- `{k}`: {EXPECTED_STUDIES[k]}" for k in missing] + [""]
     path = fig_dir / "README.md"
-    from wamlab.io import atomic_write
-
     with atomic_write(path, "w") as f:
         f.write("\n".join(lines))
     return path
@@ -558,9 +554,6 @@ exponents, efficiency tables) or cache reports; :func:`compare_numbers` ignores 
 
 
 def _numbers(folder: Path) -> dict[str, object]:
-    import csv
-    import json
-
     out: dict[str, object] = {}
 
     def walk(prefix: str, v: object) -> None:
@@ -619,8 +612,6 @@ recording id and wall-clock timestamps)."""
 
 def _timing_figures(folder: Path) -> set[str]:
     """Files of the figures a notebook saved with ``save_figure(..., timing=True)``."""
-    import json
-
     index = folder / "figures.json"
     if not index.is_file():
         return set()
@@ -632,8 +623,6 @@ def compare_files(a: str | os.PathLike, b: str | os.PathLike) -> list[str]:
     """Figure files (PNG, HTML, Markdown) whose bytes differ between two figure folders, or
     that only one has. Timing plots — saved with ``timing=True`` or named as such
     (:data:`TIMING_KEY`) — and :data:`UNCOMPARED_SUFFIXES` are left out."""
-    import hashlib
-
     def digests(root: Path) -> dict[str, str]:
         out = {}
         timing: dict[Path, set[str]] = {}

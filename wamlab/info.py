@@ -5,12 +5,13 @@ from __future__ import annotations
 import os
 import platform
 
+import wamlab
+
 
 def environment_report() -> dict[str, str]:
+    # lazy: torch is not needed for `wamlab --help`, which imports this module through wamlab.bench
     import numpy
     import torch
-
-    import wamlab
 
     report = {
         "wamlab": wamlab.__version__,
@@ -24,7 +25,7 @@ def environment_report() -> dict[str, str]:
         "MUJOCO_GL": os.environ.get("MUJOCO_GL", ""),
     }
     try:
-        import mujoco
+        import mujoco  # lazy: not needed for `wamlab --help` either; a failed import is reported
 
         report["mujoco"] = mujoco.__version__
     except ImportError as exc:  # pragma: no cover - mujoco is a hard dependency

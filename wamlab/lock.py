@@ -37,7 +37,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from wamlab.errors import OutputBusyError
+from wamlab.bounds import describe_os_error
+from wamlab.errors import ConfigError, OutputBusyError
 
 __all__ = ["LOCK_NAME", "OutputBusyError", "OutputLock", "holder", "lock_path_for"]
 
@@ -138,16 +139,12 @@ class OutputLock:
     # ------------------------------------------------------------------ acquire / release
 
     def acquire(self) -> OutputLock:
-        from wamlab.errors import ConfigError
-
         created = not self.path.parent.exists()
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except FileExistsError:
             raise ConfigError(f"{self.path.parent}: exists and is not a folder") from None
         except OSError as exc:
-            from wamlab.bounds import describe_os_error
-
             raise ConfigError(f"cannot create the output folder: {describe_os_error(exc)}") from None
         key = os.path.realpath(self.path)
         with _HELD_GUARD:

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from wamlab.errors import ConfigError
+from wamlab.io import load_json, save_json
 
 __all__ = ["EpisodeRecord", "EvalResult", "format_table", "subtask_success", "task_progress",
            "wilson_interval", "within_noise"]
@@ -263,8 +264,6 @@ class EvalResult:
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write :meth:`to_dict` as JSON, atomically (:func:`wamlab.io.save_json`)."""
-        from wamlab.io import save_json
-
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         save_json(path, self.to_dict())
@@ -272,8 +271,6 @@ class EvalResult:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> EvalResult:
-        from wamlab.io import load_json
-
         return cls.from_dict(load_json(path))
 
 

@@ -75,8 +75,16 @@ import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.data import Dataset
+from tqdm.auto import tqdm
 
 from wamlab import keys
+from wamlab.cache import cached
+from wamlab.data.errors import DatasetError, FeatureError
+from wamlab.data.normalize import Normalizer
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset, collate
+from wamlab.encoders import registry
+from wamlab.encoders.frames import to_float_images
 from wamlab.errors import ConfigError
 
 __all__ = [
@@ -162,8 +170,6 @@ class PrepareRequest:
 
 
 def _default_collate() -> Callable:
-    from wamlab.data.windows import collate
-
     return collate
 
 
@@ -219,8 +225,6 @@ def data_fields(request: PrepareRequest, infer: Sequence[str] = DATA_FIELDS) -> 
     those the user set: ``action_dim`` and ``state_dim`` are the sizes of ``action`` and
     ``observation.state`` (0 without one), ``cameras`` the config's cameras that the data
     has, else all its RGB cameras."""
-    from wamlab.data.errors import FeatureError
-
     unknown = sorted(set(infer) - set(DATA_FIELDS))
     if unknown:
         raise ConfigError(f"data_fields: cannot infer {unknown} (can: {list(DATA_FIELDS)})")
@@ -260,8 +264,6 @@ def quantile_normalizer(dataset: Any, names: Sequence[str]) -> Any:
     """A :class:`~wamlab.data.Normalizer` mapping each of ``names`` (e.g. state and action)
     to [-1, 1] by the dataset's q01 / q99 stats; keys without those stats are left as they
     are (a warning for ``action``); None when no key has them."""
-    from wamlab.data.normalize import Normalizer
-
     stats = dataset.stats
     modes = {k: "quantile" for k in names if {"q01", "q99"} <= set(stats.get(k, {}))}
     if keys.ACTION in names and keys.ACTION not in modes:
@@ -279,8 +281,6 @@ def default_prepare(request: PrepareRequest) -> PreparedData:
     evaluation's ``ObservationAdapter.for_policy`` gives it too); state and action
     normalised by the dataset's quantiles (:func:`quantile_normalizer`).
     """
-    from wamlab.data.windows import WindowDataset
-
     config = build_config(request, data_fields(request))
     policy = request.build_policy(config)
     obs_keys = [k for k in policy.input_keys() if k != keys.TASK]
@@ -317,8 +317,6 @@ def dataset_fingerprint(root: str | os.PathLike) -> str:
     root = Path(root).resolve()
     files = _dataset_files(root)
     if not files:
-        from wamlab.data.errors import DatasetError
-
         raise DatasetError("not a dataset: no files under meta/, data/ or videos/", file=root)
     stamp = (str(root), tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files))
     if stamp not in _FINGERPRINTS:
@@ -365,8 +363,6 @@ def encoder_output(encoder: str, output: str | None, module: torch.nn.Module, im
     if encoder == "reconstruction":
         return module.encode(images)
     if output == "patches":
-        from wamlab.encoders.frames import to_float_images
-
         x, _ = to_float_images(images, module.image_size)
         return module.encode_tokens(x)[1]
     return module(images)
@@ -387,13 +383,6 @@ def frame_features(root: str | os.PathLike, encoder: str, camera: str, *, preset
     key records the effective one). The build encodes episode by episode (a tqdm bar; an
     interrupted build resumes after its last finished episode).
     """
-    from tqdm.auto import tqdm
-
-    from wamlab.cache import cached
-    from wamlab.data.errors import FeatureError
-    from wamlab.data.reader import WamDataset
-    from wamlab.encoders import registry
-
     output = _check_output(encoder, output)
     ds = WamDataset(root)
     img = keys.image_key(camera)

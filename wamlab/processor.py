@@ -41,6 +41,8 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.data.features import depth_to_mm
+from wamlab.data.normalize import Normalizer
 from wamlab.errors import CheckpointError, ConfigError, MissingKeyError, PolicyInputError
 
 __all__ = ["IDENTITY", "ObservationAdapter", "as_normalizer", "context_tensor"]
@@ -72,8 +74,6 @@ def as_normalizer(normalizer: Any) -> Any:
     if normalizer is None or (isinstance(normalizer, str) and normalizer.lower() in IDENTITY):
         return None
     if isinstance(normalizer, Mapping):
-        from wamlab.data.normalize import Normalizer
-
         try:
             return Normalizer.from_state_dict(normalizer)
         except (KeyError, TypeError, ValueError) as exc:
@@ -185,8 +185,6 @@ class ObservationAdapter:
 
     def frame(self, obs: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> dict[str, np.ndarray]:
         """One env observation in the dataset's per-frame layout (uint8 HWC RGB, uint16 mm depth, ...)."""
-        from wamlab.data.features import depth_to_mm
-
         out: dict[str, np.ndarray] = {}
         for k in self.keys:
             kind, cam = self._source(k)

@@ -16,7 +16,7 @@ __all__ = ["nearest_names", "summarise_choices"]
 def nearest_names(word: str, choices: Sequence[str], n: int = 3) -> list[str]:
     """Up to ``n`` of ``choices`` closest to ``word`` (:func:`difflib.get_close_matches`,
     case-insensitive; an empty list when none is reasonably close)."""
-    import difflib
+    import difflib  # lazy: only a misspelt name needs it; keeps `import wamlab.cli` light
 
     by_lower: dict[str, str] = {}
     for choice in choices:

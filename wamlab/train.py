@@ -99,8 +99,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm.auto import tqdm
 
+from wamlab import keys
+from wamlab.bounds import check_device
 from wamlab.checkpoint import (
     CHECKPOINTS,
     best_checkpoint,
@@ -115,7 +120,8 @@ from wamlab.checkpoint import (
 )
 from wamlab.distributed import Dist, barrier, gather, setup_distributed, to_device
 from wamlab.errors import CheckpointError, ConfigError, TrainingError
-from wamlab.io import atomic_write
+from wamlab.io import atomic_write, save_json
+from wamlab.lock import OutputLock
 from wamlab.optim import EMA, lr_factor, param_groups
 from wamlab.policy import Policy, resolve_device
 from wamlab.rng import mix_seed, seed_all
@@ -276,8 +282,6 @@ class TrainConfig:
         if self.tensorboard and self.out_dir is None:
             raise bad("tensorboard", "needs an out_dir to write to (out_dir is None)")
         if self.device is not None:
-            from wamlab.bounds import check_device
-
             check_device(self.device, "TrainConfig.device")
 
     def to_dict(self) -> dict[str, Any]:
@@ -438,6 +442,7 @@ def tensorboard_writer_class() -> type:
     """``torch.utils.tensorboard.SummaryWriter``; a one-line ConfigError saying how to install
     ``tensorboard`` when it is not importable."""
     try:
+        # lazy: tensorboard is optional (--tensorboard)
         from torch.utils.tensorboard import SummaryWriter
     except ImportError as exc:
         raise ConfigError(f"TrainConfig.tensorboard (--tensorboard) needs the tensorboard package, which is "
@@ -537,8 +542,6 @@ def train(
                           collate_fn or _collate, val_dataset, data_record)
     finally:
         if d.created:
-            import torch.distributed as dist
-
             dist.destroy_process_group()
 
 
@@ -554,8 +557,6 @@ def _batch_source(dataset: Any, batch: Any) -> str:
             break
         obj = getattr(obj, "dataset", None) or getattr(obj, "base", None)
     text = f"dataset {root}" if root is not None else f"dataset {type(dataset).__name__}"
-    from wamlab import keys
-
     ep = batch.get(keys.EPISODE_INDEX) if isinstance(batch, Mapping) else None
     if isinstance(ep, torch.Tensor) and ep.numel():
         eps = sorted({int(e) for e in ep.reshape(-1).tolist()})
@@ -568,8 +569,6 @@ def run_folder_lock(out_dir: str | os.PathLike | None, *, main: bool = True):
     the main rank: only rank 0 writes)."""
     if not out_dir or not main:
         return contextlib.nullcontext()
-    from wamlab.lock import OutputLock
-
     return OutputLock(out_dir, what="wamlab train")
 
 
@@ -632,8 +631,6 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
 
     model: nn.Module = policy
     if d.world > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
         model = DDP(policy, device_ids=[device.index] if device.type == "cuda" else None,
                     find_unused_parameters=config.ddp_find_unused_parameters)
 
@@ -649,8 +646,6 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
     logger = _MetricsLog(out, start if ckpt is not None else None) if (out is not None and d.main) else None
     board = (_TensorBoardLog(out, start if ckpt is not None else None)
              if (config.tensorboard and out is not None and d.main) else None)
-    from tqdm.auto import tqdm
-
     bar = tqdm(total=config.steps, initial=start, desc=f"train {policy.name}", dynamic_ncols=True,
                disable=not (config.progress and d.main))
     history: list[dict[str, float]] = []
@@ -790,7 +785,5 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
         curve=[dict(e) for e in plateau.curve], val_s=t_val, save_s=t_save, loop_cpu_s=loop_cpu_s,
     )
     if out is not None and d.main:
-        from wamlab.io import save_json
-
         save_json(out / SUMMARY, result.summary_dict())
     return result

@@ -47,9 +47,18 @@ from collections.abc import Mapping
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 
 from wamlab import keys
 from wamlab.bench import suite, timeit
+from wamlab.encoders.registry import build_encoder
+from wamlab.models.being import data as bd
+from wamlab.models.flomo.config import MASK_FLOW, obs_latent_key
+from wamlab.models.flomo.model import FUTURE_KEYS
+from wamlab.models.last.model import FUTURE_LATENT
+from wamlab.policy import make_policy, policy_class, resolve_device
+from wamlab.prepare import feature_key
+from wamlab.train import TrainConfig, train
 
 __all__ = ["POLICIES", "TARGET_OVERHEAD_X", "Field", "SyntheticDataset", "bench_policy", "bench_train",
            "sample_spec"]
@@ -83,19 +92,14 @@ def sample_spec(policy: Any) -> dict[str, Field]:
     task = Field(kind="text", text="pick up the apple and put it in the bowl")
     action = {keys.ACTION: Field((h, a)), keys.pad_key(keys.ACTION): Field((h,), "false")}
     if name == "being":
-        from wamlab.models.being import data as bd
-
         t, p, d = c.window, c.tokens_per_frame, c.latent_dim
         return {bd.WINDOW_LATENTS: Field((t, p, d)), bd.WINDOW_MOTION: Field((t, 22)),
-                bd.WINDOW_PAD: Field((t,), "false"), bd.QUERY_LATENT: Field((p, d)),
+                bd.WINDOW_PAD: Field((t,), "false"), bd.QUERY_LATENT: Field((c.query_tokens, d)),
                 bd.QUERY_OFFSET: Field((), "index", high=c.refresh_every), bd.PROGRESS: Field((), "uniform"),
                 bd.FEEDBACK: Field((bd.FEEDBACK_DIM,)), keys.OBS_STATE: Field((c.state_dim,)), **action,
                 keys.MASK_VIDEO: Field((), "true"), keys.MASK_MOTION: Field((), "true"),
                 keys.MASK_ACTION: Field((), "true"), keys.TASK: task}
     if name == "flomo":
-        from wamlab.models.flomo.config import MASK_FLOW, obs_latent_key
-        from wamlab.models.flomo.model import FUTURE_KEYS
-
         grid = (c.latent_channels, c.latent_size, c.latent_size)
         out = {obs_latent_key(cam): Field(grid) for cam in c.cameras}
         out.update({FUTURE_KEYS[g]: Field((len(c.flow_frames), *grid)) for g in (*c.targets, *c.conditions)})
@@ -123,14 +127,10 @@ def sample_spec(policy: Any) -> dict[str, Field]:
             raise ValueError(f"bench train: no synthetic values for {name}'s target key {k!r}")
     out.update(action)
     if name == "last" and c.has_latent:
-        from wamlab.models.last.model import FUTURE_LATENT
-
         n_lat = len(c.latent_arms) * c.num_future_frames * c.latent_tokens
         out[FUTURE_LATENT] = Field((n_lat, c.latent_token_dim))
         out[keys.pad_key(FUTURE_LATENT)] = Field((c.num_future_frames,), "false")
     if name == "rise" and getattr(c, "vision", None) == "semantic":
-        from wamlab.prepare import feature_key
-
         enc = policy.backbone.frozen_encoder
         tokens = (1 + int(enc.grid_size) ** 2, int(enc.embed_dim))
         out.update({feature_key("semantic", cam): Field(tokens) for cam in c.cameras})
@@ -195,8 +195,6 @@ def _train_loop(policy, dataset, steps: int, batch_size: int, lr: float, device,
                 ) -> tuple[float, float, float]:
     """``(wall seconds, process CPU seconds)`` of one train() run's step loop without its
     checkpoint writes, and the wall seconds of the whole call."""
-    from wamlab.train import TrainConfig, train
-
     with tempfile.TemporaryDirectory() as tmp:
         tc = TrainConfig(steps=steps, batch_size=batch_size, lr=lr, warmup_steps=min(5, steps), log_every=10,
                          out_dir=tmp, progress=False, seed=seed, device=str(device), amp=False, eval_every=0)
@@ -209,13 +207,9 @@ def _train_loop(policy, dataset, steps: int, batch_size: int, lr: float, device,
 def _build(name: str, device) -> tuple[Any, float]:
     """The policy in its cpu preset and the seconds it took (a missing frozen encoder that
     the constructor loads is trained and cached first)."""
-    from wamlab.policy import make_policy, policy_class
-
     t0 = time.perf_counter()
     cfg = policy_class(name).config_class.from_preset("cpu", device=str(device))
     if name == "rise" and getattr(cfg, "vision", None) == "semantic" and cfg.cameras:
-        from wamlab.encoders.registry import build_encoder
-
         build_encoder("semantic", cfg.encoder_preset)  # the constructor only loads it
     torch.manual_seed(0)
     policy = make_policy(name, cfg)
@@ -289,10 +283,6 @@ def _latency(policy, dataset: SyntheticDataset, repeats: int, device) -> dict[st
 @suite("train")
 def bench_train(quick: bool, progress: bool = True) -> dict[str, Any]:
     """train() vs a bare PyTorch loop per policy (steps/s, overhead ratio) and BC inference latency."""
-    from tqdm.auto import tqdm
-
-    from wamlab.policy import resolve_device
-
     device = resolve_device("auto")
     sz = {**SIZES, **(QUICK if quick else {})}
     names = tuple(sz["policies"])

@@ -6,8 +6,8 @@ It lives outside :mod:`wamlab.cli` so that a cached training depends on the code
 trains (this module, :mod:`wamlab.prepare`, :mod:`wamlab.train`, the policy, the data) and
 not on the command's other subcommands (:mod:`wamlab.codekey`: importing ``wamlab.cli.X``
 runs ``wamlab/cli/__init__.py``, which imports every handler). The imports of wamlab's
-training stack are inside the functions, so that ``wamlab --help`` (which imports this
-module through :mod:`wamlab.cli.train`) starts without it.
+training stack are inside the functions (marked ``# lazy:``), so that ``wamlab --help``
+(which imports this module through :mod:`wamlab.cli.train`) starts without it.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ __all__ = ["parse_overrides", "train_cli"]
 
 
 def _parse_value(text: str) -> Any:
-    import json
+    import json  # lazy: keeps `import wamlab.cli` light (this module is part of it)
 
     if text.lower() in ("none", "null"):
         return None
@@ -90,7 +90,7 @@ class _DatasetNotFound(DatasetError, FileNotFoundError):
 
 def _data_module() -> Any:
     try:
-        # lazy on purpose: keeps `wamlab --help` fast
+        # lazy: `wamlab --help` needs no dataset code, and a missing one is reported as such
         from wamlab.data import normalize, reader, windows
 
         windows.WindowDataset  # noqa: B018 - fail here if it is not there yet
@@ -130,10 +130,12 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
     prepare hook's builds and the training loop); ``tensorboard=True`` (``--tensorboard``)
     also writes the curves to ``<out>/tensorboard/`` (``TrainConfig.tensorboard``).
     """
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: keeps `import wamlab.cli` light
     import dataclasses
 
     from wamlab.bounds import check_device, check_out_outside, path_errors
+
+    # lazy: the training stack (torch) is not needed for `wamlab --help`
     from wamlab.policy import policy_class
     from wamlab.train import TrainConfig, run_folder_lock, tensorboard_writer_class
 
@@ -153,8 +155,7 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
         if "device" in over:
             check_device(over["device"], "--set device")
     reader, _windows, _normalize = _data_module()
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab import prepare
+    from wamlab import prepare  # lazy: the training stack is not needed for `wamlab --help`
 
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"{model}-{preset}"
     check_out_outside(out, {"--data": data})
@@ -182,7 +183,7 @@ def _main_rank() -> bool:
 
 def _train_cli_locked(model: str, data: Path, preset: str, cls: Any, pol_over: dict[str, Any],
                       config: TrainConfig, out: Path, reader: Any, prepare: Any) -> TrainResult:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: the training stack (numpy, torch) is not needed for `wamlab --help`
     import numpy as np
 
     from wamlab import train as training

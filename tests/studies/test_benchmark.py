@@ -270,10 +270,11 @@ def test_bench_suite_is_registered():
     import importlib
 
     from wamlab import bench
+    from wamlab.studies.benchmark import report
 
-    assert bench._SUITE_MODULES["policies"] == "wamlab.studies.benchmark"
+    assert bench._SUITE_MODULES["policies"] == "wamlab.studies.benchmark.report"
     importlib.import_module(bench._SUITE_MODULES["policies"])
-    assert bench.SUITES["policies"] is B.bench_policies
+    assert bench.SUITES["policies"] is report.bench_policies is B.bench_policies
 
 
 # ----------------------------------------------------------------------------- a real run

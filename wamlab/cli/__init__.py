@@ -66,7 +66,7 @@ from wamlab.cli.train import (
     parse_overrides,
     train_cli,
 )
-from wamlab.errors import ConfigError, DatasetError  # noqa: F401
+from wamlab.errors import ConfigError, DatasetError, WamlabError  # noqa: F401
 from wamlab.seeds import COLLECT_SEED, HELD_OUT_SEED
 
 __all__ = [
@@ -100,6 +100,7 @@ def _raise_terminated(signum: int, frame) -> None:
 
 def _install_signal_handlers() -> dict[int, object]:
     """SIGTERM and SIGHUP handled like SIGINT (main thread only); returns the old handlers."""
+    # lazy: only main() needs them; keeps `import wamlab.cli` light
     import signal
     import threading
 
@@ -115,7 +116,7 @@ def _install_signal_handlers() -> dict[int, object]:
 
 
 def _restore_signal_handlers(old: dict[int, object]) -> None:
-    import signal
+    import signal  # lazy: only main() needs it; keeps `import wamlab.cli` light
 
     for sig, handler in old.items():
         with contextlib.suppress(ValueError, OSError, TypeError):
@@ -222,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--numbers-only", action="store_true", help="compare only the JSON/CSV numbers")
     p.set_defaults(func=_cmd_compare_figures)
 
-    # lazy on purpose: only the parser needs the suite names
+    # lazy: only the parser needs the suite names; keeps `import wamlab.cli` light (inspect)
     from wamlab import bench
 
     p = sub.add_parser("bench", help="benchmarks: print and save JSON")
@@ -374,11 +375,9 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _report_error(command: str | None, exc: BaseException) -> None:
-    from wamlab.errors import WamlabError
-
     where = f"wamlab {command}" if command else "wamlab"
     if isinstance(exc, OSError) and not isinstance(exc, WamlabError):
-        # lazy on purpose: keeps `wamlab --help` fast
+        # lazy: only an error needs it; keeps `import wamlab.cli` light
         from wamlab.bounds import describe_os_error
 
         print(f"{where}: error: {describe_os_error(exc)}", file=sys.stderr)
@@ -409,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except Terminated as exc:
-        import signal
+        import signal  # lazy: keeps `import wamlab.cli` light
 
         print(f"wamlab: stopped by {signal.Signals(exc.signum).name}", file=sys.stderr)
         return 128 + exc.signum

@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
-from wamlab.errors import ConfigError
+from wamlab.errors import ConfigError, WamlabError
 from wamlab.suggest import nearest_names, summarise_choices
 
 __all__ = ["check_policy_name", "check_task_name", "nearest_names", "summarise_choices"]
@@ -16,8 +18,7 @@ __all__ = ["check_policy_name", "check_task_name", "nearest_names", "summarise_c
 
 def check_task_name(name: str) -> None:
     """A ConfigError with the nearest task names when ``name`` is not a registered task."""
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab.sim.tasks import TASKS, task_names
+    from wamlab.sim.tasks import TASKS, task_names  # lazy: mujoco is not needed for `wamlab --help`
 
     if name not in TASKS:
         raise ConfigError(f"unknown task {name!r}; "
@@ -26,7 +27,7 @@ def check_task_name(name: str) -> None:
 
 def check_policy_name(name: str) -> None:
     """A ConfigError with the nearest policy names when ``name`` is not a known policy."""
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: torch is not needed for `wamlab --help`
     from wamlab.policy import policy_class, policy_names
 
     try:
@@ -41,8 +42,6 @@ def check_policy_name(name: str) -> None:
 def _as_wamlab_error(fn: Callable[..., int], *a, **kw) -> int:
     """Run ``fn``; its builtin ValueError / FileNotFoundError (bad arguments, in modules that
     predate ``wamlab.errors``) become a :class:`~wamlab.errors.ConfigError`."""
-    from wamlab.errors import ConfigError, WamlabError
-
     try:
         return fn(*a, **kw)
     except WamlabError:
@@ -65,10 +64,7 @@ def _output_lock(out, what: str):
     """The output's :class:`~wamlab.lock.OutputLock`, taken before the heavy imports so that a
     second run on the same folder is refused at once (the library takes it again, re-entrant);
     nothing when ``out`` is a file (the command reports that itself)."""
-    # lazy on purpose: keeps `wamlab --help` fast
-    import os
-    from pathlib import Path
-
+    # lazy: keeps `import wamlab.cli` light (json, shlex, fcntl, threading)
     from wamlab.lock import OutputLock
 
     if out is None or (Path(out).exists() and not Path(out).is_dir()) or os.environ.get("RANK", "0") != "0":

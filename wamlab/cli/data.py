@@ -4,8 +4,10 @@ looking at tasks and recorded episodes."""
 from __future__ import annotations
 
 import argparse
+import time
 
 from wamlab.cli.common import _as_wamlab_error, _at_least, _output_lock, _randomize, check_task_name
+from wamlab.errors import ViewerError
 
 
 def _cmd_collect(args: argparse.Namespace) -> int:
@@ -15,7 +17,7 @@ def _cmd_collect(args: argparse.Namespace) -> int:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: the recorder (simulator, torch, pyarrow) is not needed for `wamlab --help`
     from wamlab.data.collect import CollectConfig, collect, dataset_size
 
     axes = None
@@ -38,8 +40,7 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab.sim import view
+    from wamlab.sim import view  # lazy: mujoco and meshcat are not needed for `wamlab --help`
 
     check_task_name(args.task)
     _at_least(args, 1, "max_steps", "episodes")
@@ -57,8 +58,6 @@ def _cmd_view(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
     )
     if args.record is None and not args.exit:
-        import time
-
         print("meshcat: the server stays up until Ctrl-C (--exit to quit after the episodes)", flush=True)
         while True:
             time.sleep(3600)
@@ -67,15 +66,13 @@ def _cmd_view(args: argparse.Namespace) -> int:
 
 
 def _cmd_view_episode(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: the dataset reader and rerun-sdk are not needed for `wamlab --help`
     from wamlab.viz.episode import view_episode
     from wamlab.viz.rerun_log import close_live
 
     out = view_episode(args.dir, args.episode, save=args.save, serve=args.serve)
     if out["viewer"] is None:
         return 0
-    import time
-
     proc = out["viewer"][0]
     print("rerun: the viewer stays up until Ctrl-C", flush=True)
     try:
@@ -83,6 +80,4 @@ def _cmd_view_episode(args: argparse.Namespace) -> int:
             time.sleep(1.0)
     finally:  # Ctrl-C / SIGTERM: the recording is flushed and closed while the viewer still answers
         close_live(out.get("recording"), proc)
-    from wamlab.errors import ViewerError
-
     raise ViewerError(f"the rerun viewer exited by itself (code {proc.returncode})")

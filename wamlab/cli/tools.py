@@ -4,8 +4,11 @@ and ``bench``: the handlers of the inspection and tooling subcommands."""
 from __future__ import annotations
 
 import argparse
+import re
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from wamlab.cli.common import _as_wamlab_error, check_policy_name, summarise_choices
 from wamlab.errors import ConfigError
@@ -13,8 +16,6 @@ from wamlab.errors import ConfigError
 
 def _doc_summary(module_doc: str | None, name: str, limit: int = 96) -> str:
     """The first sentence of a model module's docstring, without its registration note."""
-    import re
-
     paragraph = (module_doc or "").strip().split("\n\n")[0]
     text = " ".join(paragraph.split())
     text = re.sub(r',?\s*\(?registered(?: as)?\s*(?:``)?"?' + re.escape(name) + r'"?(?:``)?\)?', "", text)
@@ -23,7 +24,7 @@ def _doc_summary(module_doc: str | None, name: str, limit: int = 96) -> str:
 
 
 def _list_tasks() -> None:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: mujoco is not needed for `wamlab --help`
     from wamlab.sim.tasks import get_task, task_names
 
     names = task_names()
@@ -38,7 +39,7 @@ def _list_tasks() -> None:
 
 
 def _list_policies() -> None:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: torch is not needed for `wamlab --help`
     from wamlab.policy import policy_class, policy_names
 
     names = policy_names()
@@ -52,9 +53,9 @@ def _list_policies() -> None:
 
 
 def _list_presets(policies: Sequence[str]) -> None:
-    # lazy on purpose: keeps `wamlab --help` fast
-    import dataclasses
+    import dataclasses  # lazy: keeps `import wamlab.cli` light
 
+    # lazy: torch is not needed for `wamlab --help`
     from wamlab.policy import policy_class, policy_names
 
     for name in policies:
@@ -88,10 +89,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _cmd_encoders_build(args: argparse.Namespace) -> int:
-    import time
-
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab.encoders import registry
+    from wamlab.encoders import registry  # lazy: torch is not needed for `wamlab --help`
 
     names = list(registry.ENCODERS)
     todo = names if args.name == "all" else [args.name]
@@ -102,8 +100,7 @@ def _cmd_encoders_build(args: argparse.Namespace) -> int:
     if args.preset not in presets:
         raise ConfigError(f"--preset {args.preset!r}: not an encoder preset; "
                           + summarise_choices(args.preset, presets, "presets"))
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab.cache import is_stale
+    from wamlab.cache import is_stale  # lazy: torch is not needed for `wamlab --help`
 
     for name in todo:
         preset = _as_wamlab_error(registry.effective_preset, args.preset)
@@ -121,7 +118,7 @@ def _cmd_encoders_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: torch and safetensors are not needed for `wamlab --help`
     from wamlab.export import LEROBOT_CONFIG, LEROBOT_WEIGHTS, export_lerobot
 
     res = export_lerobot(args.run, args.out, use_ema=not args.no_ema)
@@ -132,8 +129,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab import info
+    from wamlab import info  # lazy: keeps `import wamlab.cli` light (platform; torch in the report)
 
     for key, value in info.environment_report().items():
         print(f"{key:>16}: {value}")
@@ -142,8 +138,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_figures(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab import figures
+    from wamlab import figures  # lazy: torch (wamlab.io) is not needed for `wamlab --help`
 
     return _as_wamlab_error(
         figures.run,
@@ -160,10 +155,8 @@ def _cmd_figures(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare_figures(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from pathlib import Path
+    from wamlab import figures  # lazy: torch (wamlab.io) is not needed for `wamlab --help`
 
-    from wamlab import figures
     for d in (args.a, args.b):
         if not Path(d).is_dir():
             raise ConfigError(f"compare-figures: {d} is not a folder")
@@ -179,7 +172,6 @@ def _cmd_compare_figures(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from wamlab import bench
+    from wamlab import bench  # lazy: keeps `import wamlab.cli` light (inspect); see build_parser
 
     return bench.run(args.suite, out_dir=args.out, quick=args.quick, progress=not args.no_progress)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
+from pathlib import Path
 
 from wamlab.cli.common import _output_lock, _randomize, check_policy_name, check_task_name
 
@@ -27,10 +29,7 @@ from wamlab.train_entry import (
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    # lazy on purpose: keeps `wamlab --help` fast
-    from pathlib import Path
-
-    from wamlab.bounds import check_out_outside
+    from wamlab.bounds import check_out_outside  # lazy: keeps `import wamlab.cli` light
 
     check_policy_name(args.model)
     out = args.out if args.out is not None else str(Path("runs") / f"{args.model}-{args.preset}")
@@ -44,7 +43,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     check_task_name(args.task)
-    # lazy on purpose: keeps `wamlab --help` fast
+    # lazy: torch and the simulator are not needed for `wamlab --help`
     from wamlab.evaluate import eval_cli
 
     res = eval_cli(args.ckpt, args.task, episodes=args.episodes, workers=args.workers, seed=args.seed, live=args.live,
@@ -57,8 +56,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(f"wamlab eval: every episode ({len(errors)}) ended with an error, e.g. episode "
               f"{errors[0].index}: {errors[0].error}", file=sys.stderr)
     if args.live is not None and not args.exit:
-        import time
-
         print(f"{args.live}: the viewer stays up until Ctrl-C (--exit to quit after the episodes)")
         while True:
             time.sleep(3600)

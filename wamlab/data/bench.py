@@ -37,9 +37,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader
 
 from wamlab import keys
-from wamlab.bench import suite
+from wamlab.bench import suite, timeit
+from wamlab.data import DatasetWriter, WamDataset, WindowDataset, collate, wamlab_features
+from wamlab.data.collect import CollectConfig, collect
 
 BATCH = 32
 HORIZON = 16
@@ -49,8 +54,6 @@ FUTURE = (2, 4, 6, 8)
 
 def synthetic_dataset(root: Path, episodes: int, length: int, seed: int = 0) -> float:
     """Write the bench dataset; returns the writer's frames/s."""
-    from wamlab.data import DatasetWriter, wamlab_features
-
     feats = wamlab_features(state_dim=32, action_dim=32, cameras=("head", "wrist_left"),
                             image_hw=(64, 64))
     rng = np.random.default_rng(seed)
@@ -78,9 +81,6 @@ def synthetic_dataset(root: Path, episodes: int, length: int, seed: int = 0) -> 
 
 
 def _policy():
-    import torch
-    from torch import nn
-
     class SmallPolicy(nn.Module):
         """Both cameras' K context frames -> patch/conv features; + state -> action chunk."""
 
@@ -105,8 +105,6 @@ def _policy():
 
 def bench_collect(root: Path, quick: bool) -> dict[str, Any]:
     """Collection frames/s with 1 and 2 workers (see the module docstring)."""
-    from wamlab.data.collect import CollectConfig, collect
-
     episodes, steps = (2, 10) if quick else (4, 60)
     cfg = CollectConfig("PutInBowl", episodes, max_steps=steps)
     out: dict[str, Any] = {"collect_task": cfg.task, "collect_episodes": episodes,
@@ -127,12 +125,6 @@ def bench_collect(root: Path, quick: bool) -> dict[str, Any]:
 def bench_data(quick: bool) -> dict[str, Any]:
     """Writer frames/s, window-loader samples/s (0 and 2 workers), small-model step time,
     collection frames/s (1 and 2 workers)."""
-    import torch
-    from torch.utils.data import DataLoader
-
-    from wamlab.bench import timeit
-    from wamlab.data import WamDataset, WindowDataset, collate
-
     episodes, length = (3, 60) if quick else (12, 150)
     out: dict[str, Any] = {"episodes": episodes, "episode_length": length, "batch": BATCH,
                            "image_hw": [64, 64], "cameras": 2}

@@ -95,17 +95,23 @@ still cycle.
 from __future__ import annotations
 
 import ctypes
+import multiprocessing as mp
 import os
 import secrets
 import shutil
 import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm.auto import tqdm
+
 from wamlab import keys
+from wamlab.bounds import cpu_cores
 from wamlab.data.errors import StagingError
 from wamlab.data.features import FeatureSpec, wamlab_features
 from wamlab.data.recording import (
@@ -117,8 +123,13 @@ from wamlab.data.recording import (
     record_episode,
     start_attempt,
 )
+from wamlab.data.writer import DatasetWriter
 from wamlab.errors import ConfigError
 from wamlab.io import CorruptFileError, load_json, save_json
+from wamlab.lock import LOCK_NAME, OutputLock
+from wamlab.sim.robot import ARM_JOINTS, TORSO_JOINT
+from wamlab.sim.tasks import get_task
+from wamlab.sim.world import ACTION_MODES, CONTROL_DT, RANDOMIZATION_AXES, World, WorldConfig
 
 __all__ = [
     "COLLECTION_FILE",
@@ -164,9 +175,6 @@ class CollectConfig:
     max_steps: int | None = None
 
     def __post_init__(self):
-        from wamlab.sim.tasks import get_task
-        from wamlab.sim.world import ACTION_MODES, RANDOMIZATION_AXES
-
         try:
             spec = get_task(self.task)  # ValueError listing the known tasks
         except (ValueError, TypeError) as exc:
@@ -199,8 +207,6 @@ class CollectConfig:
     # ---- derived
     @property
     def spec(self):
-        from wamlab.sim.tasks import get_task
-
         return get_task(self.task)
 
     @property
@@ -233,8 +239,6 @@ class CollectConfig:
         return int(self.spec.max_steps)  # segmented: the whole task's budget bounds a subtask
 
     def world_config(self, *, render: bool = True):
-        from wamlab.sim.world import WorldConfig
-
         return WorldConfig(task=self.task, embodiment=self.embodiment, action_mode=self.action_mode,
                            randomize=self.axes, cameras=keys.CAMERAS if render else ("head",),
                            image_size=int(self.image_size))
@@ -266,8 +270,6 @@ class CollectResult:
 
 
 def _action_names(action_mode: str) -> list[str]:
-    from wamlab.sim.robot import ARM_JOINTS, TORSO_JOINT
-
     if action_mode == "joint":
         head = [TORSO_JOINT, *ARM_JOINTS["left"], *ARM_JOINTS["right"]]
     else:
@@ -285,8 +287,6 @@ def dataset_features(cfg: CollectConfig, world=None) -> dict[str, FeatureSpec]:
     """The features :func:`collect` writes for ``cfg`` (builds a ``World`` if none is given)."""
     own = world is None
     if own:
-        from wamlab.sim.world import World
-
         world = World(cfg.world_config(render=False))
     try:
         s = int(cfg.image_size)
@@ -351,8 +351,6 @@ def _worker_init(parent_pid: int) -> None:
 
 def _writer(root: Path, fps: int, features: dict[str, Any], robot_type: str, token: str):
     """This process's writer for one :func:`collect` call (``token``)."""
-    from wamlab.data.writer import DatasetWriter
-
     w = _WRITERS.get(token)
     if w is None:
         _WRITERS.clear()
@@ -375,8 +373,6 @@ def _job_probe(cfg: CollectConfig, root: str, attempt: int) -> dict[str, Any]:
 def _job_record(cfg: CollectConfig, root: str, fps: int, features: dict[str, Any],
                 robot_type: str, token: str, episode: int, attempt: int,
                 expect_success: bool | None) -> dict[str, Any]:
-    from wamlab.data.errors import StagingError
-
     if _PARENT is not None and os.getppid() != _PARENT:
         os._exit(1)
     root_p = Path(root)
@@ -408,9 +404,6 @@ class _Runner:
         self.workers = int(workers)
         self.pool = None
         if self.workers > 1:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
             self.pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
                                             initializer=_worker_init, initargs=(os.getpid(),))
 
@@ -421,8 +414,6 @@ class _Runner:
                 out.append(fn(*job))
                 on_result(out[-1])
             return out
-        from concurrent.futures import as_completed
-
         futures = {self.pool.submit(fn, *job): n for n, job in enumerate(jobs)}
         out: list[Any] = [None] * len(jobs)
         try:
@@ -475,8 +466,6 @@ def _plan(cfg: CollectConfig, root: Path, runner: _Runner, progress: bool
                 a += c
             frontier[k] = a
         return per, frontier
-
-    from tqdm.auto import tqdm
 
     bar = tqdm(total=n, desc=f"probe {cfg.task}", unit="ep", disable=not progress, leave=False)
     try:
@@ -556,8 +545,6 @@ def _check_out_folder(root: Path) -> None:
         return
     if not root.is_dir():
         raise ConfigError(f"--out {root}: exists and is not a folder")
-    from wamlab.lock import LOCK_NAME
-
     names = {p.name for p in root.iterdir()} - {LOCK_NAME}
     if not names or names & {WORK_DIR, STAGING} or (root / COLLECTION_FILE).is_file():
         return  # empty, a collection in progress, or a finished one
@@ -596,8 +583,6 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
 
     Resumes an interrupted run of the same settings; a complete one is left as it is.
     """
-    from wamlab.lock import OutputLock
-
     t0 = time.perf_counter()
     if isinstance(workers, bool) or int(workers) != workers or workers < 1:
         raise ConfigError(f"workers must be a positive int, got {workers!r}")
@@ -611,8 +596,6 @@ def collect(cfg: CollectConfig, out: str | os.PathLike, *, workers: int = 1,
 def cap_workers(workers: int, episodes: int, *, log: Callable[[str], None] | None = None) -> int:
     """``workers`` bounded by the episodes and the CPU cores (more only slow the run down);
     a note says so when the request is lowered."""
-    from wamlab.bounds import cpu_cores
-
     limit = max(1, min(int(episodes), cpu_cores()))
     if workers > limit:
         note = (f"wamlab collect: --workers {workers} lowered to {limit} "
@@ -623,18 +606,11 @@ def cap_workers(workers: int, episodes: int, *, log: Callable[[str], None] | Non
 
 
 def _note(text: str) -> None:
-    import sys
-
     print(text, file=sys.stderr)
 
 
 def _collect_locked(cfg: CollectConfig, root: Path, workers: int, progress: bool, keep_staging: bool,
                     log: Callable[[str], None] | None, t0: float) -> CollectResult:
-    from tqdm.auto import tqdm
-
-    from wamlab.data.writer import DatasetWriter
-    from wamlab.sim.world import CONTROL_DT
-
     done = _complete(root, cfg)
     if done is not None:
         _cleanup(root, staging=not keep_staging)

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+from PIL import Image, UnidentifiedImageError
 
 from wamlab import keys
 from wamlab.data.errors import FeatureError, NonFiniteError, UnsupportedFeatureError
@@ -289,8 +290,6 @@ def depth_from_mm(mm: np.ndarray) -> np.ndarray:
 
 def encode_image(frame: np.ndarray) -> bytes:
     """PNG bytes of one frame: uint8 ``(H, W, 3)`` (RGB) or uint16 ``(H, W)`` (16-bit gray)."""
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(frame)).save(
         buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL
@@ -301,8 +300,6 @@ def encode_image(frame: np.ndarray) -> bytes:
 def decode_image(data: bytes, spec: FeatureSpec, *, feature: str | None = None,
                  frame: int | None = None) -> np.ndarray:
     """Decode one stored frame: uint8 ``(H, W, 3)`` for RGB, uint16 ``(H, W)`` for depth."""
-    from PIL import Image, UnidentifiedImageError
-
     try:
         with Image.open(io.BytesIO(data)) as im:
             if spec.is_depth:

@@ -17,7 +17,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.sim.env import MotionTracker
+from wamlab.sim.experts import make_expert
 from wamlab.sim.rollout import SETTLE_STEPS, ExpertActor, RolloutHooks, WorldStepper, rollout
+from wamlab.sim.sceneflow import body_poses, sample_query_points, track_points, visibility
+from wamlab.sim.transforms import mat_to_quat
+from wamlab.sim.world import World
 
 if TYPE_CHECKING:
     from wamlab.data.collect import CollectConfig
@@ -42,8 +47,6 @@ def _env_state_names(world) -> list[str]:
 
 
 def _env_state(world, priv: Mapping[str, Any]) -> np.ndarray:
-    from wamlab.sim.transforms import mat_to_quat
-
     parts = [np.asarray(priv["objects"][o], np.float64) for o in world.task.scene.objects]
     for i in range(2):
         parts += [priv["ee_pos"][i], mat_to_quat(priv["ee_rot"][i])]
@@ -96,9 +99,6 @@ def expert_rollout(world, expert, limit: int, on_frame: Callable[[Any], None] | 
 def start_attempt(cfg: CollectConfig, attempt: int, render: bool):
     """A fresh ``World`` at attempt ``attempt``'s start state, and its reset expert
     (``render``: the three dataset cameras; else only the head camera is set up)."""
-    from wamlab.sim.experts import make_expert
-    from wamlab.sim.world import World
-
     world = World(cfg.world_config(render=render))
     try:
         k = cfg.subtask_of(attempt)
@@ -133,8 +133,6 @@ class _Recorder:
     """Per-frame capture of one episode (the features of :func:`dataset_features`)."""
 
     def __init__(self, cfg: CollectConfig, world):
-        from wamlab.sim.env import MotionTracker
-
         self.cfg, self.world = cfg, world
         self.cols: dict[str, list] = {}
         self.motion = MotionTracker()
@@ -174,8 +172,6 @@ class _Recorder:
             self._tracks(world, t, head)
 
     def _tracks(self, world, t: int, head) -> None:
-        from wamlab.sim.sceneflow import body_poses, sample_query_points, track_points, visibility
-
         xpos, xmat = body_poses(world.data)
         if t % FLOW_WINDOW == 0:
             g = int(self.cfg.track_grid)

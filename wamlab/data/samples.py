@@ -9,12 +9,14 @@ scripted-expert episodes (``only_success``) at 64 x 64.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
 from typing import Any
 
 from wamlab.data.collect import CollectConfig, collect, dataset_size
+from wamlab.io import atomic_write
 
 __all__ = ["SAMPLES", "make_samples", "sample_config", "sample_path", "samples_dir"]
 
@@ -67,16 +69,12 @@ def make_samples(out: str | os.PathLike | None = None, names: list[str] | None =
 
 
 def _write_readme(out: Path) -> None:
-    from wamlab.io import atomic_write
-
     lines = ["# data_samples", "",
              "Small datasets (LeRobot v3 layout) for tests and `notebooks/00_tour.ipynb`, made by",
              "`make samples` (`scripts/make_samples.py`, settings in `wamlab/data/samples.py`).",
              "Do not edit by hand: regenerate. Each folder's `meta/collection.json` records how it",
              "was collected (`wamlab.data.collect`).", "",
              "| sample | task | embodiment | episodes | frames | extras |", "|---|---|---|---|---|---|"]
-    import json
-
     for name in SAMPLES:
         path = out / name / "meta/collection.json"
         if not path.is_file():

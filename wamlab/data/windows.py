@@ -51,6 +51,7 @@ import torch
 from torch.utils.data import Dataset, WeightedRandomSampler
 
 from wamlab import keys
+from wamlab import keys as K_
 from wamlab.data.errors import FeatureError, OutOfRangeError
 from wamlab.data.reader import WamDataset
 from wamlab.errors import ConfigError
@@ -115,8 +116,6 @@ class WindowDataset(Dataset):
         default_embodiment: str = "robot",
         allow_missing: bool = False,
     ):
-        from wamlab import keys as K_
-
         self.dataset = dataset
         self.context = _pos_int(context, "context")
         self.horizon = _pos_int(horizon, "horizon", 0)

@@ -445,7 +445,7 @@ class DatasetWriter:
         save_json(build / STATS_PATH, stats_to_json({k: dataset_stats[k] for k in order}))
 
         # tasks
-        import pandas as pd
+        import pandas as pd  # lazy: pandas only for the tasks table
 
         df = pd.DataFrame({"task_index": np.arange(len(task_index), dtype=np.int64)},
                           index=pd.Index(list(task_index), name="task"))

@@ -58,6 +58,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from tqdm.auto import tqdm
+
+import wamlab
+from wamlab.cache import is_stale
+from wamlab.io import atomic_write
+from wamlab.sim.assets import cache_dir
+from wamlab.sim.experts import run_episode
+from wamlab.sim.sceneflow import SceneFlowRecorder, flow_percentiles, flow_to_rgb, scatter_to_grid
+from wamlab.sim.world import World, WorldConfig
 
 __all__ = [
     "FRAMES_VERSION",
@@ -138,8 +147,6 @@ def _sha(payload) -> str:
 
 def corpus_key(config: FrameCorpusConfig) -> str:
     """Cache key of a corpus: hash of the config, :data:`FRAMES_VERSION` and wamlab's version."""
-    import wamlab
-
     return _sha(
         {
             "config": dataclasses.asdict(config),
@@ -151,8 +158,6 @@ def corpus_key(config: FrameCorpusConfig) -> str:
 
 def corpus_path(config: FrameCorpusConfig) -> Path:
     """``<cache dir>/encoders/frames/<key>.npz``."""
-    from wamlab.sim.assets import cache_dir
-
     return cache_dir() / "encoders" / "frames" / f"{corpus_key(config)}.npz"
 
 
@@ -221,8 +226,6 @@ class FrameCorpus:
     def flow_rgb(self) -> np.ndarray:
         """Scene flow rendered as RGB (FLOMO §3.3): ``uint8 [M, S, S, 3]``; cells without a
         visible query point show zero flow. Empty ``[0, S, S, 3]`` without flow."""
-        from wamlab.sim.sceneflow import flow_to_rgb
-
         if self.flow is None or self.num_flow == 0:
             return np.zeros((0, self.image_size, self.image_size, 3), np.uint8)
         f = np.where(self.flow_valid[..., None], self.flow.astype(np.float32), 0.0)
@@ -302,8 +305,6 @@ class FrameCorpus:
 
     def save(self, path: str | Path) -> Path:
         """Write the corpus as ``.npz`` atomically."""
-        from wamlab.io import atomic_write
-
         buf = io.BytesIO()
         np.savez(buf, **self._arrays())
         with atomic_write(path, "wb") as f:
@@ -335,8 +336,6 @@ class _FlowWindows:
         self.valid: list[np.ndarray] = []
 
     def on_step(self, world) -> None:
-        from wamlab.sim.sceneflow import SceneFlowRecorder, scatter_to_grid
-
         cfg = self.cfg
         if self.rec is None:
             if (world.steps - 1) % cfg.flow_every == 0:
@@ -357,11 +356,6 @@ class _FlowWindows:
 
 
 def _collect(config: FrameCorpusConfig, progress: bool) -> FrameCorpus:
-    from tqdm.auto import tqdm
-
-    from wamlab.sim.experts import run_episode
-    from wamlab.sim.world import World, WorldConfig
-
     cfg = config
     images, depth, K, cam, task, seed, step = [], [], [], [], [], [], []
     flows, flow_valid, flow_seed, flow_task = [], [], [], []
@@ -413,8 +407,6 @@ def _collect(config: FrameCorpusConfig, progress: bool) -> FrameCorpus:
         key=corpus_key(cfg), config=dataclasses.asdict(cfg),
     )  # fmt: skip
     if cfg.flow_every:
-        from wamlab.sim.sceneflow import flow_percentiles
-
         out.flow = np.stack(flows) if flows else np.zeros((0, s, s, 3), np.float16)
         out.flow_valid = np.stack(flow_valid) if flow_valid else np.zeros((0, s, s), bool)
         out.flow_seed = np.asarray(flow_seed, np.int32)
@@ -435,8 +427,6 @@ def collect_frames(
     With ``cache`` the ``.npz`` at :func:`corpus_path` is read if present, else the corpus
     is collected and written there atomically; a corrupt cache file is re-collected.
     """
-    from wamlab.cache import is_stale
-
     config = config or FrameCorpusConfig()
     path = corpus_path(config)
     if cache and path.is_file() and not is_stale(path):  # stale: `wamlab figures --fresh`

@@ -93,6 +93,7 @@ import hashlib
 import io
 import json
 import os
+import random
 import shutil
 import sys
 import time
@@ -101,9 +102,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
+import wamlab
+from wamlab.cache import is_stale
+from wamlab.checkpoint import load_checkpoint, save_checkpoint
 from wamlab.encoders import frames as _frames
 from wamlab.encoders import geometry as _geometry
 from wamlab.encoders import reconstruction as _reconstruction
@@ -111,6 +117,7 @@ from wamlab.encoders import semantic as _semantic
 from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames, corpus_key
 from wamlab.errors import WamlabError
 from wamlab.policy import resolve_device
+from wamlab.sim.assets import cache_dir
 
 __all__ = [
     "CORPUS_PRESETS",
@@ -266,8 +273,6 @@ def cache_key(
     corpus: FrameCorpus | FrameCorpusConfig | None = None,
 ) -> str:
     """Cache key of an encoder checkpoint (see the module docstring); collects nothing."""
-    import wamlab
-
     spec = _spec(name)
     cfg = encoder_config(name, preset, overrides)
     cid, holdout = _corpus_id(preset, corpus)
@@ -287,8 +292,6 @@ def checkpoint_path(
     corpus: FrameCorpus | FrameCorpusConfig | None = None,
 ) -> Path:
     """``<cache dir>/encoders/<name>/<preset>-<key>`` (a checkpoint directory)."""
-    from wamlab.sim.assets import cache_dir
-
     return (
         cache_dir() / "encoders" / name / f"{preset}-{cache_key(name, preset, overrides, corpus)}"
     )
@@ -318,8 +321,6 @@ def load_encoder_checkpoint(
 ) -> nn.Module:
     """Rebuild a stand-in encoder from a checkpoint folder written by :func:`train_encoder`
     (frozen). ``CheckpointNotFoundError`` / ``CorruptFileError`` from ``wamlab.io``."""
-    from wamlab.checkpoint import load_checkpoint
-
     tensors, config, _extra = load_checkpoint(path, device=device)
     spec = _spec(config.get("encoder", ""))
     cfg = _config_from_dict(spec.config_cls, config["config"])
@@ -409,8 +410,6 @@ def _mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
-    from wamlab.checkpoint import save_checkpoint
-
     buf = io.BytesIO()
     torch.save(trainer.state_dict(), buf)
     save_checkpoint(_partial_path(path), trainer.encoder.state_dict(), config_dict, extra,
@@ -418,8 +417,6 @@ def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
 
 
 def _load_partial(path: Path, trainer) -> dict | None:
-    from wamlab.checkpoint import load_checkpoint
-
     part = _partial_path(path)
     if not (part / "trainer.pt").is_file():
         return None
@@ -470,8 +467,6 @@ def train_encoder(
     cfg = encoder_config(name, preset, overrides)
     path = checkpoint_path(name, preset, overrides, corpus)
     if (path / "model.safetensors").is_file() and not force:
-        from wamlab.checkpoint import load_checkpoint
-
         _, _, extra = load_checkpoint(path)
         return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
 
@@ -499,8 +494,6 @@ def train_encoder(
     elif _partial_path(path).exists():
         shutil.rmtree(_partial_path(path), ignore_errors=True)
 
-    from tqdm.auto import tqdm
-
     t0 = time.perf_counter()
     window: list[dict[str, float]] = []
     recent: list[dict[str, float]] = []
@@ -527,8 +520,6 @@ def train_encoder(
         "corpus": corpus_obj.key, "train_frames": len(train_c),
         "eval_frames": 0 if eval_c is None else len(eval_c), "holdout_seeds": list(holdout),
     }  # fmt: skip
-    from wamlab.checkpoint import save_checkpoint
-
     save_checkpoint(path, trainer.encoder.state_dict(), config_dict, extra)
     shutil.rmtree(_partial_path(path), ignore_errors=True)
     return TrainResult(freeze(trainer.encoder), path, extra)
@@ -542,10 +533,6 @@ def _caller_rng_kept():
     """Keep the caller's global RNG streams (torch, numpy, random) as they were: training an
     encoder on a cache miss must not change what the caller draws next (e.g. the initial
     weights of the model being built), so a run is the same with or without a warm cache."""
-    import random
-
-    import numpy as np
-
     py_state, np_state = random.getstate(), np.random.get_state()  # noqa: NPY002 - the legacy global stream is what callers use
     with torch.random.fork_rng(devices=[]):
         try:
@@ -606,8 +593,6 @@ def build_encoder(
         return None
     preset = effective_preset(preset)
     path = checkpoint_path(name, preset, overrides, corpus)
-    from wamlab.cache import is_stale
-
     model_file = path / "model.safetensors"
     if model_file.is_file() and not is_stale(model_file):
         return path
@@ -666,8 +651,6 @@ def encoder_info(
            "path": str(path), "trained": (path / "model.safetensors").is_file(),
            "partial": _partial_path(path).exists(), "stands_in_for": _spec(name).stands_in_for}  # fmt: skip
     if out["trained"]:
-        from wamlab.checkpoint import load_checkpoint
-
         _, _, extra = load_checkpoint(path)
         out.update(
             {

@@ -63,6 +63,7 @@ resized to 224 px, tokens ``[B, 1 + 256, 384]`` for ViT-S/14). Nothing is ever d
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import torch
@@ -682,9 +683,8 @@ class HFDinoV2Encoder(nn.Module):
 
     @classmethod
     def from_local(cls, path, image_size: int = 224) -> HFDinoV2Encoder:
-        import os
-
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        # lazy: transformers only for a local checkpoint, after HF_HUB_OFFLINE is set
         from transformers import AutoModel
 
         return cls(AutoModel.from_pretrained(str(path), local_files_only=True), image_size)

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.encoders.text import MINILM_DIM
+from wamlab.encoders.text import MINILM_DIM, get_text_encoder
 from wamlab.models.common import current_frame, task_list
 from wamlab.nn.attention import key_padding_mask
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_2d
@@ -91,8 +91,6 @@ class ObservationTokenizer(nn.Module):
 
     def text_encoder(self):
         if self._text is None:
-            from wamlab.encoders.text import get_text_encoder
-
             self._text = get_text_encoder(self.text_kind)
         return self._text
 

@@ -180,7 +180,7 @@ def simplify(
     """
     if len(faces) <= target_faces:
         return verts, faces
-    import fast_simplification  # a declared dependency; imported only when decimating
+    import fast_simplification  # lazy: fast-simplification only when decimating a mesh
 
     original = verts
     verts, faces = fast_simplification.simplify(verts, faces, target_count=target_faces)
@@ -205,7 +205,7 @@ def _snap_outliers(verts: np.ndarray, original: np.ndarray, tol: float = 2e-3) -
     nearly flat or thin regions can lie centimetres outside the part (seen on the G1
     torso: 16 of ~750 vertices, up to 2 cm out); snapping them back keeps the silhouette.
     """
-    from scipy.spatial import cKDTree  # a declared dependency
+    from scipy.spatial import cKDTree  # lazy: scipy.spatial only when snapping outliers
 
     dist, nearest = cKDTree(original).query(verts)
     out = verts.copy()
@@ -268,7 +268,7 @@ def configure_collisions(spec, colliding_roots, hidden_group: int = 3) -> tuple[
     (not drawn by default), so a camera draws each mesh once, from its visual geom.
     Returns (collision geoms disabled, collision geoms kept).
     """
-    import mujoco  # lazy on purpose: wamlab.cache imports this module (cache_dir) without mujoco
+    import mujoco  # lazy: wamlab.cache imports this module (cache_dir) without mujoco
 
     keep = set()
     for name in colliding_roots:

@@ -84,6 +84,7 @@ from __future__ import annotations
 
 import string
 from collections.abc import Sequence
+from importlib.metadata import entry_points
 from typing import Any
 
 import gymnasium as gym
@@ -626,8 +627,6 @@ def load_gymnasium_entry_points(group: str = GYMNASIUM_ENTRY_POINT_GROUP) -> lis
 
     An entry point that names a module is imported; one that names a function is called.
     """
-    from importlib.metadata import entry_points
-
     loaded = []
     for ep in entry_points(group=group):
         target = ep.load()

@@ -30,6 +30,7 @@ does ``os.environ.setdefault``).
 from __future__ import annotations
 
 import os
+import platform
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -52,9 +53,7 @@ def ensure_headless_gl() -> str:
     switches its context class to EGL (the same thing ``MUJOCO_GL=egl`` selects).
     Returns the backend in use.
     """
-    # Lazy on purpose: which GL backend module loads is decided here, at run time.
-    import platform
-
+    # lazy: which GL backend module loads is decided here, at run time
     from mujoco.rendering.classic import gl_context
 
     chosen = getattr(gl_context, "_MUJOCO_GL", "")
@@ -63,7 +62,7 @@ def ensure_headless_gl() -> str:
     if getattr(gl_context, "_wamlab_switched", False):
         return "egl"
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from mujoco.egl import GLContext
+    from mujoco.egl import GLContext  # lazy: loads EGL, and only after PYOPENGL_PLATFORM is set
 
     gl_context.GLContext = GLContext
     gl_context._wamlab_switched = True

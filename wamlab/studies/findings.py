@@ -153,7 +153,7 @@ def report(claims: Sequence[Claim], figure_dir: str | os.PathLike | None = None,
         save_json(out / FINDING_JSON, {"title": title, "claims": [asdict(c) for c in claims],
                                        "context": dict(context or {})})
     try:
-        from IPython.display import Markdown
+        from IPython.display import Markdown  # lazy: IPython only to show the table in a notebook
     except ImportError:  # pragma: no cover - IPython ships with the dev extras
         return md
     return Markdown(md)

@@ -37,6 +37,8 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.cache import cached_json
+from wamlab.evaluate import evaluate
 from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.pipeline import (
     APPEARANCE,
@@ -110,9 +112,6 @@ def _robot_apple(windows) -> list[int]:
 
 def run(cfg: StudyConfig, *, progress: bool = False) -> list[dict[str, Any]]:
     """Train the models and roll them out; one row per (model, condition)."""
-    from wamlab.cache import cached_json
-    from wamlab.evaluate import evaluate
-
     windows, _ = latent_windows(cfg.data, progress=progress)
     keep = _robot_apple(windows)
     w_all = windows.subset(keep)

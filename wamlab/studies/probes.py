@@ -49,8 +49,18 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import policy_module
+from wamlab.cache import cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.data.collect import CollectConfig
+from wamlab.data.normalize import Normalizer
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset, collate
+from wamlab.evaluate import evaluate
+from wamlab.models.last.config import LaSTConfig
+from wamlab.models.last.targets import LatentTable, LatentWindows, cached_latents, target_shape
+from wamlab.policy import make_policy
 from wamlab.seeds import HELD_OUT_SEED
+from wamlab.sim.tasks import get_task
+from wamlab.train import TrainConfig, load_policy, train
 
 __all__ = [
     "ABLATIONS",
@@ -191,9 +201,6 @@ def dataset(study: ProbeStudy, progress: bool = False) -> Path:
     Resolved once per process: every later cell of the same run uses that folder even if
     the sim / data sources change meanwhile (which would change the cache key).
     """
-    from wamlab.cache import cached_dataset
-    from wamlab.data.collect import CollectConfig
-
     ident = (study.task, study.train_episodes + study.probe_episodes, study.seed)
     if ident not in _DATASETS or not _DATASETS[ident].is_dir():
         cfg = CollectConfig(task=study.task, episodes=ident[1], seed=study.seed)
@@ -236,10 +243,6 @@ def relative_positions(env_state: np.ndarray, names: Sequence[str]) -> tuple[np.
 
 def policy_config(study: ProbeStudy, root: Path, latent_target: str, **changes: Any):
     """The LaST config of a variant: preset + overrides + sizes from data and target."""
-    from wamlab.data.reader import WamDataset
-    from wamlab.models.last.config import LaSTConfig
-    from wamlab.models.last.targets import target_shape
-
     ds = WamDataset(root)
     feats = ds.features
     values: dict[str, Any] = {"action_dim": int(np.prod(feats[keys.ACTION].shape)),
@@ -265,9 +268,6 @@ def _variant(name: str) -> tuple[str, dict[str, Any]]:
 
 
 def _latent_table(study: ProbeStudy, root: Path, target: str):
-    from wamlab.data.reader import WamDataset
-    from wamlab.models.last.targets import LatentTable, cached_latents
-
     ds = WamDataset(root)
     train_eps, _ = split_episodes(study)
     return LatentTable(cached_latents(root, target), ds, train_eps)
@@ -275,14 +275,6 @@ def _latent_table(study: ProbeStudy, root: Path, target: str):
 
 def train_variant(study: ProbeStudy, name: str, progress: bool = False) -> Path:
     """Train (or load from the cache) variant ``name``; returns its run folder."""
-    from wamlab.cache import cached
-    from wamlab.data.normalize import Normalizer
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset, collate
-    from wamlab.models.last.targets import LatentWindows
-    from wamlab.policy import make_policy
-    from wamlab.train import TrainConfig, train
-
     root = dataset(study)
     target, changes = _variant(name)
     cfg = policy_config(study, root, target, **changes)
@@ -310,9 +302,6 @@ def train_variant(study: ProbeStudy, name: str, progress: bool = False) -> Path:
 
 
 def _load(run: Path):
-    from wamlab.data.normalize import Normalizer
-    from wamlab.train import load_policy
-
     policy, norm = load_policy(run, device="cpu")
     return policy, (Normalizer.from_state_dict(norm) if norm is not None else None)
 
@@ -329,9 +318,6 @@ def probe_arrays(study: ProbeStudy, name: str, run: Path | None = None) -> dict[
     ``valid [n, F]`` and ``episode [n]``, for every ``probe_stride``-th frame of the held-out
     episodes (the true-target probe is :func:`oracle_probe`).
     """
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset, collate
-
     root = dataset(study)
     run = run or train_variant(study, name)
     policy, norm = _load(run)
@@ -383,9 +369,6 @@ def _probe_targets(study: ProbeStudy, ds: Any, offsets: np.ndarray) -> tuple[dic
 
 def oracle_probe(study: ProbeStudy, target: str, offsets: Sequence[int]) -> dict[str, Any]:
     """Probe of the *true* target latents at the probe windows (cached per target and F)."""
-    from wamlab.cache import cached_json
-    from wamlab.data.reader import WamDataset
-
     root = dataset(study)
     offs = np.asarray(offsets)
 
@@ -420,6 +403,7 @@ def ridge_probe(x: np.ndarray, r: np.ndarray, valid: np.ndarray, episode: np.nda
     "n_samples", "n_episodes"}``: mean Euclidean error (cm) of the out-of-fold
     predictions; the baseline predicts each training fold's mean ``r``.
     """
+    # lazy: scikit-learn (~1.5 s to import) only for the ridge probe
     from sklearn.linear_model import RidgeCV
     from sklearn.model_selection import GroupKFold
     from sklearn.pipeline import make_pipeline
@@ -453,8 +437,6 @@ def ridge_probe(x: np.ndarray, r: np.ndarray, valid: np.ndarray, episode: np.nda
 
 def probe_variant(study: ProbeStudy, name: str) -> dict[str, Any]:
     """Probe errors of one variant (cached): predicted latents, true targets, action tokens."""
-    from wamlab.cache import cached_json
-
     run = train_variant(study, name)
 
     def compute() -> dict[str, Any]:
@@ -469,8 +451,6 @@ def probe_variant(study: ProbeStudy, name: str) -> dict[str, Any]:
     res = cached_json("last/probes", cfg, compute, code=["wamlab.studies.probes"])
     target, changes = _variant(name)
     if target != "none":
-        from wamlab.models.last.config import LaSTConfig
-
         offsets = LaSTConfig.from_preset(study.preset, **dict(study.policy_overrides), **changes).future_offsets
         res["oracle"] = oracle_probe(study, target, offsets)
     return res
@@ -482,10 +462,6 @@ def probe_variant(study: ProbeStudy, name: str) -> dict[str, Any]:
 
 def success(study: ProbeStudy, name: str, extra_axes: Sequence[str] = ()) -> dict[str, Any]:
     """Closed-loop SR / TP / latency of variant ``name`` (cached per cell)."""
-    from wamlab.cache import cached_json
-    from wamlab.evaluate import evaluate
-    from wamlab.sim.tasks import get_task
-
     run = train_variant(study, name)
     axes = tuple(dict.fromkeys(tuple(get_task(study.task).randomize) + tuple(extra_axes)))
     cfg = {"run": str(run), "task": study.task, "episodes": study.eval_episodes, "seed": study.eval_seed,
@@ -507,8 +483,6 @@ def success(study: ProbeStudy, name: str, extra_axes: Sequence[str] = ()) -> dic
 
 
 def _row(study: ProbeStudy, name: str, with_success: bool) -> dict[str, Any]:
-    from wamlab.cache import manifest
-
     run = train_variant(study, name)
     info = manifest(run).get("result", {})
     p = probe_variant(study, name)

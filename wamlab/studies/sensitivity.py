@@ -38,16 +38,27 @@ wherever a rate is.
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from wamlab.cache import policy_module
+from wamlab import keys
+from wamlab.cache import STATS, cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.data.collect import CollectConfig
+from wamlab.data.normalize import Normalizer
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset, collate
+from wamlab.evaluate import evaluate, load_for_eval
+from wamlab.policy import make_config, make_policy
 from wamlab.seeds import HELD_OUT_SEED
+from wamlab.train import TrainConfig, train
 
 __all__ = [
     "ALPHAS",
@@ -109,15 +120,11 @@ def sweep_cells(alphas: Sequence[float] = ALPHAS, ks: Sequence[int] = (4, 6, 8),
 
 
 def _collect_config(task: str, episodes: int):
-    from wamlab.data.collect import CollectConfig
-
     return CollectConfig(task=task, episodes=int(episodes), seed=0)
 
 
 def collect_datasets(cells: Iterable[Mapping[str, Any]], *, workers: int = 2) -> dict[tuple[str, int], Path]:
     """Collect (or find in the cache) every dataset the cells need; ``{(task, episodes): path}``."""
-    from wamlab.cache import cached_dataset
-
     out = {}
     for task, episodes in sorted({(c["task"], c["episodes"]) for c in cells}):
         out[task, episodes] = cached_dataset(_collect_config(task, episodes), workers=workers, progress=False)
@@ -130,9 +137,6 @@ def _train_config(c: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _build_policy(name: str, overrides: Mapping[str, Any], ds) -> Any:
-    from wamlab import keys
-    from wamlab.policy import make_config, make_policy
-
     feats = ds.features
     inferred = {"action_dim": int(np.prod(feats[keys.ACTION].shape)),
                 "state_dim": int(np.prod(feats[keys.OBS_STATE].shape)), "device": "cpu"}
@@ -142,21 +146,11 @@ def _build_policy(name: str, overrides: Mapping[str, Any], ds) -> Any:
 
 def train_policy(c: Mapping[str, Any], data: str | os.PathLike | None = None) -> Path:
     """The trained checkpoint folder of cell ``c`` (built once, cached, resumable)."""
-    from wamlab.cache import cached, cached_dataset
-
     tc = _train_config(c)
     data = Path(data) if data is not None else cached_dataset(_collect_config(c["task"], c["episodes"]),
                                                               progress=False)
 
     def build(work: Path) -> dict[str, Any]:
-        import torch
-
-        from wamlab import keys
-        from wamlab.data.normalize import Normalizer
-        from wamlab.data.reader import WamDataset
-        from wamlab.data.windows import WindowDataset, collate
-        from wamlab.train import TrainConfig, train
-
         torch.manual_seed(c["seed"])
         ds = WamDataset(data)
         policy = _build_policy(c["policy"], c["overrides"], ds)
@@ -178,13 +172,6 @@ def train_policy(c: Mapping[str, Any], data: str | os.PathLike | None = None) ->
 def heldout_l1(checkpoint: str | os.PathLike, data: str | os.PathLike, *, max_windows: int = 128) -> float:
     """Mean L1 (normalised actions, unpadded steps) of the predicted chunk on the held-out
     (last) episode's windows, evenly subsampled to at most ``max_windows``."""
-    import torch
-
-    from wamlab import keys
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset, collate
-    from wamlab.evaluate import load_for_eval
-
     policy, norm, _ = load_for_eval(checkpoint, device="cpu")
     ds = WamDataset(data)
     obs_keys = [k for k in policy.input_keys() if k != keys.TASK]
@@ -208,9 +195,6 @@ def heldout_l1(checkpoint: str | os.PathLike, data: str | os.PathLike, *, max_wi
 
 
 def _compute_cell(c: Mapping[str, Any]) -> dict[str, Any]:
-    from wamlab.cache import cached_dataset, manifest
-    from wamlab.evaluate import evaluate
-
     data = cached_dataset(_collect_config(c["task"], c["episodes"]), progress=False)
     ckpt = train_policy(c, data)
     info = manifest(ckpt).get("result") or {}
@@ -245,19 +229,13 @@ def _dry_cell(c: Mapping[str, Any]) -> dict[str, Any]:
 
 def run_cell(c: Mapping[str, Any], *, dry: bool = False) -> dict[str, Any]:
     """The (cached) result of one cell; ``dry`` uses :func:`_dry_cell` (its own cache kind)."""
-    from wamlab.cache import cached_json
-
     compute = (lambda: _dry_cell(c)) if dry else (lambda: _compute_cell(c))
     kind = "mimo/cells_dry" if dry else "mimo/cells"
     return cached_json(kind, dict(c), compute, code=[__name__] if dry else cell_code(c["policy"]))
 
 
 def _worker(c: Mapping[str, Any], dry: bool) -> tuple[dict[str, Any], list[str], list[str], float]:
-    from wamlab.cache import STATS
-
     if not dry:
-        import torch
-
         torch.set_num_threads(1)
     h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
     res = run_cell(c, dry=dry)
@@ -271,8 +249,6 @@ def run_cells(cells: Sequence[Mapping[str, Any]], *, workers: int = 2, dry: bool
     Finished cells come from the cache; the others are computed (datasets first, here).
     Cache hits and misses of the workers are added to this process's ``wamlab.cache.STATS``.
     """
-    from wamlab.cache import STATS
-
     if not dry:
         collect_datasets(cells, workers=workers)
     t0 = time.perf_counter()
@@ -295,9 +271,6 @@ def run_cells(cells: Sequence[Mapping[str, Any]], *, workers: int = 2, dry: bool
         for i, c in enumerate(cells):
             done(i, _worker(c, dry), True)
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
         with ProcessPoolExecutor(min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
             futures = {pool.submit(_worker, dict(c), dry): i for i, c in enumerate(cells)}
             for fut in as_completed(futures):
@@ -328,8 +301,7 @@ def heatmap_grid(results: Sequence[Mapping[str, Any]], metric: str = "success_ra
 def __getattr__(name: str) -> Any:
     """``heatmap_figures`` lives in :mod:`wamlab.studies.plots.sensitivity`."""
     if name == "heatmap_figures":
-        # imported on first use: the plots module imports this one, so an import at the top
-        # would be circular
+        # lazy: display code, and a cycle (wamlab.studies.plots.sensitivity imports this module)
         from wamlab.studies.plots import sensitivity as plots
 
         return plots.heatmap_figures

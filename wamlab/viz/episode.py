@@ -20,7 +20,11 @@ the window's first head-camera frame).
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
+import types
+import uuid
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -28,8 +32,28 @@ from typing import Any
 import numpy as np
 
 from wamlab import keys
+from wamlab.data import WamDataset
+from wamlab.data.collect import (
+    COLLECTION_FILE,
+    FLOW_WINDOW,
+    CollectConfig,
+    flow_window_starts,
+    read_collection,
+)
+from wamlab.data.features import depth_from_mm
+from wamlab.data.recording import _env_state, expert_rollout, start_attempt
+from wamlab.data.windows import WindowDataset
 from wamlab.errors import ConfigError
+from wamlab.io import atomic_write
+from wamlab.sim.experts import make_expert
+from wamlab.sim.motion import MotionSpec, decode_head_position, decode_local_ee
+from wamlab.sim.sceneflow import flow_percentiles, flow_to_rgb
+from wamlab.sim.view import RecordingVisualizer
+from wamlab.sim.world import World, WorldConfig
+from wamlab.viz import rerun_log
+from wamlab.viz.meshcat_view import MeshcatView
 from wamlab.viz.rerun_log import stop_viewer
+from wamlab.viz.save import set_caption
 
 __all__ = [
     "camera_grid",
@@ -52,8 +76,6 @@ HEAD_CAMERA_PATH = "scene/head_camera"
 
 
 def _window(ds, key: str) -> int:
-    from wamlab.data.collect import FLOW_WINDOW
-
     return int((ds.features[key].info or {}).get("window", FLOW_WINDOW))
 
 
@@ -64,9 +86,6 @@ def episode_streams(ds, episode: int) -> dict[str, Any]:
     scene_flow`` the world-frame flow since the frame's track window start; actions only
     if ``action_available`` holds somewhere in the episode.
     """
-    from wamlab.data.features import depth_from_mm
-    from wamlab.viz import rerun_log
-
     feats = ds.features
     want = [k for k in feats if k.startswith(keys.OBS_IMAGES + ".") or k.startswith(keys.OBS_DEPTH + ".")]
     want += [k for k in (keys.OBS_MOTION, keys.OBS_STATE, keys.ACTION, keys.ACTION_AVAILABLE, keys.SUBTASK_INDEX,
@@ -102,9 +121,7 @@ def episode_streams(ds, episode: int) -> dict[str, Any]:
 
 def log_dataset_episode(rec, ds, episode: int, prefix: str = "") -> int:
     """Log episode ``episode`` of ``ds`` into the Rerun recording ``rec``; returns its frames."""
-    import rerun as rr
-
-    from wamlab.viz import rerun_log
+    import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
     names = {}
     for k in (keys.ACTION, keys.OBS_STATE):
@@ -139,9 +156,6 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
     the caller owns the viewer process and the recording streaming to it: end both with
     :func:`wamlab.viz.rerun_log.close_live` (recording first, so Rerun prints no ERROR lines).
     """
-    from wamlab.data import WamDataset
-    from wamlab.viz import rerun_log
-
     ds = WamDataset(root)
     if isinstance(episode, bool) or not isinstance(episode, int | np.integer) or not 0 <= int(episode) < ds.num_episodes:
         raise ConfigError(f"--episode {episode}: {root} has episodes 0..{ds.num_episodes - 1}")
@@ -154,7 +168,7 @@ def view_episode(root: str | os.PathLike, episode: int, *, save: str | os.PathLi
     try:
         app = f"wamlab-{Path(root).resolve().name}-episode{int(episode)}"
         if save is not None and viewer is not None:  # both sinks at once
-            import rerun as rr
+            import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
             rec = rerun_log.open_recording(app)
             Path(save).parent.mkdir(parents=True, exist_ok=True)
@@ -184,9 +198,6 @@ def camera_grid(task: str, *, seed: int = 0, embodiment: str = "robot", size: in
                 steps: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The world of ``task`` at ``seed`` (after ``steps`` expert steps) from the overview,
     head and both wrist cameras: ``(2x2 grid image, {camera: image})``."""
-    from wamlab.sim.experts import make_expert
-    from wamlab.sim.world import World, WorldConfig
-
     cams = ("overview", *keys.CAMERAS)
     world = World(WorldConfig(task=task, embodiment=embodiment, cameras=cams, image_size=int(size)))
     try:
@@ -213,8 +224,6 @@ BODY_NAMES = {"unitree_g1": "Unitree G1", "cmu_humanoid": "CMU humanoid"}
 def episode_label(ds, episode: int) -> str:
     """Which embodiment, task and dataset episode ``episode`` of ``ds`` is, for captions:
     ``"robot embodiment (Unitree G1), task PutInBowl, episode 0 of PutInBowl-robot"``."""
-    from wamlab.data.collect import COLLECTION_FILE, read_collection
-
     settings = read_collection(ds.root).get("settings", {}) if (Path(ds.root) / COLLECTION_FILE).is_file() else {}
     embodiment = settings.get("embodiment")
     if embodiment is None and keys.EMBODIMENT in ds.features:
@@ -234,9 +243,7 @@ def _instruction(ds, episode: int) -> str:
 def frames_figure(ds, episode: int, n: int = 6):
     """Matplotlib figure: the three cameras (rows) at ``n`` evenly spaced frames (columns),
     captioned (:func:`wamlab.viz.save.set_caption`) with the embodiment, task and episode."""
-    import matplotlib.pyplot as plt
-
-    from wamlab.viz.save import set_caption
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     T = ds.episode_length(episode)
     idx = np.unique(np.linspace(0, T - 1, n).round().astype(int))
@@ -271,10 +278,7 @@ def motion_figure(ds, episode: int):
     """Matplotlib figure of the 22D motion representation of one episode and its decoding:
     the head trajectory g(m) seen from above and the local hand / foot positions l(m)
     (captioned with the embodiment, task and episode)."""
-    import matplotlib.pyplot as plt
-
-    from wamlab.sim.motion import MotionSpec, decode_head_position, decode_local_ee
-    from wamlab.viz.save import set_caption
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     m = np.asarray(ds.episode(episode, [keys.OBS_MOTION])[keys.OBS_MOTION], np.float64)
     t = np.arange(len(m)) / float(ds.fps)
@@ -308,9 +312,6 @@ def motion_figure(ds, episode: int):
 
 
 def _flow_windows(ds, episodes: Sequence[int] | None = None):
-    from wamlab.data.collect import flow_window_starts
-    from wamlab.data.windows import WindowDataset
-
     T = _window(ds, keys.OBS_TRACKS)
     windows = WindowDataset(ds, horizon=0, keys=[], flow_window=T, episodes=episodes,
                             flow_camera_key=keys.camera_pose_key("head"))
@@ -320,8 +321,6 @@ def _flow_windows(ds, episodes: Sequence[int] | None = None):
 def dataset_flow_percentiles(ds, q: tuple[float, float] = (1.0, 99.0)) -> tuple[np.ndarray, np.ndarray]:
     """FLOMO §3.3 clipping range ``(lo, hi)`` of the dataset's cumulative flow (visible points,
     frames after each window's first, in that frame's head camera frame)."""
-    from wamlab.sim.sceneflow import flow_percentiles
-
     windows, starts = _flow_windows(ds)
     flows, masks = [], []
     for i in starts:
@@ -340,8 +339,6 @@ def flow_rgb_window(ds, episode: int, window: int = 0, lo=None, hi=None
     """Track window ``window`` of ``episode``: ``(head RGB [T, H, W, 3], flow RGB [T, G, G, 3],
     valid [T, G, G])`` with the flow clipped to ``(lo, hi)`` (default: the dataset's
     percentiles) and mapped by :func:`wamlab.sim.sceneflow.flow_to_rgb`; invalid cells black."""
-    from wamlab.sim.sceneflow import flow_to_rgb
-
     if lo is None or hi is None:
         lo, hi = dataset_flow_percentiles(ds)
     windows, starts = _flow_windows(ds, episodes=[episode])
@@ -371,8 +368,6 @@ def flow_colour_key(axes: Sequence[Any], lo, hi) -> None:
     """Draw the colour key of :func:`wamlab.sim.sceneflow.flow_to_rgb` on three matplotlib
     axes: for each channel, the colour of a flow along that camera axis alone, from ``lo`` to
     ``hi`` (metres; the other two components zero)."""
-    from wamlab.sim.sceneflow import flow_to_rgb
-
     lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
     for c, ax in enumerate(axes):
         f = np.zeros((1, 256, 3))
@@ -389,9 +384,7 @@ def flow_figure(ds, episode: int, window: int | None = None, n: int = 6, lo=None
     """Head frames (top) beside the scene flow as RGB (bottom) of one track window
     (default: :func:`largest_flow_window`), with the colour key (:func:`flow_colour_key`)
     at the right, captioned with the embodiment, task and episode."""
-    import matplotlib.pyplot as plt
-
-    from wamlab.viz.save import set_caption
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     if window is None:
         window = largest_flow_window(ds, episode)
@@ -451,11 +444,7 @@ def deterministic_meshcat_uuids():
     """meshcat names every geometry and material by ``uuid.uuid1()`` (clock and MAC address),
     so two exports of the same scene differ byte for byte. Inside this block the ids are
     version-1-shaped UUIDs numbered from 1 in creation order instead."""
-    import itertools
-    import types
-    import uuid
-
-    import meshcat.geometry as mg
+    import meshcat.geometry as mg  # lazy: meshcat only for an HTML recording
 
     counter = itertools.count(1)
     original = mg.uuid
@@ -474,13 +463,6 @@ def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None =
     The state is reproduced by replaying the episode's seed with the scripted expert
     (``meta/collection.json``; the simulation is deterministic).
     """
-    import warnings
-
-    from wamlab.data.collect import CollectConfig, read_collection
-    from wamlab.data.recording import _env_state, expert_rollout, start_attempt
-    from wamlab.sim.view import RecordingVisualizer
-    from wamlab.viz.meshcat_view import MeshcatView
-
     meta = read_collection(ds.root)
     settings = dict(meta["settings"])
     settings["randomize"] = tuple(settings["randomize"])
@@ -525,8 +507,6 @@ def meshcat_html(ds, episode: int, path: str | os.PathLike, window: int | None =
         world.close()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    from wamlab.io import atomic_write
-
     with atomic_write(out, "w") as f:
         f.write(vis_html.static_html())
     return out

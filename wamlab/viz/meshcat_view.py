@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 
 from wamlab.errors import ConfigError, ViewerError
+from wamlab.viz.process import popen_kwargs, stop_process_group, watch_parent
 
 _LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
@@ -71,6 +72,7 @@ def geom_primitives(model: mujoco.MjModel, geom_id: int) -> list[tuple[str, Any,
     A capsule is a cylinder plus two spheres; a plane a thin box; a mesh its triangles
     (vertices are already in the geom frame after MuJoCo's mesh recentring).
     """
+    # lazy: meshcat only with a viewer (wamlab.sim.view imports this module)
     import meshcat.geometry as mg
 
     gtype = int(model.geom_type[geom_id])
@@ -111,8 +113,6 @@ class ViewerWarning(RuntimeWarning):
 
 
 def _stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
-    from wamlab.viz.process import stop_process_group
-
     stop_process_group(proc, timeout_s)
     if proc.stdout is not None:
         proc.stdout.close()
@@ -129,8 +129,6 @@ def start_server(host: str = "127.0.0.1", *, wait_s: float = 30.0) -> tuple[subp
     """
     if not isinstance(host, str) or not host or any(c.isspace() for c in host):
         raise ViewerError(f"meshcat host must be an address such as '127.0.0.1', got {host!r}")
-    from wamlab.viz.process import popen_kwargs
-
     cmd = [sys.executable, "-u", "-m", "wamlab.viz.meshcat_view", "--host", host, "--parent", str(os.getpid())]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             stdin=subprocess.DEVNULL, **popen_kwargs())
@@ -165,6 +163,7 @@ def start_server(host: str = "127.0.0.1", *, wait_s: float = 30.0) -> tuple[subp
 
 def _connect(zmq_url: str, timeout_s: float):
     """A ``meshcat.Visualizer`` on an existing server, its socket with timeouts (no hang)."""
+    # lazy: meshcat and zmq only with a viewer (wamlab.sim.view imports this module)
     import meshcat
     import zmq
 
@@ -246,7 +245,7 @@ class GuardedVisualizer:
 
 def _is_live(vis: Any) -> bool:
     try:
-        import meshcat
+        import meshcat  # lazy: meshcat only with a viewer
     except ImportError:  # pragma: no cover - meshcat is a dependency
         return False
     return isinstance(vis, meshcat.Visualizer)
@@ -311,6 +310,7 @@ class MeshcatView:
         return f"{self.prefix}/bodies/{name.replace('/', '_')}"
 
     def _build(self) -> None:
+        # lazy: meshcat only with a viewer (wamlab.sim.view imports this module)
         import meshcat.geometry as mg
 
         m = self.model
@@ -350,6 +350,7 @@ class MeshcatView:
 
     def set_arrows(self, name: str, origins: np.ndarray, vectors: np.ndarray, color: int = 0xFF3300) -> None:
         """Draw arrows (line segments) from ``origins`` [N,3] along ``vectors`` [N,3] (world frame)."""
+        # lazy: meshcat only with a viewer (wamlab.sim.view imports this module)
         import meshcat.geometry as mg
 
         origins, vectors = np.asarray(origins, float), np.asarray(vectors, float)
@@ -364,6 +365,7 @@ class MeshcatView:
 
     def set_points(self, name: str, points: np.ndarray, color: int = 0x2266FF, size: float = 0.01) -> None:
         """Draw a point cloud [N,3] (world frame)."""
+        # lazy: meshcat only with a viewer (wamlab.sim.view imports this module)
         import meshcat.geometry as mg
 
         pts = np.asarray(points, dtype=np.float32)
@@ -374,6 +376,7 @@ class MeshcatView:
 
     def set_marker(self, name: str, position: np.ndarray, radius: float = 0.03, color: int = 0x00CC44) -> None:
         """A sphere marking a target point."""
+        # lazy: meshcat only with a viewer (wamlab.sim.view imports this module)
         import meshcat.geometry as mg
 
         path = f"{self.prefix}/overlays/{name}"
@@ -397,12 +400,10 @@ def _serve(host: str, parent: int | None = None) -> None:
     """Run meshcat's ZeroMQ/websocket bridge with its web server bound to ``host`` only;
     exit when process ``parent`` (the one that started this server) is gone."""
     if parent is not None:
-        from wamlab.viz.process import watch_parent
-
         if os.getppid() != parent:  # it died while this process started
             return
         watch_parent(parent, lambda: os._exit(0))
-    from meshcat.servers import zmqserver
+    from meshcat.servers import zmqserver  # lazy: the server's own process imports it
 
     class LoopbackBridge(zmqserver.ZMQWebSocketBridge):
         def make_app(self):

@@ -45,6 +45,7 @@ in a recording of their own (unguarded): a failure to write the user's file is a
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import socket
@@ -56,10 +57,14 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from wamlab import keys
 from wamlab.errors import ConfigError, ViewerError
+from wamlab.sim.env import lerobot_observation
+from wamlab.sim.motion import MotionSpec, decode_motion
+from wamlab.viz.process import popen_kwargs, stop_process_group, supervised
 
 TRACKS = keys.OBS_TRACKS
 TRACKS_VISIBLE = keys.OBS_TRACKS_VISIBLE
@@ -129,7 +134,7 @@ def open_recording(app_id: str = "wamlab", *, save: str | Path | None = None, co
     ``guard=True`` wraps it in :class:`GuardedRecording` (for a live viewer only: the
     ``.rrd`` file of a guarded recording would silently stop too, so both together raise).
     """
-    import rerun as rr
+    import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
     if guard and save is not None:
         raise ConfigError("open_recording: a guarded recording is for a live viewer; write the "
@@ -161,8 +166,6 @@ class _ViewerMissing(ViewerError, FileNotFoundError):
 def _rerun_executable() -> str:
     """The viewer binary of the ``rerun-cli`` package (so no Python wrapper stands between the
     supervisor and the server), else the ``rerun`` command beside this interpreter or on PATH."""
-    import importlib.util
-
     spec = importlib.util.find_spec("rerun_cli")
     for folder in (spec.submodule_search_locations or []) if spec is not None else []:
         binary = Path(folder) / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
@@ -185,8 +188,6 @@ def serve_viewer(*, bind: str = "127.0.0.1", grpc_port: int | None = None, web_p
     """
     if not isinstance(bind, str) or not bind or any(c.isspace() for c in bind):
         raise ConfigError(f"serve_viewer: bind must be an address such as '127.0.0.1', got {bind!r}")
-    from wamlab.viz.process import popen_kwargs, supervised
-
     exe = _rerun_executable()
     grpc_port = grpc_port or _free_port(bind)
     web_port = web_port or _free_port(bind)
@@ -232,8 +233,6 @@ def stop_viewer(proc: subprocess.Popen, timeout_s: float = 10.0) -> None:
     The ``rerun`` entry point is a Python wrapper that runs the real viewer binary as a
     child; terminating the wrapper alone would leave the binary listening.
     """
-    from wamlab.viz.process import stop_process_group
-
     stop_process_group(proc, timeout_s)
 
 
@@ -272,8 +271,6 @@ class SceneLayout:
 
     def __init__(self, model, *, cameras: Mapping[str, tuple[np.ndarray, tuple[int, int]]] | None = None,
                  max_group: int = 2, camera_poses=None) -> None:
-        import mujoco
-
         self.model = model
         self.max_group = int(max_group)
         self.cameras = dict(cameras or {})  # name -> (K [3, 3], (height, width))
@@ -312,8 +309,7 @@ class SceneLayout:
         return out
 
     def _shape(self, g: int):
-        import mujoco
-        import rerun as rr
+        import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
         m = self.model
         gtype, size = int(m.geom_type[g]), np.asarray(m.geom_size[g], np.float32)
@@ -346,8 +342,7 @@ class SceneLayout:
     def log_static(self, rec, root: str = "") -> None:
         """The geoms (static children of their bodies, placed in the body frame) and the
         cameras' frusta; the poses of bodies that never move."""
-        import mujoco
-        import rerun as rr
+        import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
         m = self.model
         for i, b in enumerate(self.bodies):
@@ -369,7 +364,7 @@ class SceneLayout:
 
     def log_frame(self, rec, frame: Mapping[str, Any], root: str = "", first: bool = False) -> None:
         """One frame's body transforms (moving bodies; all of them when ``first``) and camera poses."""
-        import rerun as rr
+        import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
         poses = frame.get(BODY_POSES)
         if poses is not None:
@@ -393,7 +388,7 @@ def blueprint(prefix: str = "", cameras: Sequence[str] = (), signals: Sequence[s
     """A Rerun blueprint: the 3D scene with the cameras in a row below it (left), the time
     series of ``signals`` and the events log (right). ``cameras_in_scene``: the camera
     images live in their frusta (``scene/cameras/<cam>``), else under ``cameras/<cam>``."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # lazy: rerun-sdk only when logging to Rerun
 
     root = f"/{prefix.strip('/')}" if prefix else ""
     view_3d = rrb.Spatial3DView(origin=f"{root}/{SCENE}", name="3D scene",
@@ -422,9 +417,7 @@ def log_episode(rec, episode: Mapping[str, Any], *, fps: float, prefix: str = ""
     ``observation.state`` / ``gating`` (dataset feature names); ``send_blueprint``: send
     :func:`blueprint` for this episode's entities (make it the viewer's layout).
     """
-    import rerun as rr
-
-    from wamlab.sim.motion import MotionSpec, decode_motion
+    import rerun as rr  # lazy: rerun-sdk only when logging to Rerun
 
     if fps <= 0:
         raise ConfigError(f"fps must be positive, got {fps}")
@@ -543,8 +536,6 @@ class RolloutStreams:
         self.frames: dict[str, list] = {}
 
     def frame(self, env, obs: Mapping[str, Any]) -> None:
-        from wamlab.sim.env import lerobot_observation
-
         flat = obs if keys.OBS_MOTION in obs else lerobot_observation(obs)
         w = env.unwrapped.world
         put = self.frames.setdefault

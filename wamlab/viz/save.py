@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -64,8 +67,6 @@ FIGURE_INDEX = "figures.json"
 def _record(out: Path, name: str, files: list[Path], caption: str, timing: bool = False) -> None:
     """Add ``name`` to ``<figure_dir>/figures.json`` (files, caption and whether it plots timings;
     the gallery and ``wamlab compare-figures`` read it)."""
-    import json
-
     index_path = out / FIGURE_INDEX
     try:
         index = json.loads(index_path.read_text()) if index_path.is_file() else {}
@@ -124,7 +125,7 @@ PLOTLY_JS = "plotly.min.js"
 
 def _ensure_plotly_js(folder: Path) -> Path:
     """Write plotly's bundled JavaScript to ``folder/plotly.min.js`` if missing or stale."""
-    from plotly.offline import get_plotlyjs
+    from plotly.offline import get_plotlyjs  # lazy: plotly only when a plotly figure is saved
 
     path = folder / PLOTLY_JS
     source = get_plotlyjs()
@@ -136,8 +137,6 @@ def _ensure_plotly_js(folder: Path) -> Path:
 
 def _finite_or_null(v: Any) -> Any:
     """NaN / inf floats become None (JSON null; an empty CSV cell): strict JSON has no NaN."""
-    import math
-
     if isinstance(v, float) or (getattr(getattr(v, "dtype", None), "kind", "") == "f"
                                 and getattr(v, "ndim", 1) == 0):
         f = float(v)
@@ -208,8 +207,6 @@ def default_figure_dir(notebook_stem: str, quick: bool | None = None, *,
     """
     _check_name(notebook_stem)
     if quick is None:
-        import sys
-
         quick = bool(sys._getframe(1).f_globals.get("QUICK", False))
     base = repository_root(root)
     return base / (QUICK_DIR if quick else SCRATCH_DIR) / notebook_stem

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
+from wamlab.encoders.text import get_text_encoder
 from wamlab.models.baselines.config import BCConfig
 from wamlab.models.common import current_frame, masked_regression_loss, task_list
 from wamlab.nn.vision import ConvEncoder, camera_encoders
@@ -72,8 +73,6 @@ class BCPolicy(Policy):
 
     def _text_encoder(self):
         if self._text is None:
-            from wamlab.encoders.text import get_text_encoder
-
             self._text = get_text_encoder(self.config.text_encoder)
         return self._text
 

@@ -11,22 +11,22 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
+from wamlab import keys
 from wamlab.bench import suite, timeit
+from wamlab.encoders.reconstruction import PRESETS, ConvAutoencoder
+from wamlab.models.flomo.config import (
+    FUTURE_FLOW_LATENT,
+    FUTURE_VIDEO_LATENT,
+    FlomoConfig,
+    obs_latent_key,
+)
+from wamlab.models.flomo.model import FlomoPolicy
 
 
 @suite("flomo")
 def bench_flomo(quick: bool) -> dict[str, Any]:
-    import torch
-
-    from wamlab import keys
-    from wamlab.models.flomo.config import (
-        FUTURE_FLOW_LATENT,
-        FUTURE_VIDEO_LATENT,
-        FlomoConfig,
-        obs_latent_key,
-    )
-    from wamlab.models.flomo.model import FlomoPolicy
-
     torch.set_num_threads(1)
     torch.manual_seed(0)
     reps = 3 if quick else 10
@@ -38,8 +38,6 @@ def bench_flomo(quick: bool) -> dict[str, Any]:
             policy.encoder()
             encoder = "frozen reconstruction (cpu)"
         except FileNotFoundError:  # not trained on this machine: a random one of the same shape
-            from wamlab.encoders.reconstruction import PRESETS, ConvAutoencoder
-
             policy.set_encoder(ConvAutoencoder(PRESETS["cpu"]).eval())
             encoder = "untrained stand-in (cpu shape)"
         obs = {keys.image_key("head"): torch.rand(1, 1, 3, 64, 64), keys.TASK: ["Put the apple in the bowl."]}

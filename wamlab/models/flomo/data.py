@@ -30,10 +30,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import Tensor
 from torch.utils.data import Dataset
 
 from wamlab import keys
+from wamlab.data.collect import flow_window_starts
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset
 from wamlab.models.flomo.config import (
     FUTURE_FLOW_LATENT,
     FUTURE_VIDEO_LATENT,
@@ -41,6 +45,7 @@ from wamlab.models.flomo.config import (
     obs_latent_key,
 )
 from wamlab.models.flomo.tokenize import FlowTokenizer, flow_grid
+from wamlab.train import mix_seed
 
 __all__ = ["LatentWindows", "Repeat", "WeightedStepSampler", "build_latent_windows", "raw_flow_windows"]
 
@@ -57,10 +62,6 @@ def raw_flow_windows(root: str | Path, *, flow_frames: Sequence[int], horizon: i
     head-camera frame, invalid cells 0), ``flow_valid [F, G, G]``, the action chunk, masks,
     strings, ``episode_index`` and ``frame_index`` (the window's first frame).
     """
-    from wamlab.data.collect import flow_window_starts
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset
-
     ds = WamDataset(root)
     feats = ds.features
     if keys.OBS_TRACKS not in feats:
@@ -155,8 +156,6 @@ class LatentWindows(Dataset):
         return {**sub.tensors, **sub.strings}
 
     def save(self, folder: str | Path) -> Path:
-        from safetensors.torch import save_file
-
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         save_file({k: v.contiguous() for k, v in self.tensors.items()}, str(folder / "windows.safetensors"))
@@ -165,8 +164,6 @@ class LatentWindows(Dataset):
 
     @classmethod
     def load(cls, folder: str | Path) -> LatentWindows:
-        from safetensors.torch import load_file
-
         folder = Path(folder)
         return cls(load_file(str(folder / "windows.safetensors")),
                    json.loads((folder / "strings.json").read_text()))
@@ -196,8 +193,6 @@ class WeightedStepSampler:
     """
 
     def __init__(self, sources: Sequence[str], weights: Mapping[str, float], seed: int = 0) -> None:
-        from wamlab.train import mix_seed  # noqa: F401 (checked here, used below)
-
         sources = list(sources)
         self.weights = {k: float(v) for k, v in weights.items() if float(v) > 0}
         if not self.weights:
@@ -212,8 +207,6 @@ class WeightedStepSampler:
         self.seed = int(seed)
 
     def batch_indices(self, step: int, batch_size: int) -> list[int]:
-        from wamlab.train import mix_seed
-
         g = torch.Generator().manual_seed(mix_seed(self.seed, step))
         return torch.multinomial(self.p, batch_size, replacement=True, generator=g).tolist()
 

@@ -66,7 +66,8 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.encoders.text import MINILM_DIM
+from wamlab.encoders.registry import get_encoder
+from wamlab.encoders.text import MINILM_DIM, get_text_encoder
 from wamlab.models.common import current_frame, fill_padded_actions, task_list
 from wamlab.models.flomo.config import (
     FUTURE_FLOW_LATENT,
@@ -211,6 +212,7 @@ class FlomoPolicy(Policy):
     def prepare_data(cls, request: Any) -> Any:
         """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
         policy, its training and held-out data (:func:`wamlab.models.flomo.prepare.prepare_data`)."""
+        # lazy: the data side (wamlab.data, pyarrow) is not needed to build the policy (`wamlab list policies`)
         from wamlab.models.flomo.prepare import prepare_data
 
         return prepare_data(request)
@@ -231,16 +233,12 @@ class FlomoPolicy(Policy):
 
     def encoder(self) -> nn.Module:
         if "reconstruction" not in self._frozen:
-            from wamlab.encoders.registry import get_encoder
-
             self._frozen["reconstruction"] = get_encoder("reconstruction", self.config.encoder_preset,
                                                          device=self.device, progress=False)
         return self._frozen["reconstruction"]
 
     def text_encoder(self):
         if self._text is None:
-            from wamlab.encoders.text import get_text_encoder
-
             self._text = get_text_encoder(self.config.text_encoder)
         return self._text
 

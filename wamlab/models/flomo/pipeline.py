@@ -19,6 +19,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -28,7 +29,22 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.models.flomo.config import FlomoConfig
+from wamlab.cache import (
+    DATASET_CODE,
+    MANIFEST,
+    STATS,
+    cache_root,
+    cached,
+    cached_dataset,
+    config_json,
+    fresh_mode,
+    is_cached,
+    manifest,
+)
+from wamlab.data.collect import CollectConfig
+from wamlab.data.normalize import Normalizer
+from wamlab.encoders.registry import effective_preset, get_encoder
+from wamlab.models.flomo.config import FUTURE_FLOW_LATENT, FlomoConfig
 from wamlab.models.flomo.data import (
     LatentWindows,
     Repeat,
@@ -38,6 +54,7 @@ from wamlab.models.flomo.data import (
 )
 from wamlab.models.flomo.model import FlomoPolicy
 from wamlab.models.flomo.tokenize import FlowTokenizer
+from wamlab.train import TrainConfig, latest_checkpoint, load_policy, train
 
 __all__ = ["APPEARANCE", "DataConfig", "Source", "action_normalizer", "collect_sources", "latent_shape",
            "latent_windows",
@@ -71,8 +88,6 @@ class DataConfig:
 
 
 def _collect_config(cfg: DataConfig, src: Source):
-    from wamlab.data.collect import CollectConfig
-
     return CollectConfig(src.task, episodes=src.episodes, embodiment=src.embodiment, seed=src.seed,
                          tracks=True, track_grid=cfg.track_grid, randomize=cfg.randomize,
                          action_mode=cfg.action_mode, image_size=cfg.image_size)
@@ -83,8 +98,6 @@ def _finished_dataset(ccfg) -> Path | None:
     the sim/data code version it was keyed with (``wamlab.cache.cached_dataset`` keys by
     the source of all of ``wamlab.sim`` and ``wamlab.data``, so any edit there -- most of
     them unrelated to collection -- would otherwise re-collect every study's data)."""
-    from wamlab.cache import MANIFEST, cache_root, config_json
-
     want = json.loads(config_json(ccfg))
     folder = cache_root() / "artifacts" / "datasets" / f"{ccfg.task}-{ccfg.embodiment}"
     found = []
@@ -102,8 +115,6 @@ def collect_sources(cfg: DataConfig, *, workers: int = 1, progress: bool = False
                     reuse: bool = False) -> dict[Source, Path]:
     """Collected dataset folder of every source (``cached_dataset``; with ``reuse``, a
     finished dataset of identical settings from an older sim/data code version is reused)."""
-    from wamlab.cache import DATASET_CODE, STATS, cached_dataset, fresh_mode, is_cached
-
     out = {}
     for s in cfg.sources:
         ccfg = _collect_config(cfg, s)
@@ -120,15 +131,11 @@ def collect_sources(cfg: DataConfig, *, workers: int = 1, progress: bool = False
 def latent_windows(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
                    encoder: torch.nn.Module | None = None) -> tuple[LatentWindows, FlowTokenizer]:
     """All flow windows of the sources as latents, and the tokenizer (its percentile range)."""
-    from wamlab.cache import cached, manifest
-
     roots = collect_sources(cfg, workers=workers, progress=progress)
 
     def enc():
         if encoder is not None:
             return encoder
-        from wamlab.encoders.registry import get_encoder
-
         return get_encoder("reconstruction", cfg.encoder_preset, train_if_missing=True, progress=False)
 
     def build(work: Path) -> dict[str, Any]:
@@ -141,8 +148,6 @@ def latent_windows(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
         w.save(work)
         return tok.state_dict()
 
-    from wamlab.encoders.registry import effective_preset
-
     # `wamlab figures --quick` swaps the cpu encoders for the tiny test ones (WAMLAB_ENCODER_PRESET)
     key = {"data": cfg, "roots": sorted(p.parent.name for p in roots.values()),
            "encoder": effective_preset(cfg.encoder_preset) if encoder is None else "given"}
@@ -153,8 +158,6 @@ def latent_windows(cfg: DataConfig, *, workers: int = 1, progress: bool = False,
 
 def latent_shape(windows: LatentWindows) -> dict[str, int]:
     """``latent_channels`` / ``latent_size`` of the windows' latents (config overrides)."""
-    from wamlab.models.flomo.config import FUTURE_FLOW_LATENT
-
     _, _, c, h, _ = windows.tensors[FUTURE_FLOW_LATENT].shape
     return {"latent_channels": int(c), "latent_size": int(h)}
 
@@ -165,8 +168,6 @@ def action_normalizer(windows: LatentWindows, q: tuple[float, float] = (0.02, 0.
     A dimension that is constant in these windows (range below ``degenerate``) gets the
     range ``centre +- 0.5`` instead of a vanishing one, so values it takes elsewhere (a
     hand that closes only in held-out episodes) stay of order one."""
-    from wamlab.data.normalize import Normalizer
-
     act = windows.tensors[keys.ACTION]
     keep = windows.tensors[keys.MASK_ACTION].bool()
     a = act[keep]
@@ -180,8 +181,6 @@ def action_normalizer(windows: LatentWindows, q: tuple[float, float] = (0.02, 0.
 
 
 def _subset_key(idx: Sequence[int]) -> str:
-    import hashlib
-
     return hashlib.sha256(",".join(map(str, idx)).encode()).hexdigest()[:16]
 
 
@@ -196,9 +195,6 @@ def train_policy(config: FlomoConfig, windows: LatentWindows, *, steps: int, see
     from these weights (stage 2). ``eval_fn(policy) -> float`` runs every ``eval_every``
     steps (its values are stored in the record, e.g. held-out error curves).
     """
-    from wamlab.cache import cached, manifest
-    from wamlab.train import TrainConfig, latest_checkpoint, load_policy, train
-
     tcfg = dict(steps=steps, batch_size=batch_size, lr=lr, weight_decay=1e-6, betas=(0.95, 0.999),
                 warmup_steps=min(50, steps // 10), schedule="cosine", grad_clip=1.0, seed=seed,
                 log_every=max(1, min(50, steps)), progress=progress, device="cpu")
@@ -254,7 +250,5 @@ def train_two_stage(config: FlomoConfig, windows: LatentWindows, *, mid_steps: i
 
 
 def load_trained(path: str | Path) -> FlomoPolicy:
-    from wamlab.train import load_policy
-
     policy, _ = load_policy(path, use_ema=False, device="cpu")
     return policy.eval()

@@ -35,6 +35,27 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.cache import cached, manifest
+from wamlab.data.collect import flow_window_starts
+from wamlab.data.errors import FeatureError
+from wamlab.data.windows import WindowDataset
+from wamlab.encoders.registry import effective_preset, encoder_identity, get_encoder
+from wamlab.models.flomo.config import (
+    FUTURE_FLOW_LATENT,
+    FUTURE_VIDEO_LATENT,
+    MASK_FLOW,
+    obs_latent_key,
+)
+from wamlab.models.flomo.data import LatentWindows, raw_flow_windows
+from wamlab.models.flomo.tokenize import FlowTokenizer
+from wamlab.prepare import (
+    PreparedData,
+    build_config,
+    data_fields,
+    dataset_fingerprint,
+    frame_features,
+    quantile_normalizer,
+)
 
 __all__ = ["flow_latents", "latent_windows", "prepare_data"]
 
@@ -45,12 +66,6 @@ def flow_latents(root: Any, config: Any, *, preset: str, progress: bool = True, 
     ``{"flow": float32 [W, F, C, h, w], "episode": [W], "start": [W] (first frame),
     "lo", "hi": the tokenizer's per-channel range}`` for ``config.flow_frames`` /
     ``flow_window`` and the ``reconstruction`` encoder of ``preset``."""
-    from wamlab.cache import cached, manifest
-    from wamlab.encoders.registry import encoder_identity, get_encoder
-    from wamlab.models.flomo.data import raw_flow_windows
-    from wamlab.models.flomo.tokenize import FlowTokenizer
-    from wamlab.prepare import dataset_fingerprint
-
     frames = tuple(int(t) for t in config.flow_frames)
     key = {"dataset": dataset_fingerprint(root), "encoder": encoder_identity("reconstruction", preset),
            "flow_frames": list(frames), "flow_window": int(config.flow_window), "camera": "head",
@@ -82,16 +97,6 @@ def latent_windows(dataset: Any, config: Any, episodes: list[int], views: dict[s
     ``views``: camera -> reconstruction latents of every frame ``[num_frames, C, h, w]``;
     ``head``: the head camera's (the future video frames); ``flows``: :func:`flow_latents`.
     """
-    from wamlab.data.collect import flow_window_starts
-    from wamlab.data.windows import WindowDataset
-    from wamlab.models.flomo.config import (
-        FUTURE_FLOW_LATENT,
-        FUTURE_VIDEO_LATENT,
-        MASK_FLOW,
-        obs_latent_key,
-    )
-    from wamlab.models.flomo.data import LatentWindows
-
     wd = WindowDataset(dataset, context=1, horizon=config.chunk_size, keys=[], episodes=episodes)
     row = {(int(e), int(t)): j for j, (e, t) in enumerate(zip(flows["episode"], flows["start"]))}
     offsets = np.asarray(config.flow_frames, np.int64)
@@ -120,16 +125,6 @@ def latent_windows(dataset: Any, config: Any, episodes: list[int], views: dict[s
 
 def prepare_data(request: Any) -> Any:
     """The prepare hook (see the module docstring): ``PrepareRequest -> PreparedData``."""
-    from wamlab.data.errors import FeatureError
-    from wamlab.encoders.registry import effective_preset
-    from wamlab.prepare import (
-        PreparedData,
-        build_config,
-        data_fields,
-        frame_features,
-        quantile_normalizer,
-    )
-
     ds = request.dataset
     pose = keys.camera_pose_key("head")
     for k in (keys.OBS_TRACKS, pose, keys.image_key("head")):

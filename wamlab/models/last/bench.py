@@ -11,14 +11,15 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
+from wamlab import keys
 from wamlab.bench import suite, timeit
+from wamlab.models.last.model import FUTURE_LATENT
+from wamlab.policy import make_policy
 
 
 def _obs(config, b: int):
-    import torch
-
-    from wamlab import keys
-
     g = torch.Generator().manual_seed(0)
     obs = {keys.OBS_STATE: torch.randn(b, 1, config.state_dim, generator=g),
            keys.TASK: ["push the wooden block forward onto the red mark"] * b}
@@ -29,12 +30,6 @@ def _obs(config, b: int):
 
 @suite("last")
 def bench_last(quick: bool) -> dict[str, Any]:
-    import torch
-
-    from wamlab import keys
-    from wamlab.models.last.model import FUTURE_LATENT
-    from wamlab.policy import make_policy
-
     torch.set_num_threads(1)
     torch.manual_seed(0)
     policy = make_policy("last", preset="cpu", action_dim=16, state_dim=35, device="cpu").eval()

@@ -337,6 +337,7 @@ class LaSTPolicy(Policy):
     def prepare_data(cls, request: Any) -> Any:
         """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
         policy, its training and held-out data (:func:`wamlab.models.last.prepare.prepare_data`)."""
+        # lazy: the data side (pyarrow) is not needed to build the policy; and a cycle via last.targets
         from wamlab.models.last.prepare import prepare_data
 
         return prepare_data(request)

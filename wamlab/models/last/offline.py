@@ -17,7 +17,11 @@ from typing import Any
 import torch
 
 from wamlab import keys
-from wamlab.cache import policy_module
+from wamlab.cache import cached_json, policy_module
+from wamlab.data.normalize import Normalizer
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset, collate
+from wamlab.train import load_policy
 
 __all__ = ["cached_open_loop_error", "open_loop_error"]
 
@@ -26,11 +30,6 @@ __all__ = ["cached_open_loop_error", "open_loop_error"]
 def open_loop_error(run: str | Path, dataset_root: str | Path, episodes: Sequence[int], *, stride: int = 3,
                     seed: int = 0, batch: int = 64) -> dict[str, Any]:
     """``{"action_mse", "executed_mse", "windows"}`` of the policy in ``run`` (a train out_dir)."""
-    from wamlab.data.normalize import Normalizer
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset, collate
-    from wamlab.train import load_policy
-
     policy, norm_state = load_policy(run, device="cpu")
     norm = Normalizer.from_state_dict(norm_state) if norm_state is not None else None
     c = policy.config
@@ -63,8 +62,6 @@ def open_loop_error(run: str | Path, dataset_root: str | Path, episodes: Sequenc
 def cached_open_loop_error(run: str | Path, dataset_root: str | Path, episodes: Sequence[int], *,
                            stride: int = 3, seed: int = 0) -> dict[str, Any]:
     """:func:`open_loop_error` through :func:`wamlab.cache.cached_json` (keyed by the run folder)."""
-    from wamlab.cache import cached_json
-
     cfg = {"run": str(run), "dataset": str(dataset_root), "episodes": [int(e) for e in episodes],
            "stride": int(stride), "seed": int(seed)}
     return cached_json("last/openloop", cfg,

@@ -32,6 +32,18 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.data.errors import FeatureError
+from wamlab.data.windows import WindowDataset
+from wamlab.encoders.registry import effective_preset
+from wamlab.models.last.targets import TARGET_OUTPUTS, LatentTable, LatentWindows, target_tokens
+from wamlab.prepare import (
+    PreparedData,
+    build_config,
+    data_cameras,
+    data_fields,
+    frame_features,
+    quantile_normalizer,
+)
 
 __all__ = ["TARGET_PRESET", "prepare_data", "target_table"]
 
@@ -43,9 +55,6 @@ def target_table(root: Any, kind: str, arms: tuple[str, ...], *, preset: str = T
                  progress: bool = True, chunk: int = 1024) -> np.ndarray:
     """Target tokens of every frame: float32 ``[num_frames, arms, R, D]`` (row = global
     index), from the cached frozen-encoder features of each arm's camera."""
-    from wamlab.models.last.targets import TARGET_OUTPUTS, target_tokens
-    from wamlab.prepare import frame_features
-
     name, output = TARGET_OUTPUTS[kind]
     per_arm = []
     for cam in arms:
@@ -57,18 +66,6 @@ def target_table(root: Any, kind: str, arms: tuple[str, ...], *, preset: str = T
 
 def prepare_data(request: Any) -> Any:
     """The prepare hook (see the module docstring): ``PrepareRequest -> PreparedData``."""
-    from wamlab.data.errors import FeatureError
-    from wamlab.data.windows import WindowDataset
-    from wamlab.encoders.registry import effective_preset
-    from wamlab.models.last.targets import LatentTable, LatentWindows
-    from wamlab.prepare import (
-        PreparedData,
-        build_config,
-        data_cameras,
-        data_fields,
-        quantile_normalizer,
-    )
-
     ds = request.dataset
     if request.field("use_state"):
         fields = data_fields(request)

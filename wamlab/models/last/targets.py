@@ -44,7 +44,11 @@ from torch.nn import functional as F
 from torch.utils.data import Dataset
 
 from wamlab import keys
+from wamlab.cache import cached
+from wamlab.data.reader import WamDataset
+from wamlab.encoders.registry import cache_key, effective_preset, get_encoder
 from wamlab.models.last.model import FUTURE_LATENT
+from wamlab.prepare import encoder_output
 
 __all__ = [
     "ENCODER_OF",
@@ -115,8 +119,6 @@ def encode_frames(kind: str, encoder: torch.nn.Module, images: Tensor) -> Tensor
 
     ``images`` are uint8 or float in [0, 1] (the encoders resize them).
     """
-    from wamlab.prepare import encoder_output
-
     _check_kind(kind)
     name, output = TARGET_OUTPUTS[kind]
     return target_tokens(kind, encoder_output(name, output, encoder, images))
@@ -124,8 +126,6 @@ def encode_frames(kind: str, encoder: torch.nn.Module, images: Tensor) -> Tensor
 
 def target_shape(kind: str, preset: str = "cpu") -> tuple[int, int]:
     """``(R, D)``: tokens per frame and token width of ``kind`` (encodes one blank frame)."""
-    from wamlab.encoders.registry import get_encoder
-
     enc = get_encoder(_check_kind(kind), preset, train_if_missing=True, progress=False)
     z = encode_frames(kind, enc, torch.zeros(1, 3, 64, 64))
     return int(z.shape[1]), int(z.shape[2])
@@ -135,9 +135,6 @@ def precompute_latents(dataset_root: str | Path, kind: str, cameras: Sequence[st
                        out: str | Path, *, preset: str = "cpu", batch: int = 256) -> Path:
     """Encode every recorded frame of ``cameras`` into ``out/latents.npy``
     ``[total_frames, arms, R, D]`` float32 (row = the dataset's global ``index``)."""
-    from wamlab.data.reader import WamDataset
-    from wamlab.encoders.registry import get_encoder
-
     enc = get_encoder(_check_kind(kind), preset, train_if_missing=True, progress=False)
     ds = WamDataset(dataset_root)
     rows: list[np.ndarray] = []
@@ -164,9 +161,6 @@ def cached_latents(dataset_root: str | Path, kind: str, cameras: Sequence[str] =
     """:func:`precompute_latents` through the artifact cache (keyed by the dataset folder,
     which is itself a content-keyed artifact, the kind, cameras and the encoder checkpoint
     actually used: ``$WAMLAB_ENCODER_PRESET`` may replace the ``cpu`` preset)."""
-    from wamlab.cache import cached
-    from wamlab.encoders.registry import cache_key, effective_preset
-
     name = _check_kind(kind)
     used = effective_preset(preset)  # `wamlab figures --quick` swaps cpu for the test encoders
     config = {"dataset": str(Path(dataset_root).resolve()), "kind": kind, "cameras": list(cameras),

@@ -22,7 +22,13 @@ import math
 import time
 from typing import Any
 
-from wamlab.bench import suite
+import torch
+
+from wamlab import keys
+from wamlab.bench import suite, timeit
+from wamlab.models.mimo.ecm import AdditiveAttention, ECMEncoder
+from wamlab.nn.attention import Attention
+from wamlab.policy import make_config, make_policy, policy_class
 
 LENGTHS = (64, 128, 256, 512, 1024, 2048, 4096)
 
@@ -38,11 +44,6 @@ def fit_exponent(lengths, times) -> float:
 def encoder_scaling(kinds=("ecm", "softmax", "fastformer", "swiftformer"), lengths=LENGTHS, *, batch: int = 4,
                     dim: int = 64, repeats: int = 5, fit_from: int = 512) -> dict[str, Any]:
     """Per-kind forward time (ms) at each length and the fitted exponents."""
-    import torch
-
-    from wamlab.bench import timeit
-    from wamlab.models.mimo.ecm import ECMEncoder
-
     torch.manual_seed(0)
     out: dict[str, Any] = {"lengths": list(lengths), "batch": batch, "dim": dim}
     for kind in kinds:
@@ -65,12 +66,6 @@ def mixing_scaling(lengths=LENGTHS, *, batch: int = 4, dim: int = 64, heads: int
                    fit_from: int = 512) -> dict[str, Any]:
     """The token-mixing operation alone: ECM's additive attention vs 4-head softmax attention
     (SDPA) on ``[batch, N, dim]`` (no embeddings, convs, feed-forwards)."""
-    import torch
-
-    from wamlab.bench import timeit
-    from wamlab.models.mimo.ecm import AdditiveAttention
-    from wamlab.nn.attention import Attention
-
     torch.manual_seed(0)
     mods = {"ecm": AdditiveAttention(dim).eval(), "softmax": Attention(dim, heads).eval()}
     out: dict[str, Any] = {}
@@ -86,10 +81,6 @@ def mixing_scaling(lengths=LENGTHS, *, batch: int = 4, dim: int = 64, heads: int
 
 
 def _obs(cfg, seed: int = 0):
-    import torch
-
-    from wamlab import keys
-
     g = torch.Generator().manual_seed(seed)
     obs = {keys.OBS_STATE: torch.randn(1, cfg.state_dim, generator=g)}
     for cam in cfg.cameras:
@@ -99,10 +90,6 @@ def _obs(cfg, seed: int = 0):
 
 def latency_table(calls: int = 200, names=("act", "mimo")) -> dict[str, Any]:
     """Table III analogue on this machine (ms per ``select_action`` call) and parameter counts."""
-    import torch
-
-    from wamlab.policy import make_config, make_policy, policy_class
-
     out: dict[str, Any] = {}
     for name in names:
         pol = make_policy(name, device="cpu", action_dim=16, state_dim=35).eval()
@@ -127,8 +114,6 @@ def latency_table(calls: int = 200, names=("act", "mimo")) -> dict[str, Any]:
 
 @suite("mimo")
 def bench_mimo(quick: bool) -> dict[str, Any]:
-    import torch
-
     torch.set_num_threads(1)
     sc = encoder_scaling(kinds=("ecm", "softmax") if quick else ("ecm", "softmax", "fastformer", "swiftformer"),
                          repeats=2 if quick else 5)

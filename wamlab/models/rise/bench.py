@@ -19,14 +19,15 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
+from wamlab import keys
 from wamlab.bench import suite, timeit
+from wamlab.encoders.registry import build_encoder
+from wamlab.policy import make_config, make_policy
 
 
 def _obs(config, batch: int):
-    import torch
-
-    from wamlab import keys
-
     g = torch.Generator().manual_seed(0)
     obs = {keys.OBS_STATE: torch.randn(batch, 1, config.state_dim, generator=g),
            keys.TASK: ["pick up the apple"] * batch}
@@ -37,12 +38,6 @@ def _obs(config, batch: int):
 
 @suite("rise")
 def bench_rise(quick: bool) -> dict[str, Any]:
-    import torch
-
-    from wamlab import keys
-    from wamlab.encoders.registry import build_encoder
-    from wamlab.policy import make_config, make_policy
-
     torch.set_num_threads(1)
     build_encoder("semantic", make_config("rise").encoder_preset)  # the constructor only loads it
     torch.manual_seed(0)

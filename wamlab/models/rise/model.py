@@ -59,6 +59,7 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
+from wamlab.encoders.registry import EncoderNotTrainedError, get_encoder
 from wamlab.models.common import action_target, batch_size, current_frame, fill_padded_actions
 from wamlab.models.dit import FlowActionHead, ObservationTokenizer
 from wamlab.models.rise.config import RISEConfig
@@ -88,8 +89,6 @@ def frozen_encoder(config: RISEConfig) -> nn.Module:
     ``FileNotFoundError``) saying how to build it -- ``wamlab train rise`` does in its
     prepare step (:mod:`wamlab.models.rise.prepare`).
     """
-    from wamlab.encoders.registry import EncoderNotTrainedError, get_encoder
-
     try:
         return get_encoder("semantic", config.encoder_preset, train_if_missing=False)
     except EncoderNotTrainedError as exc:
@@ -133,6 +132,7 @@ class RISEBackbone(nn.Module):
             return None
         if self.image_proj is None:
             return self.tokenizer.image_tokens(obs)
+        # lazy: wamlab.prepare pulls the data side (pyarrow), not needed to build the policy
         from wamlab.prepare import feature_key
 
         w = self.image_proj.weight
@@ -225,6 +225,7 @@ class RISEPolicy(Policy):
     def prepare_data(cls, request: Any) -> Any:
         """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
         policy, its training and held-out data (:func:`wamlab.models.rise.prepare.prepare_data`)."""
+        # lazy: the data side (wamlab.data, pyarrow) is not needed to build the policy (`wamlab list policies`)
         from wamlab.models.rise.prepare import prepare_data
 
         return prepare_data(request)

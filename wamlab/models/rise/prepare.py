@@ -24,24 +24,23 @@ from __future__ import annotations
 from typing import Any
 
 from wamlab import keys
+from wamlab.data.windows import WindowDataset
+from wamlab.encoders.registry import build_encoder, effective_preset
+from wamlab.prepare import (
+    FrameFeatures,
+    PreparedData,
+    build_config,
+    data_fields,
+    feature_key,
+    frame_features,
+    quantile_normalizer,
+)
 
 __all__ = ["prepare_data"]
 
 
 def prepare_data(request: Any) -> Any:
     """The prepare hook (see the module docstring): ``PrepareRequest -> PreparedData``."""
-    from wamlab.data.windows import WindowDataset
-    from wamlab.encoders.registry import build_encoder, effective_preset
-    from wamlab.prepare import (
-        FrameFeatures,
-        PreparedData,
-        build_config,
-        data_fields,
-        feature_key,
-        frame_features,
-        quantile_normalizer,
-    )
-
     ds = request.dataset
     preset = effective_preset(request.field("encoder_preset"))
     config = build_config(request, data_fields(request), resolved={"encoder_preset": preset})

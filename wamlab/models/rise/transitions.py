@@ -43,6 +43,7 @@ from wamlab import keys
 from wamlab.metrics import task_progress
 from wamlab.processor import ObservationAdapter
 from wamlab.rng import seed_all
+from wamlab.sim.env import WamEnv
 from wamlab.sim.rollout import rollout
 
 __all__ = [
@@ -209,8 +210,6 @@ def run_subtask_sequence(policy: Any, task: str, *, seed: int, transitions: str 
         keep_frames: keep head-camera frames every ``frame_stride`` steps.
         on_step: optional ``on_step(t, obs, info, gate)`` callback (e.g. logging).
     """
-    from wamlab.sim.env import WamEnv  # the simulator is needed only for rollouts
-
     if transitions not in ("gating", "oracle"):
         raise ValueError(f"transitions must be 'gating' or 'oracle', got {transitions!r}")
     cfg = policy.config

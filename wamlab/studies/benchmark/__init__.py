@@ -103,16 +103,14 @@ from __future__ import annotations
 
 from typing import Any
 
-from wamlab.bench import SUITES, suite
-
 _NAMES = {
     "cells": ("dataset", "dataset_config", "eval_seeds", "expert_mean_length", "rollout_cap", "run_cell",
               "trained_policy", "training_info"),
     "config": ("BENCH_FILE", "FLOW_HEADS", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "SEGMENTS",
-               "SHORT_TASKS", "TARGETS", "WITHIN_NOISE", "BenchmarkConfig"),
+               "SHORT_TASKS", "TARGETS", "BenchmarkConfig"),
     "ladder": ("BenchmarkResults", "rank_policies", "run"),
     "report": ("bench_policies", "bench_record", "figures", "summary", "table"),
-    "verdicts": ("claims", "threshold_verdict"),
+    "verdicts": ("WITHIN_NOISE", "claims", "threshold_verdict"),
 }
 """The submodule that defines each name of the package's API."""
 
@@ -120,21 +118,18 @@ __all__ = sorted(name for names in _NAMES.values() for name in names)
 
 
 def __getattr__(name: str) -> Any:
-    """``benchmark.NAME`` for the names of ``__all__``, from the submodule that defines it;
-    ``bench_policies`` is the suite registered for ``wamlab bench policies`` (this package's
-    :func:`_bench_policies` until the report registers its own on import)."""
-    if name == "bench_policies":
-        return SUITES["policies"]
+    """``benchmark.NAME`` for the names of ``__all__``, from the submodule that defines it,
+    imported on first use (so that a cell's key holds only what it runs: module docstring)."""
     if name in _NAMES["cells"]:
-        from wamlab.studies.benchmark import cells as module
+        from wamlab.studies.benchmark import cells as module  # lazy: on first use
     elif name in _NAMES["config"]:
-        from wamlab.studies.benchmark import config as module
+        from wamlab.studies.benchmark import config as module  # lazy: on first use
     elif name in _NAMES["ladder"]:
-        from wamlab.studies.benchmark import ladder as module
+        from wamlab.studies.benchmark import ladder as module  # lazy: on first use
     elif name in _NAMES["report"]:
-        from wamlab.studies.benchmark import report as module
+        from wamlab.studies.benchmark import report as module  # lazy: on first use
     elif name in _NAMES["verdicts"]:
-        from wamlab.studies.benchmark import verdicts as module
+        from wamlab.studies.benchmark import verdicts as module  # lazy: on first use
     else:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
     return getattr(module, name)
@@ -142,13 +137,3 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
-
-
-@suite("policies")
-def _bench_policies(quick: bool, progress: bool = True) -> dict[str, Any]:
-    """``wamlab bench policies``: :func:`wamlab.studies.benchmark.report.bench_policies`,
-    registered when ``wamlab.bench`` imports this package (``_SUITE_MODULES``) without
-    importing the report."""
-    from wamlab.studies.benchmark.report import bench_policies
-
-    return bench_policies(quick, progress=progress)

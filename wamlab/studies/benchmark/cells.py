@@ -10,17 +10,22 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from wamlab.cache import policy_module
+from wamlab.cache import cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.data.collect import CollectConfig, read_collection
+from wamlab.data.reader import WamDataset
 from wamlab.errors import ConfigError
-from wamlab.evaluate import wilson_interval
+from wamlab.evaluate import EvalResult, evaluate, wilson_interval
+from wamlab.io import load_json
+from wamlab.sim.tasks import get_task
+from wamlab.sim.world import World
 from wamlab.studies.benchmark.config import KIND_EVAL, KIND_RUN, KIND_SEEDS, BenchmarkConfig
+from wamlab.train import SUMMARY
+from wamlab.train_entry import train_cli
 
 
 def dataset_config(task: str, cfg: BenchmarkConfig, *, tracks: bool = False):
     """The :class:`~wamlab.data.collect.CollectConfig` of ``task``'s demonstrations (``tracks``:
     the same episodes with point tracks; rendering never changes the physics)."""
-    from wamlab.data.collect import CollectConfig
-
     return CollectConfig(task=task, episodes=cfg.n_demos, seed=0, only_success=True, image_size=cfg.image_size,
                          tracks=bool(tracks))
 
@@ -28,15 +33,11 @@ def dataset_config(task: str, cfg: BenchmarkConfig, *, tracks: bool = False):
 def dataset(task: str, cfg: BenchmarkConfig, *, tracks: bool = False, workers: int = 1,
             progress: bool = False) -> Path:
     """The (cached) demonstrations of ``task`` (see :func:`dataset_config`)."""
-    from wamlab.cache import cached_dataset
-
     return cached_dataset(dataset_config(task, cfg, tracks=tracks), workers=workers, progress=progress)
 
 
 def expert_mean_length(data: str | os.PathLike) -> float:
     """Mean episode length (control steps) of the demonstrations in ``data``."""
-    from wamlab.data.reader import WamDataset
-
     lengths = WamDataset(data).episode_lengths
     if len(lengths) == 0:
         raise ConfigError(f"{data}: the dataset has no episodes")
@@ -54,8 +55,6 @@ def rollout_cap(mean_length: float, factor: float = 1.5, cap_max: int | None = N
 def _demo_seeds(data: str | os.PathLike) -> tuple[int, list[int]]:
     """``(episodes, seeds)`` of the collection of ``data``: how many episodes it recorded and
     every seed it used (its episodes' and its skipped attempts')."""
-    from wamlab.data.collect import read_collection
-
     col = read_collection(data)
     episodes = col.get("episodes", [])
     seeds = [int(e["seed"]) for e in episodes]
@@ -96,14 +95,10 @@ def trained_policy(policy: str, data: str | os.PathLike, *, steps: int, preset: 
     data and budget gets the same folder. The manifest's ``result`` holds the
     ``TrainResult`` fields :func:`training_info` reads.
     """
-    from wamlab.cache import cached
-
     config = {"policy": policy, "preset": preset, "data": os.fspath(data), "steps": int(steps),
               "overrides": [str(x) for x in overrides], "seed": int(seed)}
 
     def build(work: Path) -> dict[str, Any]:
-        from wamlab.train_entry import train_cli
-
         items = [*config["overrides"], f"train.seed={int(seed)}", f"train.progress={'true' if progress else 'false'}"]
         res = train_cli(policy, data, preset=preset, steps=int(steps), out_dir=work, overrides=items)
         out = {k: _plain(getattr(res, k)) for k in _RESULT_FIELDS if hasattr(res, k)}
@@ -117,10 +112,6 @@ def training_info(run_dir: str | os.PathLike) -> dict[str, Any]:
     """What a cached run reports about its training: the ``TrainResult`` fields stored in
     its manifest, updated with the run's ``training_summary.json`` when it has one. Keys
     that training does not report are absent."""
-    from wamlab.cache import manifest
-    from wamlab.io import load_json
-    from wamlab.train import SUMMARY
-
     info = dict(manifest(run_dir).get("result") or {})
     path = Path(run_dir) / SUMMARY
     if path.is_file():
@@ -132,9 +123,6 @@ def training_info(run_dir: str | os.PathLike) -> dict[str, Any]:
 
 def _reachable(task: str, seed: int, image_size: int) -> bool:
     """Whether the expert reaches the start state of segment task ``task`` at ``seed``."""
-    from wamlab.data.collect import CollectConfig
-    from wamlab.sim.world import World
-
     cfg = CollectConfig(task=task, episodes=1, seed=int(seed), image_size=image_size)
     world = World(cfg.world_config(render=False))
     try:
@@ -163,8 +151,6 @@ def eval_seeds(task: str, n: int, start: int, *, image_size: int = 64, max_tries
     starts after the parent's first subtask, the first ``n`` from ``start`` whose start state
     the scripted expert reaches (cached per task, so every policy is rolled out from the same
     starts; at most ``max_tries``, default ``4 n``, seeds are tried)."""
-    from wamlab.sim.tasks import get_task
-
     spec = get_task(task)
     if spec.segment_of is None or not spec.segment:  # nothing to fast-forward through
         return list(range(int(start), int(start) + int(n)))
@@ -173,8 +159,6 @@ def eval_seeds(task: str, n: int, start: int, *, image_size: int = 64, max_tries
     def scan() -> list[int]:
         return _first_usable(lambda s: _reachable(task, s, image_size), n, start, tries,
                              f"segment task {task!r} (start state reachable)")
-
-    from wamlab.cache import cached_json
 
     key = {"task": task, "n": int(n), "start": int(start), "image_size": int(image_size), "max_tries": tries}
     return [int(s) for s in cached_json(KIND_SEEDS, key, scan, code=[__name__])]
@@ -194,14 +178,10 @@ def _seed_blocks(seeds: Sequence[int]) -> list[tuple[int, int]]:
 def _evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
                   policy: str) -> dict[str, Any]:
     """The cached closed-loop evaluation of a run folder on ``seeds`` (``EvalResult.to_dict``)."""
-    from wamlab.cache import cached_json
-
     key = {"run": os.fspath(run_dir), "task": task, "seeds": [int(s) for s in seeds], "max_steps": int(max_steps),
            "image_size": int(image_size), "device": "cpu"}
 
     def compute() -> dict[str, Any]:
-        from wamlab.evaluate import evaluate
-
         parts = [evaluate(os.fspath(run_dir), task, episodes=count, seed=first, max_steps=int(max_steps),
                           image_size=int(image_size), workers=1, progress=False, device="cpu")
                  for first, count in _seed_blocks(seeds)]
@@ -219,9 +199,6 @@ def _evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int
 def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "short") -> dict[str, Any]:
     """The row of cell (``policy``, ``task``): demonstrations, training and evaluation, each
     cached (see the module docstring)."""
-    from wamlab.evaluate import EvalResult
-    from wamlab.sim.tasks import get_task
-
     data = dataset(task, cfg, tracks=policy in cfg.tracks_policies)
     demos, demo_seeds = _demo_seeds(data)
     mean_len = expert_mean_length(data)
@@ -255,8 +232,6 @@ def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "shor
 
 
 def _error_row(policy: str, task: str, stage: str, exc: BaseException) -> dict[str, Any]:
-    from wamlab.sim.tasks import get_task
-
     return {"policy": policy, "task": task, "stage": stage, "status": "error",
             "error": f"{type(exc).__name__}: {exc}".splitlines()[0][:300],
             "subtasks": len(get_task(task).subtasks), "k": None, "n": 0, "success_rate": None, "ci_lo": None,

@@ -11,7 +11,7 @@ from typing import Any
 
 from wamlab.errors import ConfigError
 from wamlab.seeds import HELD_OUT_SEED
-from wamlab.studies import findings
+from wamlab.sim.tasks import get_task
 
 POLICIES = ("bc", "act", "diffusion", "flow_dit", "bet", "being", "flomo", "mimo", "last", "rise")
 PAPER_MODELS = ("being", "flomo", "mimo", "last", "rise")
@@ -42,10 +42,6 @@ TARGETS: dict[str, Any] = {
 }
 """What the benchmark is expected to reach (the verdicts of :func:`claims`)."""
 
-WITHIN_NOISE = findings.WITHIN_NOISE
-"""The verdict of a rate whose interval straddles its threshold (``findings``' "within
-noise" verdict; "not comparable" where ``findings`` has none)."""
-
 BENCH_FILE = "policies.json"
 KIND_RUN, KIND_EVAL, KIND_SEEDS = "bench/runs", "bench/evals", "bench/eval_seeds"
 
@@ -60,8 +56,6 @@ def _check_int(name: str, v: Any, minimum: int) -> None:
 
 
 def _check_tasks(name: str, tasks: Sequence[str]) -> None:
-    from wamlab.sim.tasks import get_task
-
     for t in tasks:
         try:
             get_task(t)

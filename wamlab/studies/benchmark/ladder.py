@@ -4,11 +4,19 @@ the promoted ones, cells in spawn processes; and :class:`BenchmarkResults`."""
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing as mp
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
+from tqdm.auto import tqdm
+
+from wamlab.cache import STATS
+from wamlab.policy import policy_class
+from wamlab.sim.tasks import get_task
 from wamlab.studies.benchmark.cells import (
     _error_row,
     _plain,
@@ -87,8 +95,6 @@ def rank_policies(rows: Sequence[Mapping[str, Any]], policies: Sequence[str], ta
 
 
 def _cache_counts() -> tuple[int, int]:
-    from wamlab.cache import STATS
-
     return len(STATS.hits), len(STATS.misses)
 
 
@@ -99,8 +105,6 @@ def _cache_counts() -> tuple[int, int]:
 def _cell_job(cfg: BenchmarkConfig, policy: str, task: str, stage: str
               ) -> tuple[dict[str, Any], list[str], list[str], float]:
     """One cell; returns its row and the cache events it caused."""
-    from wamlab.cache import STATS
-
     h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
     try:
         row = run_cell(cfg, policy, task, stage=stage)
@@ -110,16 +114,12 @@ def _cell_job(cfg: BenchmarkConfig, policy: str, task: str, stage: str
 
 
 def _seeds_job(task: str, n: int, start: int, image_size: int) -> tuple[list[int], list[str], list[str], float]:
-    from wamlab.cache import STATS
-
     h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
     seeds = eval_seeds(task, n, start, image_size=image_size)
     return seeds, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
 
 
 def _worker_init() -> None:
-    import torch
-
     torch.set_num_threads(1)
 
 
@@ -128,8 +128,6 @@ def _pool_map(jobs: Sequence[tuple[Callable[..., Any], tuple]], workers: int,
     """Run ``fn(*args)`` for each job in ``workers`` spawn processes of one torch thread each
     (1: here, with this process's threads), calling
     ``done(i, result)`` as each finishes; worker cache events are added to this process's."""
-    from wamlab.cache import STATS
-
     def merge(i: int, out: Any, here: bool) -> None:
         value, hits, misses, build_s = out
         if not here:
@@ -142,9 +140,6 @@ def _pool_map(jobs: Sequence[tuple[Callable[..., Any], tuple]], workers: int,
         for i, (fn, args) in enumerate(jobs):
             merge(i, fn(*args), True)
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
                              initializer=_worker_init) as pool:
         futures = {pool.submit(fn, *args): i for i, (fn, args) in enumerate(jobs)}
@@ -161,10 +156,6 @@ def _run_stage(cfg: BenchmarkConfig, cells: Sequence[tuple[str, str]], stage: st
                ) -> list[dict[str, Any]]:
     """Rows of ``cells`` (in order): datasets and segment seeds first, then the cells, the
     longest rollouts first so that the two processes finish together."""
-    from tqdm.auto import tqdm
-
-    from wamlab.sim.tasks import get_task
-
     if not cells:
         return []
     tasks = list(dict.fromkeys(t for _, t in cells))
@@ -201,8 +192,6 @@ def run(cfg: BenchmarkConfig, progress: bool = True) -> BenchmarkResults:
     reads the results back and an interrupted one resumes."""
     if not isinstance(cfg, BenchmarkConfig):
         raise TypeError(f"run: cfg must be a BenchmarkConfig, got {type(cfg).__name__}")
-    from wamlab.policy import policy_class
-
     for p in cfg.policies:
         policy_class(p)  # ConfigError naming the unknown policy
     t0 = time.perf_counter()

@@ -9,10 +9,13 @@ from pathlib import Path
 from typing import Any
 
 from wamlab.bench import suite
+from wamlab.info import environment_report
+from wamlab.io import save_json
 from wamlab.studies.benchmark.cells import _plain
 from wamlab.studies.benchmark.config import BENCH_FILE, BenchmarkConfig
 from wamlab.studies.benchmark.ladder import BenchmarkResults, run
 from wamlab.studies.plots.benchmark import learning_curves, success_heatmap
+from wamlab.viz.save import save_figure, save_numbers
 
 _TABLE_COLUMNS = ("policy", "task", "stage", "status", "subtasks", "k", "n", "success_rate", "ci_lo", "ci_hi",
                   "task_progress", "mean_steps", "episode_errors", "demos", "expert_mean_length", "rollout_cap",
@@ -30,8 +33,6 @@ def table(results: BenchmarkResults) -> list[dict[str, Any]]:
 
 def bench_record(results: BenchmarkResults) -> dict[str, Any]:
     """The record ``wamlab bench policies`` saves as ``figures/bench/policies.json``."""
-    from wamlab.info import environment_report
-
     return {"suite": "policies", "quick": results.cfg == BenchmarkConfig.quick(),
             "wall_s": results.wall_s, "environment": environment_report(), "results": summary(results)}
 
@@ -51,10 +52,8 @@ def figures(results: BenchmarkResults, figure_dir: str | os.PathLike, *, bench_d
     numbers (``policies.csv`` / ``policies.json``: :func:`table`; ``ranking.json``;
     ``learning_curves.json``) under ``figure_dir``, and, with ``bench_dir``, the record of
     :func:`bench_record` as ``<bench_dir>/policies.json``. Returns the paths by name."""
+    # lazy: matplotlib only when a figure is drawn (not for `wamlab bench policies`)
     import matplotlib.pyplot as plt
-
-    from wamlab.io import save_json
-    from wamlab.viz.save import save_figure, save_numbers
 
     out: dict[str, Path] = {}
     fig = success_heatmap(results)

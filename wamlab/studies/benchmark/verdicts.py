@@ -7,21 +7,21 @@ import dataclasses
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from wamlab.sim.tasks import get_task
 from wamlab.studies.benchmark.config import (
     PAPER_MODELS,
     SEGMENTS,
     SHORT_TASKS,
     TARGETS,
-    WITHIN_NOISE,
     BenchmarkConfig,
 )
 from wamlab.studies.benchmark.ladder import BenchmarkResults
-from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE, Claim
+from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE, WITHIN_NOISE, Claim
 
 
 def threshold_verdict(interval: Sequence[float], threshold: float) -> str:
     """``agrees`` if the interval ``(lo, hi)`` lies at or above ``threshold``, ``disagrees`` if
-    it lies below, else :data:`WITHIN_NOISE`."""
+    it lies below, else :data:`~wamlab.studies.findings.WITHIN_NOISE` (it straddles it)."""
     lo, hi = float(interval[0]), float(interval[1])
     if lo >= threshold:
         return AGREES
@@ -90,8 +90,6 @@ def claims(results: BenchmarkResults, include_timing: bool = True) -> list[Claim
             verdict = NOT_COMPARABLE  # the missing rungs could still make it
         out.append(Claim(f"{p}: short rungs at >= {T['paper_rate']:.2f}", text, f">= {T['paper_rungs']} rungs",
                          verdict, src))
-
-    from wamlab.sim.tasks import get_task
 
     long_rows = [r for r in results.rows if r["policy"] in PAPER_MODELS and r.get("status") == "ok"
                  and len(get_task(r["task"]).subtasks) >= T["long_subtasks"]]

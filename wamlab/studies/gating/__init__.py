@@ -36,7 +36,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from typing import Any
+
+import torch
 
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.metrics import (
@@ -113,8 +116,7 @@ _PLOTS = ("plot_gate_trace", "plot_gate_trace_plotly", "plot_success_table", "pl
 def __getattr__(name: str) -> Any:
     """The study's figures (``gating.plot_*``) live in :mod:`wamlab.studies.plots.gating`."""
     if name in _PLOTS:
-        # imported on first use: the plots module imports this package's constants, so an
-        # import at the top would be circular
+        # lazy: display code, and a cycle (wamlab.studies.plots.gating imports this package)
         from wamlab.studies.plots import gating as plots
 
         return getattr(plots, name)
@@ -123,10 +125,6 @@ def __getattr__(name: str) -> Any:
 
 def run_study(cfg: GatingConfig, *, rrd: str | os.PathLike | None = None, log=print) -> dict[str, Any]:
     """Everything the notebook shows (see the module docstring); returns plain data."""
-    import time
-
-    import torch
-
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     root = dataset(cfg)

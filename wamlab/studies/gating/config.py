@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from wamlab.data.collect import CollectConfig
 from wamlab.studies.gating.paper import LONG_TASK
 
 
@@ -61,7 +62,5 @@ class GatingConfig:
         return sorted(set(s for s in steps if 0 < s <= self.train_steps))
 
     def collect_config(self):
-        from wamlab.data.collect import CollectConfig
-
         return CollectConfig(task=LONG_TASK, episodes=4 * self.episodes_per_subtask, segmented=True,
                              only_success=True, seed=self.data_seed)

@@ -8,8 +8,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import torch
 
 from wamlab import keys
+from wamlab.data.windows import collate
+from wamlab.models.rise.losses import energy_pseudo_responsibility
+from wamlab.models.rise.transitions import match_transitions, transition_events
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, METHODS, PAPER_TABLE_I_AVERAGE, paper_by_horizon
 from wamlab.studies.gating.rollouts import load_run
@@ -75,8 +79,6 @@ def detection_scores(traces: Sequence[Mapping[str, Any]], tolerance: int, delta:
     reference; that policy's instruction was advanced by the oracle). Pooled over
     rollouts: ``precision = TP / detections``, ``recall = TP / boundaries``.
     """
-    from wamlab.models.rise.transitions import match_transitions, transition_events
-
     pools: dict[tuple[str, str], dict[str, Any]] = {}
     for t in traces:
         gate = np.asarray(t["gate"], np.float64)
@@ -106,11 +108,6 @@ def specialization(cfg: GatingConfig, run: str | os.PathLike, root: str | os.Pat
                    per_segment: int = 24) -> list[dict[str, Any]]:
     """Mean manipulation gate ``g^(1)`` and energy pseudo-responsibility ``r~^(1)`` per
     training segment (walk / pick / carry / place) on up to ``per_segment`` frames each."""
-    import torch
-
-    from wamlab.data.windows import collate
-    from wamlab.models.rise.losses import energy_pseudo_responsibility
-
     build_frozen_encoder(policy_config(cfg, "RISE"))  # the methods differ in experts and training only
     policy, norm = load_run(str(run), cfg.train_steps)
     win, _ = training_data(root, policy.config)

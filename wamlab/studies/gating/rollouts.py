@@ -11,8 +11,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from wamlab.cache import policy_module
+from wamlab.cache import cached, cached_json, policy_module
+from wamlab.data.normalize import Normalizer
+from wamlab.models.rise.transitions import RolloutTrace, rerun_episode, run_subtask_sequence
+from wamlab.sim.world import CONTROL_DT
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, LONG_TASK, METHODS, SLUGS
 from wamlab.studies.gating.pool import process_pool
@@ -22,15 +26,13 @@ from wamlab.studies.gating.training import (
     train_identity,
     train_method,
 )
+from wamlab.train import load_policy
 
 _LOADED: dict[tuple[str, int], Any] = {}
 
 
 def load_run(run: str, step: int):
     """``(policy, Normalizer)`` of checkpoint ``step`` of run folder ``run`` (the last one kept in memory)."""
-    from wamlab.data.normalize import Normalizer
-    from wamlab.train import load_policy
-
     key = (run, step)
     if key not in _LOADED:
         policy, norm = load_policy(Path(run) / "checkpoints" / f"step_{step:08d}", use_ema=False, device="cpu")
@@ -43,9 +45,6 @@ def load_run(run: str, step: int):
 def rollout(cfg: GatingConfig, method: str, task: str, seed: int, step: int | None = None,
             run: str | os.PathLike | None = None) -> dict[str, Any]:
     """One long-horizon rollout of ``method`` at checkpoint ``step`` (default: the last), cached."""
-    from wamlab.cache import cached_json
-    from wamlab.models.rise.transitions import run_subtask_sequence
-
     step = cfg.train_steps if step is None else int(step)
     _, transitions = METHODS[method]
     path = str(run) if run is not None else str(train_method(cfg, method))
@@ -54,8 +53,6 @@ def rollout(cfg: GatingConfig, method: str, task: str, seed: int, step: int | No
              "seed": int(seed), "transitions": transitions, "max_steps": cfg.steps_for(task)}
 
     def compute() -> dict[str, Any]:
-        import torch
-
         torch.set_num_threads(1)
         build_frozen_encoder(policy_config(cfg, method))
         policy, norm = load_run(path, step)
@@ -102,17 +99,12 @@ def gate_trace(cfg: GatingConfig, run: str | os.PathLike, method: str = "RISE", 
     """One rollout kept with every head-camera frame (Fig. 7), cached as an artifact
     (``trace.json`` + ``frames.npz``); with ``rrd`` also written as a Rerun recording with the
     gate as a time series."""
-    from wamlab.cache import cached
-    from wamlab.models.rise.transitions import RolloutTrace, rerun_episode, run_subtask_sequence
-
     seed = cfg.eval_seed if seed is None else int(seed)
     _, transitions = METHODS[method]
     ident = {"train": train_identity(cfg, method), "checkpoint": Path(run).name, "task": task, "seed": seed,
              "transitions": transitions, "max_steps": cfg.steps_for(task)}
 
     def build(work: Path) -> None:
-        import torch
-
         torch.set_num_threads(1)
         build_frozen_encoder(policy_config(cfg, method))
         policy, norm = load_run(str(run), cfg.train_steps)
@@ -126,7 +118,7 @@ def gate_trace(cfg: GatingConfig, run: str | os.PathLike, method: str = "RISE", 
     trace = json.loads((path / "trace.json").read_text())
     frames = np.load(path / "frames.npz")["frames"]
     if rrd is not None:
-        from wamlab.sim.world import CONTROL_DT
+        # lazy: display code (rerun-sdk), only with rrd=
         from wamlab.viz.rerun_log import log_episode, open_recording
 
         fields = {f.name for f in dataclasses.fields(RolloutTrace)}

@@ -10,12 +10,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from wamlab import keys
-from wamlab.cache import policy_module
+from wamlab.cache import cached, cached_dataset, policy_module
+from wamlab.data.collect import read_collection
+from wamlab.data.normalize import Normalizer
+from wamlab.data.reader import WamDataset
+from wamlab.data.windows import WindowDataset
+from wamlab.encoders.registry import build_encoder, effective_preset
+from wamlab.models.rise.config import RISEConfig
+from wamlab.policy import make_policy
+from wamlab.sim.tasks import get_task
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, METHODS, SLUGS
 from wamlab.studies.gating.pool import process_pool
+from wamlab.train import TrainConfig, train
 
 # ----------------------------------------------------------------------------------
 # data
@@ -23,8 +33,6 @@ from wamlab.studies.gating.pool import process_pool
 
 def dataset(cfg: GatingConfig, progress: bool = False) -> Path:
     """The segmented dataset's root (collected once, cached), checked by :func:`assert_segmented`."""
-    from wamlab.cache import cached_dataset
-
     root = cached_dataset(cfg.collect_config(), workers=cfg.workers, progress=progress)
     assert_segmented(root)
     return root
@@ -38,10 +46,6 @@ def assert_segmented(root: str | os.PathLike) -> dict[str, Any]:
     ``subtask`` label), which is no long-horizon instruction of a RISE task. Returns
     ``{"episodes", "per_subtask": {index: count}, "instructions": [...]}``.
     """
-    from wamlab.data.collect import read_collection
-    from wamlab.data.reader import WamDataset
-    from wamlab.sim.tasks import get_task
-
     root = Path(root)
     meta = read_collection(root)
     settings = meta["settings"]
@@ -79,10 +83,6 @@ def assert_segmented(root: str | os.PathLike) -> dict[str, Any]:
 def training_data(root: str | os.PathLike, config):
     """``(WindowDataset, Normalizer)`` for a policy config: current frame, ``chunk_size`` actions;
     quantile normalization of state and action (stats saved with the checkpoint)."""
-    from wamlab.data.normalize import Normalizer
-    from wamlab.data.reader import WamDataset
-    from wamlab.data.windows import WindowDataset
-
     ds = WamDataset(root)
     win = WindowDataset(ds, horizon=config.chunk_size,
                         keys=[keys.OBS_STATE] + [keys.image_key(c) for c in config.cameras])
@@ -95,16 +95,12 @@ def training_data(root: str | os.PathLike, config):
 
 
 def policy_config(cfg: GatingConfig, method: str):
-    from wamlab.models.rise.config import RISEConfig
-
     overrides, _ = METHODS[method]
     values = {"warmup_steps": cfg.warmup_steps, "device": "cpu", **dict(cfg.policy_overrides), **overrides}
     return RISEConfig.from_preset(cfg.preset, **values)
 
 
 def _train_config(cfg: GatingConfig):
-    from wamlab.train import TrainConfig
-
     return TrainConfig(steps=cfg.train_steps, batch_size=cfg.batch_size, lr=cfg.lr,
                        warmup_steps=min(cfg.lr_warmup, cfg.train_steps - 1), schedule="cosine",
                        min_lr_ratio=0.1, seed=cfg.seed, log_every=max(1, min(25, cfg.train_steps)),
@@ -112,8 +108,6 @@ def _train_config(cfg: GatingConfig):
 
 
 def train_identity(cfg: GatingConfig, method: str) -> dict[str, Any]:
-    from wamlab.encoders.registry import effective_preset
-
     pcfg = policy_config(cfg, method)
     ident = {"data": cfg.collect_config().identity(),
              "episodes": 4 * cfg.episodes_per_subtask, "policy": pcfg.to_dict(),
@@ -125,12 +119,6 @@ def train_identity(cfg: GatingConfig, method: str) -> dict[str, Any]:
 
 def train_method(cfg: GatingConfig, method: str, root: str | os.PathLike | None = None) -> Path:
     """The trained run folder of ``method`` (cached; ``checkpoints/step_*`` inside)."""
-    import torch
-
-    from wamlab.cache import cached
-    from wamlab.policy import make_policy
-    from wamlab.train import train
-
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r} (have: {list(METHODS)})")
 
@@ -172,7 +160,5 @@ def build_frozen_encoder(policy_config) -> None:
     """The explicit build of the frozen ``semantic`` encoder a RISE policy of
     ``policy_config`` loads (trained and cached once if missing; RISE's constructor only
     loads it): before a policy is built or loaded from a checkpoint."""
-    from wamlab.encoders.registry import build_encoder
-
     if policy_config.vision == "semantic":
         build_encoder("semantic", policy_config.encoder_preset, progress=False)

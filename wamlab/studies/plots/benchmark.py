@@ -7,6 +7,10 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import numpy as np
+
+from wamlab.sim.tasks import get_task
+
 if TYPE_CHECKING:
     from wamlab.studies.benchmark.ladder import BenchmarkResults
 
@@ -16,9 +20,7 @@ __all__ = ["learning_curves", "success_heatmap"]
 def success_heatmap(results: BenchmarkResults):
     """Closed-loop success per policy (rows) and task (columns): successes/trials and the
     Wilson 95 % interval in each cell, grey where a cell was not run."""
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
     pols = [p for p in results.config.get("policies", results.policies) if p in results.policies]
     tasks = results.tasks
     vals = np.full((len(pols), len(tasks)), np.nan)
@@ -56,15 +58,13 @@ def success_heatmap(results: BenchmarkResults):
 
 
 def _subtasks(task: str) -> list:
-    from wamlab.sim.tasks import get_task
-
     return get_task(task).subtasks
 
 
 def learning_curves(results: BenchmarkResults):
     """Held-out loss relative to its first evaluation against step, per cell, one panel per
     task (None if no cell has a curve): the policies' losses have different scales."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     tasks = [t for t in results.tasks if any(r.get("curve") for r in results.rows if r["task"] == t)]
     if not tasks:

@@ -24,7 +24,7 @@ def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
     """Fig. 7 analogue (matplotlib): the manipulation gate and its moving average over a
     rollout, the delta bands, true boundaries, detected transitions, and aligned frames
     titled with their instruction (wrapped, never cut); the legend sits above the trace."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     gate = np.asarray(trace["gate"], np.float64)
     g1 = 1.0 - gate[:, 0]
@@ -79,7 +79,7 @@ def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
 
 def plot_gate_trace_plotly(trace: Mapping[str, Any], delta: float):
     """Interactive version of :func:`plot_gate_trace` (plotly)."""
-    import plotly.graph_objects as go
+    import plotly.graph_objects as go  # lazy: plotly only for the interactive figure
 
     gate = np.asarray(trace["gate"], np.float64)
     t = np.arange(len(gate))
@@ -104,7 +104,7 @@ def plot_gate_trace_plotly(trace: Mapping[str, Any], delta: float):
 
 def plot_success_table(table: Sequence[Mapping[str, Any]]):
     """Bars of SR per horizon and method, ours (solid) beside the paper's Table I (hatched)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     rows = list(table)
     methods = list(METHODS)
@@ -134,7 +134,7 @@ def plot_success_table(table: Sequence[Mapping[str, Any]]):
 
 def plot_training_curve(curve: Sequence[Mapping[str, Any]], histories: Mapping[str, Sequence[Mapping[str, Any]]]):
     """Fig. 5 analogue: SR vs training step (left) and the training losses (right)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
     for m, c in (("GR00T", "tab:gray"), ("RISE", "tab:red")):

@@ -22,6 +22,7 @@ COLORBAR_PX = 12
 def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowing"):
     """``(matplotlib figure, plotly figure)``: success rate (with trials per cell) and held-out L1
     over alpha x k, the paper's stated optimum marked."""
+    # lazy: matplotlib and plotly only when the figures are drawn
     import matplotlib.pyplot as plt
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots

@@ -1,0 +1,73 @@
+"""Merging restricted runs of one benchmark into one table (wamlab.studies.benchmark.merge)."""
+
+import json
+
+import pytest
+
+from wamlab.errors import ConfigError
+from wamlab.studies.benchmark.config import BenchmarkConfig
+from wamlab.studies.benchmark.ladder import BenchmarkResults
+from wamlab.studies.benchmark.merge import load_results, merge_files, merge_results
+
+
+def _row(policy, task, k, n=30):
+    return {"policy": policy, "task": task, "stage": "short", "status": "ok", "k": k, "n": n,
+            "success_rate": k / n, "task_progress": k / n, "ci_lo": 0.0, "ci_hi": 1.0}
+
+
+def _part(tasks, policies, ks, **kw):
+    cfg = BenchmarkConfig.full().restricted(tasks, policies)
+    if kw:
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, **kw)
+    rows = [_row(p, t, ks[(p, t)]) for t in tasks for p in policies]
+    return BenchmarkResults(config=cfg.to_dict(), rows=rows, wall_s=10.0, cache={"hits": 1, "built": 2})
+
+
+def test_parts_join_into_one_ladder_with_a_ranking_over_all_rungs():
+    a = _part(["PushToMark"], ["bc", "act", "being"], {("bc", "PushToMark"): 0, ("act", "PushToMark"): 23,
+                                                      ("being", "PushToMark"): 3})
+    b = _part(["PutInBowl", "CloseCabinet"], ["act", "being"],
+              {("act", "PutInBowl"): 20, ("being", "PutInBowl"): 25, ("act", "CloseCabinet"): 14,
+               ("being", "CloseCabinet"): 0})
+    m = merge_results([b, a], labels=["rungs.json", "push.json"])
+    cfg = m.cfg
+    assert cfg.policies == ("bc", "act", "being")  # the library's order, not the parts'
+    assert cfg.short_tasks == ("PushToMark", "CloseCabinet", "PutInBowl")  # ladder order
+    assert (cfg.top_k, cfg.long_tasks, dict(cfg.own_tasks)) == (0, (), {})
+    assert cfg.policy_overrides == {"being": ("lr=3e-4",)}
+    assert len(m.rows) == 7 and m.cell("act", "PushToMark")["part"] == "push.json"
+    assert m.cell("being", "PutInBowl")["part"] == "rungs.json"
+    # mean success over the three rungs: act (23 + 14 + 20) / 90, being (3 + 0 + 25) / 90, bc 0 (two cells missing)
+    assert [r["policy"] for r in m.ranking] == ["act", "being", "bc"]
+    assert m.ranking[0]["mean_success"] == pytest.approx((23 + 14 + 20) / 90)
+    assert m.wall_s == 20.0 and m.cache == {"hits": 2, "built": 4}
+
+
+def test_parts_of_different_benchmarks_or_overlapping_cells_are_refused():
+    a = _part(["PushToMark"], ["act"], {("act", "PushToMark"): 23})
+    with pytest.raises(ConfigError, match=r"part 1 is not a part of the same benchmark as part 0: n_trials is 10"):
+        merge_results([a, _part(["PutInBowl"], ["act"], {("act", "PutInBowl"): 5}, n_trials=10)])
+    with pytest.raises(ConfigError, match=r"cell act/PushToMark is in both part 0 and part 1"):
+        merge_results([a, _part(["PushToMark"], ["act"], {("act", "PushToMark"): 20})])
+    other = _part(["PutInBowl"], ["act"], {("act", "PutInBowl"): 5}, policy_overrides={"act": ("lr=1e-3",)})
+    with pytest.raises(ConfigError, match=r"policy 'act' trained with overrides \['lr=1e-3'\] in part 1 but \[\] in"):
+        merge_results([a, other])
+    with pytest.raises(ConfigError, match="no results"):
+        merge_results([])
+
+
+def test_records_on_disk_round_trip(tmp_path):
+    a = _part(["PushToMark"], ["act"], {("act", "PushToMark"): 23})
+    b = _part(["PutInBowl"], ["act"], {("act", "PutInBowl"): 5})
+    pa, pb = tmp_path / "push.json", tmp_path / "bowl.json"
+    pa.write_text(json.dumps({"suite": "policies", "results": {**a.to_dict(), "cells": a.rows}}))  # the record layout
+    pb.write_text(json.dumps(b.to_dict()))
+    assert load_results(pa).rows == a.rows
+    m = merge_files([pa, pb])
+    assert [r["part"] for r in m.rows] == ["push.json", "bowl.json"]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"results": {"rows": []}}))
+    with pytest.raises(ConfigError, match="bad.json: not a benchmark record"):
+        load_results(bad)

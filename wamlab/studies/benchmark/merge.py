@@ -1,0 +1,114 @@
+"""One table from several restricted runs of the same benchmark.
+
+A full run of the ladder does not fit every session, so it is run in parts
+(:meth:`BenchmarkConfig.restricted`: some rungs, some policies). :func:`merge_results`
+joins their :class:`BenchmarkResults` into one, refusing parts that are not parts of one
+benchmark:
+
+* every setting of the configs that decides a cell (demos, trials, step cap, preset,
+  training overrides, rollout cap, seeds, image size, ...) must be equal; only which
+  policies and rungs ran (``policies``, ``short_tasks``, ``long_tasks``, ``top_k``,
+  ``own_tasks``, ``workers``) may differ, and a policy's own ``policy_overrides`` must be
+  the same in every part that ran it;
+* a (policy, task) cell may come from one part only.
+
+The merged config lists the union of policies and rungs (in :data:`POLICIES` /
+ladder order), has no long stage of its own (``top_k=0``: the parts decided theirs), and
+its ranking is recomputed over the merged short rungs. Rows keep what their run measured
+and gain ``"part"``, the label of the part they came from (its file, for
+:func:`load_results`). Wall time and cache counts are the parts' sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from wamlab.errors import ConfigError
+from wamlab.io import load_json
+from wamlab.studies.benchmark.config import LONG_TASKS, POLICIES, SHORT_TASKS, BenchmarkConfig
+from wamlab.studies.benchmark.ladder import BenchmarkResults, rank_policies
+
+__all__ = ["MAY_DIFFER", "load_results", "merge_files", "merge_results"]
+
+MAY_DIFFER = ("policies", "short_tasks", "long_tasks", "top_k", "own_tasks", "policy_overrides", "workers")
+"""Config fields in which the parts of one benchmark may differ (``policy_overrides`` per
+policy: see the module docstring)."""
+
+
+def load_results(path: str | os.PathLike) -> BenchmarkResults:
+    """The :class:`BenchmarkResults` of a ``policies.json`` record (``wamlab bench policies``,
+    notebook 08), or of a bare ``BenchmarkResults.to_dict`` JSON."""
+    data = load_json(path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: not a benchmark record (a JSON object)")
+    body = data.get("results", data)
+    if not isinstance(body, dict) or "config" not in body or "rows" not in body and "cells" not in body:
+        raise ConfigError(f"{path}: not a benchmark record (no 'config' and 'rows'/'cells')")
+    if "rows" not in body:  # the record's name for the rows
+        body = {**body, "rows": body["cells"]}
+    return BenchmarkResults.from_dict(body)
+
+
+def _ordered(names: Sequence[str], order: Sequence[str]) -> tuple[str, ...]:
+    rank = {n: i for i, n in enumerate(order)}
+    seen = list(dict.fromkeys(names))
+    return tuple(sorted(seen, key=lambda n: (rank.get(n, len(rank)), seen.index(n))))
+
+
+def merge_results(parts: Sequence[BenchmarkResults], labels: Sequence[str] | None = None) -> BenchmarkResults:
+    """One :class:`BenchmarkResults` from restricted runs of one benchmark (module docstring);
+    ``labels`` name the parts in errors and in each row's ``"part"`` (default ``part 0``, ...)."""
+    parts = list(parts)
+    if not parts:
+        raise ConfigError("merge_results: no results to merge")
+    labels = [f"part {i}" for i in range(len(parts))] if labels is None else [str(x) for x in labels]
+    if len(labels) != len(parts):
+        raise ConfigError(f"merge_results: {len(labels)} labels for {len(parts)} parts")
+    cfgs = [p.cfg for p in parts]
+    first = cfgs[0]
+    for label, cfg in zip(labels[1:], cfgs[1:]):
+        for f in dataclasses.fields(BenchmarkConfig):
+            if f.name in MAY_DIFFER:
+                continue
+            a, b = getattr(first, f.name), getattr(cfg, f.name)
+            if a != b:
+                raise ConfigError(f"merge_results: {label} is not a part of the same benchmark as {labels[0]}: "
+                                  f"{f.name} is {b!r}, not {a!r}")
+    overrides: dict[str, tuple[str, ...]] = {}
+    owner: dict[str, str] = {}
+    for label, cfg in zip(labels, cfgs):
+        for p in cfg.policies:
+            mine = tuple(cfg.policy_overrides.get(p, ()))
+            if p in overrides and overrides[p] != mine:
+                raise ConfigError(f"merge_results: policy {p!r} trained with overrides {list(mine)} in {label} but "
+                                  f"{list(overrides[p])} in {owner[p]}")
+            overrides.setdefault(p, mine)
+            owner.setdefault(p, label)
+    rows: list[dict[str, Any]] = []
+    where: dict[tuple[str, str], str] = {}
+    for label, part in zip(labels, parts):
+        for row in part.rows:
+            cell = (row["policy"], row["task"])
+            if cell in where:
+                raise ConfigError(f"merge_results: cell {cell[0]}/{cell[1]} is in both {where[cell]} and {label}")
+            where[cell] = label
+            rows.append({**row, "part": label})
+    policies = _ordered([p for cfg in cfgs for p in cfg.policies], POLICIES)
+    short = _ordered([t for cfg in cfgs for t in cfg.short_tasks], SHORT_TASKS)
+    long = _ordered([t for cfg in cfgs for t in cfg.long_tasks if t not in short], LONG_TASKS)
+    merged = dataclasses.replace(first, policies=policies, short_tasks=short, long_tasks=long, top_k=0,
+                                 own_tasks={}, policy_overrides={p: v for p, v in overrides.items() if v})
+    ranking = rank_policies([r for r in rows if r.get("stage", "short") == "short"], policies, short)
+    wall = [p.wall_s for p in parts]
+    return BenchmarkResults(config=merged.to_dict(), rows=rows, ranking=ranking, promoted=[],
+                            wall_s=sum(wall) if all(w is not None for w in wall) else None,
+                            cache={k: sum(int(p.cache.get(k, 0)) for p in parts) for k in ("hits", "built")})
+
+
+def merge_files(paths: Sequence[str | os.PathLike]) -> BenchmarkResults:
+    """:func:`merge_results` of the records at ``paths`` (each row's ``"part"``: its file name)."""
+    return merge_results([load_results(p) for p in paths], labels=[Path(p).name for p in paths])
