@@ -6,6 +6,7 @@ import os
 
 import matplotlib
 import nbformat
+import pytest
 
 matplotlib.use("Agg")
 
@@ -291,3 +292,23 @@ def test_committed_gallery_captions_say_what_each_figure_shows():
     headings = {figures.heading_anchor(h) for h in re.findall(r"^## (.+)$", text, re.M)}
     for stem in executed:
         assert f"## {stem}" in text and f"[`{stem}`](#{stem})" in text and stem in headings
+
+
+def test_param_values_are_json_else_strings_and_the_reserved_ones_are_refused():
+    from wamlab.errors import ConfigError
+    from wamlab.figures import parse_params
+
+    got = parse_params(['RESULTS=["a.json", "b.json"]', "N=3", "FLAG=true", "NAME=PushToMark", "EMPTY="])
+    assert got == {"RESULTS": ["a.json", "b.json"], "N": 3, "FLAG": True, "NAME": "PushToMark", "EMPTY": ""}
+    for bad, why in (("QUICK=1", "set by wamlab figures itself"), ("no-equals", "NAME=VALUE"),
+                     ("1X=2", "NAME=VALUE")):
+        with pytest.raises(ConfigError, match=why):
+            parse_params([bad])
+
+
+def test_params_need_the_notebooks_they_are_for(tmp_path):
+    from wamlab.errors import ConfigError
+    from wamlab.figures import run
+
+    with pytest.raises(ConfigError, match="name them with --only"):
+        run(params={"TASKS": ["PushToMark"]}, notebooks_dir=tmp_path, figures_dir=tmp_path / "out")

@@ -22,9 +22,11 @@ import re
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 from wamlab.cache import EVENTS_ENV, collected_stats
 from wamlab.errors import ConfigError
@@ -225,10 +227,12 @@ def notebook_kernel(path: str | os.PathLike) -> tuple[str, str | None]:
 
 
 def execute_notebook(
-    path: Path, figures_dir: Path, *, quick: bool, seed: int, timeout_s: int | None, progress: bool = True
+    path: Path, figures_dir: Path, *, quick: bool, seed: int, timeout_s: int | None, progress: bool = True,
+    params: dict[str, Any] | None = None,
 ) -> NotebookResult:
     """Execute one notebook with papermill into ``figures/<stem>/<stem>.ipynb`` (``progress``:
-    papermill's per-cell bar), on :func:`notebook_kernel`'s kernel."""
+    papermill's per-cell bar), on :func:`notebook_kernel`'s kernel; ``params``: more papermill
+    parameters beside ``QUICK``, ``SEED`` and ``FIGURE_DIR`` (:func:`parse_params`)."""
     import papermill  # lazy: papermill only when notebooks run
 
     kernel, _ = notebook_kernel(path)
@@ -237,7 +241,7 @@ def execute_notebook(
     output = out_dir / f"{path.stem}.ipynb"
     partial = out_dir / f".{path.stem}.partial.ipynb"
     start = time.perf_counter()
-    params = {"QUICK": bool(quick), "SEED": int(seed), "FIGURE_DIR": str(out_dir)}
+    params = {**(params or {}), "QUICK": bool(quick), "SEED": int(seed), "FIGURE_DIR": str(out_dir)}
     with _cache_events() as stats:
         res = _execute(papermill, path, partial, params, timeout_s, start, progress, kernel)
     res.cache, res.kernel = stats, kernel
@@ -248,6 +252,27 @@ def execute_notebook(
     res.output = str(output)
     res.files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
     return res
+
+
+RESERVED_PARAMS = ("QUICK", "SEED", "FIGURE_DIR")
+
+
+def parse_params(items: Sequence[str]) -> dict[str, Any]:
+    """``["NAME=VALUE", ...]`` (``wamlab figures --param``) as papermill parameters: VALUE is
+    read as JSON (numbers, true/false/null, lists, strings in quotes), else kept as a string.
+    ``QUICK``, ``SEED`` and ``FIGURE_DIR`` have their own options and are refused."""
+    out: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.isidentifier():
+            raise ConfigError(f"--param must be NAME=VALUE with NAME a Python identifier, got {item!r}")
+        if name in RESERVED_PARAMS:
+            raise ConfigError(f"--param {name}: set by wamlab figures itself (use --quick / --seed / --out)")
+        try:
+            out[name] = json.loads(value)
+        except json.JSONDecodeError:
+            out[name] = value
+    return out
 
 
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+>")
@@ -369,8 +394,12 @@ def run(
     timeout_s: int | None = None,
     fresh: bool = False,
     progress: bool = True,
+    params: dict[str, Any] | None = None,
 ) -> int:
     """Execute the notebooks; return a process exit code (non-zero if any failed).
+
+    ``params``: more papermill parameters (:func:`parse_params`); they are notebook-specific,
+    so ``only`` must name the notebooks they are for.
 
     ``progress=False`` turns off papermill's cell bars and, through ``$TQDM_DISABLE``, the
     tqdm bars inside the notebook kernels.
@@ -380,15 +409,18 @@ def run(
     the ``test`` encoder preset (``WAMLAB_ENCODER_PRESET``). A full run (re)writes the
     gallery ``<figures_dir>/README.md`` from every executed notebook present.
     """
+    if params and not only:
+        raise ConfigError("--param: parameters belong to particular notebooks; name them with --only")
     old_env = _set_environment(quick, fresh, progress)
     try:
         return _run(quick=quick, only=only, jobs=jobs, seed=seed, notebooks_dir=notebooks_dir,
-                    figures_dir=figures_dir, timeout_s=timeout_s, fresh=fresh, progress=progress)
+                    figures_dir=figures_dir, timeout_s=timeout_s, fresh=fresh, progress=progress,
+                    params=params or {})
     finally:
         _restore_environment(old_env)
 
 
-def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh, progress=True) -> int:
+def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fresh, progress=True, params=None) -> int:
     if jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {jobs}")
     nb_dir, fig_dir = Path(notebooks_dir), Path(figures_dir)
@@ -398,11 +430,11 @@ def _run(*, quick, only, jobs, seed, notebooks_dir, figures_dir, timeout_s, fres
     missing = missing_studies(discover(nb_dir))
     with OutputLock(fig_dir, what="wamlab figures"):
         return _run_locked(notebooks, missing, quick=quick, only=only, jobs=jobs, seed=seed, nb_dir=nb_dir,
-                           fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh, progress=progress)
+                           fig_dir=fig_dir, timeout_s=timeout_s, fresh=fresh, progress=progress, params=params)
 
 
 def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir, timeout_s, fresh,
-                progress=True) -> int:
+                progress=True, params=None) -> int:
     """:func:`run` while holding the figures folder's lock (one ``wamlab figures`` per folder)."""
     fig_dir.mkdir(parents=True, exist_ok=True)
     t_run = time.perf_counter()
@@ -417,7 +449,8 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     if jobs == 1 or len(notebooks) <= 1:
         for nb in notebooks:
             print(f"--> {nb.name}")
-            res = execute_notebook(nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s, progress=progress)
+            res = execute_notebook(nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s, progress=progress,
+                                   params=params)
             print(f"    {res.status} in {res.wall_s:.1f} s; {res.cache_line()}"
                   + (f": {res.error}" if res.error else ""))
             results.append(res)
@@ -425,7 +458,7 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = [
                 pool.submit(execute_notebook, nb, fig_dir, quick=quick, seed=seed, timeout_s=timeout_s,
-                            progress=progress)
+                            progress=progress, params=params)
                 for nb in notebooks
             ]
             for fut in futures:
@@ -439,6 +472,7 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     summary = {
         "quick": quick,
         "seed": seed,
+        **({"params": params} if params else {}),
         "notebooks": [asdict(r) for r in results],
         "missing_studies": missing,
     }

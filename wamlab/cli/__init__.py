@@ -208,6 +208,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rebuild cached datasets, encoders and checkpoints instead of reusing them")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bars (papermill's, and tqdm's inside the notebooks)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="a papermill parameter of the --only notebooks (VALUE read as JSON, else a "
+                        "string; repeatable), e.g. --only 08 --param 'TASKS=[\"PushToMark\"]'")
     p.set_defaults(func=_cmd_figures)
 
     p = sub.add_parser(

@@ -151,6 +151,7 @@ def _cmd_figures(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         fresh=args.fresh,
         progress=not args.no_progress,
+        params=figures.parse_params(args.param),
     )
 
 
