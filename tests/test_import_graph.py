@@ -22,15 +22,6 @@ from pathlib import Path
 PACKAGE_ROOT = Path(__file__).resolve().parents[1] / "wamlab"
 SIM_MAX_LINES = 800
 LAZY = "# lazy:"
-UNMARKED_LAZY_IMPORTS = frozenset({
-    # being is being reworked elsewhere (issue 18); its function-local imports are not yet marked
-    "wamlab/models/being/bench.py",
-    "wamlab/models/being/inference.py",
-    "wamlab/models/being/model.py",
-    "wamlab/models/being/prepare.py",
-    "wamlab/studies/being.py",
-})
-"""Files whose function-local imports may still lack a ``# lazy:`` comment (path from the repository root)."""
 
 
 def module_name(path: Path) -> str:
@@ -231,17 +222,12 @@ def test_unmarked_lazy_imports_are_found():
 
 
 def test_function_local_imports_say_why_they_are_lazy():
-    missing, stale = [], []
+    missing = []
     for path in sorted(PACKAGE_ROOT.rglob("*.py")):
         rel = path.relative_to(PACKAGE_ROOT.parent).as_posix()
-        lines = unmarked_lazy_imports(path.read_text())
-        if rel in UNMARKED_LAZY_IMPORTS:
-            stale += [] if lines else [rel]
-        else:
-            missing += [f"{rel}:{n}" for n in lines]
+        missing += [f"{rel}:{n}" for n in unmarked_lazy_imports(path.read_text())]
     assert not missing, (f"imports inside functions without a `{LAZY} <why>` comment (move them to the "
                          "top of the module, or say why they wait): " + ", ".join(missing))
-    assert not stale, f"no unmarked lazy imports left in {stale}: remove them from UNMARKED_LAZY_IMPORTS"
 
 
 def test_graph_reads_known_edges():

@@ -22,10 +22,12 @@ def _episode(T, seed, robot=True, P=5, D=96):
     hands = pos[:, None] + [[0.3, 0.2, -0.3], [0.3, -0.2, -0.3]] + rng.normal(0, 0.01, (T, 2, 3))
     feet = pos[:, None] + [[0, 0.1, -1.3], [0, -0.1, -1.3]]
     m = encode_motion(head_pos=pos, head_rot=R, hands=hands, feet=feet)
-    return bd.Episode(latents=rng.normal(0, 1, (T, P, D)).astype(np.float32), keypoints=bd.episode_keypoints(m),
+    tokens = rng.normal(0, 1, (T, 1 + 8 * 8, D)).astype(np.float32)  # the cpu encoder's CLS + 8 x 8 patches
+    latents = bd.pool_tokens(torch.from_numpy(tokens), int(round((P - 1) ** 0.5))).numpy()
+    return bd.Episode(latents=latents, keypoints=bd.episode_keypoints(m),
                       state=rng.normal(0, 1, (T, 35)).astype(np.float32) if robot else None,
                       action=rng.normal(0, 1, (T, 16)).astype(np.float32) if robot else None,
-                      task="Walk to the table and pick up the cup.", length=T)
+                      task="Walk to the table and pick up the cup.", length=T, tokens=tokens)
 
 
 def _streams():

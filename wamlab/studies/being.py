@@ -31,6 +31,7 @@ Paper's Table 1 (real G1, 5 trials per cell): GR00T-N1.6 2/15, Psi0 3/15, Being-
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import os
 import time
 from collections.abc import Sequence
@@ -40,10 +41,23 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import ConcatDataset
 
 from wamlab import keys
-from wamlab.cache import STATS, cached, cached_dataset, cached_json, policy_module
+from wamlab.cache import STATS, cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.data import WamDataset
+from wamlab.data.collect import CollectConfig
+from wamlab.data.normalize import Normalizer
+from wamlab.data.windows import WindowDataset
+from wamlab.encoders.registry import build_encoder, effective_preset, get_encoder
+from wamlab.evaluate import evaluate, load_for_eval
 from wamlab.models.being import data as bd
+from wamlab.models.being.inference import measure_latency
+from wamlab.models.being.prepare import dataset_episodes
+from wamlab.policy import make_config, make_policy
+from wamlab.prepare import frame_features
+from wamlab.sim.motion import decode_head_position, decode_local_ee
+from wamlab.train import TrainConfig, load_policy, train
 
 __all__ = [
     "PAPER_TABLE1",
@@ -125,8 +139,6 @@ class BeingStudyConfig:
     def policy_overrides(self) -> dict[str, Any]:
         """Being config overrides: CPU, and the token width of the frozen encoder actually
         used (``wamlab figures --quick`` swaps in the tiny ``test`` encoder preset)."""
-        from wamlab.policy import make_config
-
         pc = make_config("being", self.preset)
         return {"device": "cpu", "latent_dim": encoder_dim(pc.encoder, pc.encoder_preset)}
 
@@ -137,17 +149,12 @@ _ENCODER_DIM: dict[tuple[str, str], int] = {}
 def build_frozen_encoder(cfg: BeingStudyConfig) -> None:
     """The explicit build of the frozen encoder the study's Being policies load (trained and
     cached once if missing; their constructors never train it)."""
-    from wamlab.encoders.registry import build_encoder
-    from wamlab.policy import make_config
-
     pc = make_config("being", cfg.preset)
     build_encoder(pc.encoder, pc.encoder_preset, progress=False)
 
 
 def encoder_dim(encoder: str, preset: str) -> int:
     """Token width of the frozen encoder ``get_encoder(encoder, preset)`` returns here."""
-    from wamlab.encoders.registry import effective_preset, get_encoder
-
     key = (encoder, effective_preset(preset))
     if key not in _ENCODER_DIM:
         enc = get_encoder(encoder, preset, train_if_missing=True)  # the study's explicit build
@@ -161,8 +168,6 @@ def encoder_dim(encoder: str, preset: str) -> int:
 
 
 def _collect_cfgs(cfg: BeingStudyConfig) -> dict[str, Any]:
-    from wamlab.data.collect import CollectConfig
-
     out = {}
     for t in cfg.tasks:
         out[f"robot/{t}"] = CollectConfig(task=t, episodes=cfg.robot_episodes, seed=cfg.seed)
@@ -199,9 +204,7 @@ def collect_data(cfg: BeingStudyConfig) -> dict[str, Path]:
 
 
 def _spawn():
-    import multiprocessing as mp
-
-    return mp.get_context("spawn")
+    return multiprocessing.get_context("spawn")
 
 
 def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder_preset: str = "cpu",
@@ -209,11 +212,6 @@ def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder
     """A dataset's episodes with the frozen encoder's latents, pooled to ``pool`` (the
     tokens of every frame are cached once per (dataset, encoder) by
     :func:`wamlab.prepare.frame_features`, shared with ``wamlab train being``)."""
-    from wamlab.data import WamDataset
-    from wamlab.encoders.registry import effective_preset
-    from wamlab.models.being.prepare import dataset_episodes
-    from wamlab.prepare import frame_features
-
     tokens = frame_features(path, encoder, "head", preset=effective_preset(encoder_preset), progress=False)
     return dataset_episodes(WamDataset(path), tokens, pool, source=source)
 
@@ -232,8 +230,6 @@ def corpus(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, list[bd.E
 
 
 def _corpus(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, list[bd.Episode]]:
-    from wamlab.policy import make_config
-
     pc = make_config("being", cfg.preset, **cfg.policy_overrides())
     kw = dict(encoder=pc.encoder, encoder_preset=pc.encoder_preset, pool=pc.visual_pool)
     out: dict[str, list[bd.Episode]] = {"robot": [], "test": [], "human_vm": [], "human_v": [], "human_m": []}
@@ -280,8 +276,6 @@ def compute_stats(streams: dict[str, list[bd.Episode]], pc, max_windows: int = 3
 
 def normalizer(stats: dict[str, Any]):
     """State z-score and action quantile normalisation, outside the model (DESIGN.md)."""
-    from wamlab.data.normalize import Normalizer
-
     return Normalizer({keys.OBS_STATE: stats["state"], keys.ACTION: stats["action"]},
                       {keys.OBS_STATE: "zscore", keys.ACTION: "quantile"})
 
@@ -291,8 +285,6 @@ def normalizer(stats: dict[str, Any]):
 
 
 def _train_cfg(cfg: BeingStudyConfig, steps: int, lr: float, work: Path):
-    from wamlab.train import TrainConfig
-
     return TrainConfig(steps=steps, batch_size=cfg.batch_size, lr=lr, weight_decay=cfg.weight_decay,
                        warmup_steps=min(cfg.warmup_steps, max(0, steps - 1)), grad_clip=1.0,
                        seed=cfg.seed, out_dir=str(work), progress=False, log_every=max(1, min(25, steps)))
@@ -314,11 +306,6 @@ def _run_job(cfg: BeingStudyConfig, job: str, paths: dict[str, str]) -> tuple[st
 
 
 def _train_job(cfg: BeingStudyConfig, job: str, paths: dict[str, Path]) -> Path:
-    from torch.utils.data import ConcatDataset
-
-    from wamlab.policy import make_policy
-    from wamlab.train import load_policy, train
-
     torch.manual_seed(cfg.seed)
 
     def build(work: Path) -> dict[str, Any]:
@@ -352,13 +339,6 @@ def _train_job(cfg: BeingStudyConfig, job: str, paths: dict[str, Path]) -> Path:
 
 
 def _train_flow_dit(cfg: BeingStudyConfig, paths: dict[str, Path], norm, work: Path) -> dict[str, Any]:
-    from torch.utils.data import ConcatDataset
-
-    from wamlab.data import WamDataset
-    from wamlab.data.windows import WindowDataset
-    from wamlab.policy import make_policy
-    from wamlab.train import train
-
     ref = make_policy("being", preset=cfg.preset, **cfg.policy_overrides()).config
     pol = make_policy("flow_dit", preset="cpu", text_encoder="auto", device="cpu", state_dim=ref.state_dim,
                       action_dim=ref.action_dim, chunk_size=ref.chunk_size, n_action_steps=ref.n_action_steps)
@@ -392,8 +372,6 @@ def train_all(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, Path]:
 
 def train_metrics(ckpts: dict[str, Path]) -> dict[str, Any]:
     """The training summary stored with each artifact (final window means, wall time)."""
-    from wamlab.cache import manifest
-
     return {k: manifest(p).get("result") for k, p in ckpts.items()}
 
 
@@ -404,8 +382,6 @@ def train_metrics(ckpts: dict[str, Path]) -> dict[str, Any]:
 def evaluate_all(cfg: BeingStudyConfig, ckpts: dict[str, Path], methods: Sequence[str] = METHODS,
                  log=print) -> list[dict[str, Any]]:
     """SR / TP per (method, task) on ``eval_episodes`` held-out seeds (cached per cell)."""
-    from wamlab.evaluate import evaluate
-
     rows = []
     for m in methods:
         for t, max_steps in zip(cfg.tasks, cfg.eval_max_steps):
@@ -463,9 +439,6 @@ def motion_prediction(cfg: BeingStudyConfig, ckpts: dict[str, Path], test: Seque
     future visual latents to the true ones; the reference ``constant`` repeats the last
     context frame (no motion, same view). Returns the numbers and a few example windows.
     """
-    from wamlab.sim.motion import decode_head_position, decode_local_ee
-    from wamlab.train import load_policy
-
     out: dict[str, Any] = {"metrics": {}, "examples": []}
     first = load_policy(ckpts[methods[0]], device="cpu")[0]
     c = first.config
@@ -515,10 +488,6 @@ def motion_prediction(cfg: BeingStudyConfig, ckpts: dict[str, Path], test: Seque
 
 def query_latency(ckpt: str | os.PathLike, reps: int = 20) -> dict[str, float]:
     """Cached-prior query vs recompute on a trained checkpoint (same process, 1 thread)."""
-    from wamlab.encoders.registry import build_encoder
-    from wamlab.models.being.inference import measure_latency
-    from wamlab.train import load_policy
-
     torch.set_num_threads(1)
     policy = load_policy(ckpt, device="cpu")[0]
     build_encoder(policy.config.encoder, policy.config.encoder_preset, progress=False)  # loaded on first use
@@ -528,8 +497,6 @@ def query_latency(ckpt: str | os.PathLike, reps: int = 20) -> dict[str, float]:
 def rollout_with_rerun(cfg: BeingStudyConfig, ckpt: str | os.PathLike, task: str, rrd: str | os.PathLike,
                        max_steps: int | None = None) -> dict[str, Any]:
     """One closed-loop episode logged to a Rerun ``.rrd``; refresh / query timings of the runtime."""
-    from wamlab.evaluate import evaluate, load_for_eval
-
     build_frozen_encoder(cfg)
     pol, norm, _ = load_for_eval(ckpt, device="cpu")
     r = evaluate(pol, task, episodes=1, seed=cfg.eval_seed, normalizer=norm, workers=1, progress=False,

@@ -16,19 +16,18 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
+
 from wamlab.bench import suite
+from wamlab.models.being.inference import measure_latency
+from wamlab.policy import make_policy
 
 
 @suite("being")
 def bench_being(quick: bool) -> dict[str, Any]:
     """Cached-prior expert query vs recomputing the prior, cpu preset, same run."""
-    import torch
-
-    from wamlab.policy import make_policy
-
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    from wamlab.models.being.inference import measure_latency
 
     reps = 10 if quick else 40
     pol = make_policy("being", preset="cpu", device="cpu").eval()

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.bench import timeit
 from wamlab.models.being import data as bd
 
 __all__ = ["BeingRuntime"]
@@ -155,8 +156,6 @@ def measure_latency(policy, reps: int = 20, obs: Mapping[str, Any] | None = None
     ``recompute_query_ms`` is a refresh (K-frame encoding + N prior steps) followed by
     the same query; ``prior_refresh_ms`` the refresh alone; ``speedup_x`` their ratio.
     """
-    from wamlab.bench import timeit
-
     policy.eval()
     c = policy.config
     obs = obs if obs is not None else bench_observation(c)

@@ -56,9 +56,11 @@ features instead of DistilBERT; tokens per frame pooled (the paper does not say)
 Deviation of the "cpu" preset (the expert's eyes): the prior's frames are pooled to 2 x 2
 patch tokens (+ CLS), but the expert's current frame in ``O_q`` keeps the encoder's whole
 8 x 8 grid (``query_pool``, 65 tokens, what RISE's backbone reads from the same encoder).
-The push hand and the reach target depend on where the block lies in the image; through
-5 pooled tokens of the weak cpu encoder the expert's arm actions along expert trajectories
-are about 3x further from the expert's than the flow DiT's (``figures/bench/being_eyes.json``).
+The push hand and the reach target depend on where the object lies in the image; through
+5 pooled tokens of the weak cpu encoder the expert's upper-body actions along expert
+trajectories on PushToMark are off by 0.42 (normalised L1; predicting the expert's mean:
+0.65; the flow DiT: 0.22) and its base drifts 0.27 m sideways, with the 65 tokens 0.34 and
+0.02 m at the same budget (``figures/bench/failure_diagnosis.json``).
 The prior keeps its pooling: its cost grows with the square of its sequence.
 
 Deviation of the "cpu" preset (the proprioception remedy, ``wamlab.policy.FLOW_HEAD_REMEDY``):
@@ -78,9 +80,11 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
-from wamlab.encoders.text import MINILM_DIM
+from wamlab.encoders.registry import get_encoder
+from wamlab.encoders.text import MINILM_DIM, get_text_encoder
 from wamlab.models.being import data as bd
 from wamlab.models.being.config import BeingConfig
+from wamlab.models.being.inference import BeingRuntime
 from wamlab.models.common import action_target, fill_padded_actions, task_list
 from wamlab.nn.attention import CapturableAttention, chunk_mask_from_flags
 from wamlab.nn.embed import AdaLNModulation, TimestepEmbedder, modulate, sinusoidal_positions_1d
@@ -405,6 +409,7 @@ class BeingPolicy(Policy):
     def prepare_data(cls, request: Any) -> Any:
         """``wamlab train``'s prepare hook (``wamlab.prepare``): a collected dataset -> this
         policy, its training and held-out data (:func:`wamlab.models.being.prepare.prepare_data`)."""
+        # lazy: the data side (wamlab.data, pyarrow) is not needed to build the policy (`wamlab list policies`)
         from wamlab.models.being.prepare import prepare_data
 
         return prepare_data(request)
@@ -427,8 +432,6 @@ class BeingPolicy(Policy):
                 p.requires_grad_(False)
         self._text = None
         self._encoder = None
-        from wamlab.models.being.inference import BeingRuntime
-
         self.runtime = BeingRuntime(self)
 
     # -- frozen helpers (never in the state dict)
@@ -436,8 +439,6 @@ class BeingPolicy(Policy):
         if self.config.text_encoder is None:
             return None
         if self._text is None:
-            from wamlab.encoders.text import get_text_encoder
-
             self._text = get_text_encoder(self.config.text_encoder)
         feats, mask = self._text.encode_tokens(task_list(tasks, batch))
         return feats.to(self.device), mask.to(self.device)
@@ -448,8 +449,6 @@ class BeingPolicy(Policy):
         builds it; ``wamlab train being`` builds it in its prepare step). Loaded outside
         inference mode, so that its weights are ordinary tensors whatever the caller's mode."""
         if self._encoder is None:
-            from wamlab.encoders.registry import get_encoder
-
             with torch.inference_mode(False), torch.enable_grad():
                 self._encoder = get_encoder(self.config.encoder, self.config.encoder_preset)
         return self._encoder

@@ -34,7 +34,18 @@ import numpy as np
 import torch
 
 from wamlab import keys
+from wamlab.cache import cached_json
+from wamlab.data.errors import FeatureError
+from wamlab.encoders.registry import effective_preset, encoder_identity
 from wamlab.models.being import data as bd
+from wamlab.prepare import (
+    PreparedData,
+    build_config,
+    data_fields,
+    dataset_fingerprint,
+    frame_features,
+    quantile_normalizer,
+)
 
 __all__ = ["dataset_episodes", "prepare_data", "standardization_stats", "window_dataset"]
 
@@ -92,18 +103,6 @@ def standardization_stats(episodes: Sequence[bd.Episode], config: Any, max_windo
 
 def prepare_data(request: Any) -> Any:
     """The prepare hook (see the module docstring): ``PrepareRequest -> PreparedData``."""
-    from wamlab.cache import cached_json
-    from wamlab.data.errors import FeatureError
-    from wamlab.encoders.registry import effective_preset, encoder_identity
-    from wamlab.prepare import (
-        PreparedData,
-        build_config,
-        data_fields,
-        dataset_fingerprint,
-        frame_features,
-        quantile_normalizer,
-    )
-
     ds = request.dataset
     for k, why in ((keys.image_key("head"), "its prior sees the head camera"),
                    (keys.OBS_MOTION, "its prior models the unified motion"),
