@@ -57,12 +57,6 @@ from wamlab.cli.tools import (
 from wamlab.cli.train import (
     _cmd_eval,
     _cmd_train,
-    _coerce,  # noqa: F401
-    _data_module,  # noqa: F401
-    _DatasetNotFound,  # noqa: F401
-    _main_rank,  # noqa: F401
-    _parse_value,  # noqa: F401
-    _train_cli_locked,  # noqa: F401
     parse_overrides,
     train_cli,
 )

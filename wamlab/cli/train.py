@@ -14,18 +14,7 @@ import time
 from pathlib import Path
 
 from wamlab.cli.common import _output_lock, _randomize, check_policy_name, check_task_name
-
-# the names marked F401 are train_cli's helpers, importable as ``wamlab.cli.train.NAME`` too
-from wamlab.train_entry import (
-    _coerce,  # noqa: F401
-    _data_module,  # noqa: F401
-    _DatasetNotFound,  # noqa: F401
-    _main_rank,  # noqa: F401
-    _parse_value,  # noqa: F401
-    _train_cli_locked,  # noqa: F401
-    parse_overrides,  # noqa: F401
-    train_cli,
-)
+from wamlab.train_entry import parse_overrides, train_cli  # noqa: F401 - the CLI's names for them
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
