@@ -62,9 +62,12 @@ def test_records_on_disk_round_trip(tmp_path):
     a = _part(["PushToMark"], ["act"], {("act", "PushToMark"): 23})
     b = _part(["PutInBowl"], ["act"], {("act", "PutInBowl"): 5})
     pa, pb = tmp_path / "push.json", tmp_path / "bowl.json"
-    pa.write_text(json.dumps({"suite": "policies", "results": {**a.to_dict(), "cells": a.rows}}))  # the record layout
+    curve = [{"step": 100, "val_loss": 0.5}]
+    record = {**a.to_dict(), "cells": a.rows, "curves": {"act/PushToMark": curve}}  # the record layout
+    del record["rows"]
+    pa.write_text(json.dumps({"suite": "policies", "results": record}))
     pb.write_text(json.dumps(b.to_dict()))
-    assert load_results(pa).rows == a.rows
+    assert load_results(pa).rows == [{**a.rows[0], "curve": curve}]
     m = merge_files([pa, pb])
     assert [r["part"] for r in m.rows] == ["push.json", "bowl.json"]
     bad = tmp_path / "bad.json"

@@ -41,15 +41,20 @@ policy: see the module docstring)."""
 
 def load_results(path: str | os.PathLike) -> BenchmarkResults:
     """The :class:`BenchmarkResults` of a ``policies.json`` record (``wamlab bench policies``,
-    notebook 08), or of a bare ``BenchmarkResults.to_dict`` JSON."""
+    notebook 08: its table rows get their learning curves back), or of a bare
+    ``BenchmarkResults.to_dict`` JSON."""
     data = load_json(path)
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: not a benchmark record (a JSON object)")
     body = data.get("results", data)
     if not isinstance(body, dict) or "config" not in body or "rows" not in body and "cells" not in body:
         raise ConfigError(f"{path}: not a benchmark record (no 'config' and 'rows'/'cells')")
-    if "rows" not in body:  # the record's name for the rows
-        body = {**body, "rows": body["cells"]}
+    if "rows" not in body:  # the record: table rows ("cells") and their learning curves apart
+        curves = body.get("curves") or {}
+        body = {**body, "rows": [{**{k: v for k, v in row.items() if not (k == "part" and v is None)},
+                                  **({"curve": curves[f"{row['policy']}/{row['task']}"]}
+                                     if f"{row['policy']}/{row['task']}" in curves else {})}
+                                 for row in body["cells"]]}
     return BenchmarkResults.from_dict(body)
 
 

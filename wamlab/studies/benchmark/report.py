@@ -20,7 +20,7 @@ from wamlab.viz.save import save_figure, save_numbers
 _TABLE_COLUMNS = ("policy", "task", "stage", "status", "subtasks", "k", "n", "success_rate", "ci_lo", "ci_hi",
                   "task_progress", "mean_steps", "episode_errors", "demos", "expert_mean_length", "rollout_cap",
                   "eval_seed_first", "step_cap", "stop_step", "best_step", "stop_reason", "converged",
-                  "checkpoint", "train_wall_s", "eval_wall_s", "num_parameters", "error")
+                  "checkpoint", "train_wall_s", "eval_wall_s", "num_parameters", "error", "part")
 
 
 def table(results: BenchmarkResults) -> list[dict[str, Any]]:
