@@ -57,12 +57,18 @@ def figures(results: BenchmarkResults, figure_dir: str | os.PathLike, *, bench_d
 
     out: dict[str, Path] = {}
     fig = success_heatmap(results)
+    cfg = results.config
+    budget = (f"{cfg.get('n_demos')} scripted demos per task, training cap {cfg.get('steps')} steps, "
+              f"{cfg.get('n_trials')} held-out trials per cell, {cfg.get('preset')} presets")
     out["heatmap"] = save_figure(fig, "policy_task_success", figure_dir, caption=(
-        "closed-loop success rate per policy and task: successes/trials and the Wilson 95 % interval per cell"))[0]
+        f"Closed-loop success of every policy (rows) on every task run (columns), Unitree G1 robot in MuJoCo: "
+        f"successes/trials and the Wilson 95 % interval per cell; {budget}; grey: not run"))[0]
     curves = learning_curves(results)
     if curves is not None:
-        out["curves"] = save_figure(curves, "learning_curves", figure_dir,
-                                    caption="held-out learning curve of every trained cell")[0]
+        out["curves"] = save_figure(curves, "learning_curves", figure_dir, caption=(
+            f"Held-out loss of every benchmark training (Unitree G1 robot), relative to its first evaluation, "
+            f"one panel per task and one colour per policy; dashed: hit the step cap while still improving; "
+            f"{budget}"))[0]
     if show:
         plt.show()
     plt.close(fig)

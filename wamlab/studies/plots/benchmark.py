@@ -69,25 +69,28 @@ def learning_curves(results: BenchmarkResults):
     tasks = [t for t in results.tasks if any(r.get("curve") for r in results.rows if r["task"] == t)]
     if not tasks:
         return None
-    ncol = min(4, len(tasks))
+    ncol = min(3, len(tasks))
     nrow = math.ceil(len(tasks) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 2.6 * nrow), squeeze=False)
+    pols = [p for p in results.config.get("policies", results.policies) if p in results.policies]
+    colours = {p: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(pols)}
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol + 2.4, 2.8 * nrow + 0.5), squeeze=False)
     for ax, t in zip(axes.flat, tasks):
         for r in results.rows:
             pts = [c for c in (r.get("curve") or []) if c.get("val_loss") is not None] if r["task"] == t else []
             if pts and float(pts[0]["val_loss"]) > 0:
                 ax.plot([c["step"] for c in pts], [float(c["val_loss"]) / float(pts[0]["val_loss"]) for c in pts],
-                        marker=".", ms=3, lw=1,
-                        label=r["policy"] + (" (not converged)" if r.get("converged") is False else ""))
-        ax.set_title(t, fontsize=8)
-        ax.set_xlabel("step", fontsize=7)
+                        marker=".", ms=3, lw=1, color=colours.get(r["policy"]),
+                        ls="--" if r.get("converged") is False else "-")
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("optimizer step", fontsize=7)
         ax.set_ylabel("held-out loss / first", fontsize=7)
         ax.set_yscale("log")
         ax.tick_params(labelsize=6)
-        ax.legend(fontsize=5)
     for ax in list(axes.flat)[len(tasks):]:
         ax.set_visible(False)
-    fig.suptitle("held-out learning curves, each relative to its first evaluation (dagger in the heatmap: not "
-                 "converged)", fontsize=9)
-    fig.tight_layout()
+    handles = [plt.Line2D([], [], color=colours[p], marker=".", lw=1, label=p) for p in pols]
+    handles.append(plt.Line2D([], [], color="grey", ls="--", lw=1, label="not converged (hit the cap)"))
+    fig.legend(handles=handles, loc="center right", fontsize=7, frameon=False)
+    fig.suptitle("held-out learning curves, each relative to its first evaluation", fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1 - 2.3 / (3.6 * ncol + 2.4), 1))
     return fig
