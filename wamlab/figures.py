@@ -61,10 +61,9 @@ GALLERY_CAPTIONS: dict[str, dict[str, str]] = {
             "tau = 1 to 0 (red) and the paths of every sixth sample (blue)."),
         "sampling_sweep": (
             "Flow-matching toy: sliced 2-Wasserstein distance to held-out data against the number of "
-            "Euler steps N, for each 2-D distribution, training-time schedule (uniform or Beta(1.5, 1)) "
-            "and timestep shift (solid: 1, dashed: 3); grey lines: each distribution's finite-sample "
-            "floor (the distance between two data samples). The interactive version has one panel per "
-            "schedule."),
+            "Euler steps N, one panel per training-time schedule (uniform or Beta(1.5, 1)), one colour "
+            "per 2-D distribution and one line style per timestep shift (solid: 1, dashed: 3); grey "
+            "lines: each distribution's finite-sample floor (the distance between two data samples)."),
         "world_cameras": (
             "The simulated kitchen of the PutInBowl task with the robot embodiment (Unitree G1), seed 0 "
             "after 20 scripted-expert steps: the overview camera and the robot's head, left-wrist and "
@@ -81,8 +80,8 @@ GALLERY_CAPTIONS: dict[str, dict[str, str]] = {
             "FLOMO w/ Video on one held-out PutInBowl window of the robot (Unitree G1): the head view at "
             "t = 0 and the cumulative scene flow as RGB at three future frames, ground truth (top), after "
             "the flow tokenizer's encode -> decode (middle) and predicted by the trained model (bottom); "
-            "R, G, B = the flow along the head camera's x, y, z as in 00_tour's colour key, clipped to "
-            "the tokenizer's range."),
+            "R, G, B = the flow along the head camera's x, y, z (colour key under the head view), "
+            "clipped to the tokenizer's range."),
     },
     "02_ridge_probes": {
         "probe_error_and_success": (
