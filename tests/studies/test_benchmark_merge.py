@@ -74,3 +74,15 @@ def test_records_on_disk_round_trip(tmp_path):
     bad.write_text(json.dumps({"results": {"rows": []}}))
     with pytest.raises(ConfigError, match="bad.json: not a benchmark record"):
         load_results(bad)
+
+
+def test_the_wall_time_of_merged_runs_is_never_a_cold_full_run():
+    from wamlab.studies.benchmark.verdicts import claims
+
+    a = _part(["PushToMark"], ["act"], {("act", "PushToMark"): 23})
+    b = _part(["PutInBowl"], ["act"], {("act", "PutInBowl"): 5})
+    timing = [c for c in claims(merge_results([a, b]), include_timing=True) if c.timing]
+    assert len(timing) == 1 and timing[0].verdict == "not comparable"
+    assert timing[0].what.startswith("summed wall time of 2 merged runs")
+    one = [c for c in claims(a, include_timing=True) if c.timing]
+    assert one[0].what.startswith("wall time of this run")

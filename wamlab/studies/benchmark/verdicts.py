@@ -129,8 +129,11 @@ def claims(results: BenchmarkResults, include_timing: bool = True) -> list[Claim
         built = int(results.cache.get("built") or 0)
         full = dataclasses.replace(results.cfg, seed=0) == BenchmarkConfig.full()
         cold = built >= 2 * len(results.rows)  # at least every cell's training and evaluation built now
-        verdict = (AGREES if minutes <= T["budget_min"] else DISAGREES) if full and cold else NOT_COMPARABLE
-        out.append(Claim(f"wall time of this run ({'full' if full else 'not the full'} config, {built} cached "
+        parts = sorted({str(r["part"]) for r in results.rows if r.get("part") is not None})
+        merged = len(parts) > 1  # benchmark.merge: the parts' wall times summed, never one cold run
+        verdict = (AGREES if minutes <= T["budget_min"] else DISAGREES) if full and cold and not merged else NOT_COMPARABLE
+        what = f"summed wall time of {len(parts)} merged runs" if merged else "wall time of this run"
+        out.append(Claim(f"{what} ({'full' if full else 'not the full'} config, {built} cached "
                          f"artifacts built, {results.cache.get('hits')} reused; the target is for a cold full run)",
                          round(minutes, 1), f"<= {T['budget_min']:.0f}", verdict, src, unit="min", fmt=".1f",
                          timing=True))
