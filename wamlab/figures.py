@@ -471,8 +471,7 @@ def _run_locked(notebooks, missing, *, quick, only, jobs, seed, nb_dir, fig_dir,
     summary = {
         "quick": quick,
         "seed": seed,
-        **({"params": params} if params else {}),
-        "notebooks": [asdict(r) for r in results],
+        "notebooks": [{**asdict(r), **({"params": params} if params else {})} for r in results],
         "missing_studies": missing,
     }
     summary["wall_s"] = time.perf_counter() - t_run
