@@ -18,8 +18,8 @@ Two measurements a researcher takes when a policy with a low held-out loss score
   the base pose, the task's objects and the subtask index, from the policy's own
   rollout (or the expert's, ``autopilot=True``, for comparison).
 
-Both run on one CPU thread and use the seeds given (pass held-out seeds, see
-:mod:`wamlab.seeds`).
+Both use the seeds given (pass held-out seeds, see :mod:`wamlab.seeds`) and the caller's
+torch thread count.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from wamlab.actors import PolicyActor
 from wamlab.errors import ConfigError
@@ -124,7 +123,6 @@ def _dim_names(mode: str, dim: int) -> list[str]:
 
 
 def _load(run: str | os.PathLike, device: str):
-    torch.set_num_threads(1)
     return load_for_eval(run, device=device)
 
 
