@@ -86,6 +86,17 @@ def test_compare_numbers_ignores_timings_and_finds_changes(tmp_path):
     assert any("only in" in d and "extra.json.n" in d for d in diffs)
 
 
+def test_compare_numbers_rtol_forgives_last_bits_only(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d, val in ((a, "3.0354170161332585"), (b, "3.035417016133407")):
+        d.mkdir()
+        (d / "t.csv").write_text(f"k,v\n1,{val}\n")
+    assert figures.compare_numbers(a, b) == ["t.csv[0].v: '3.0354170161332585' != '3.035417016133407'"]
+    assert figures.compare_numbers(a, b, rtol=1e-9) == []
+    (b / "t.csv").write_text("k,v\n1,3.0364\n")
+    assert len(figures.compare_numbers(a, b, rtol=1e-9)) == 1
+
+
 def test_compare_numbers_maps_only_absolute_run_paths(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for run in ("figures", "copy"):

@@ -18,6 +18,11 @@ from wamlab import figures
 
 ROOT = Path(__file__).resolve().parents[1]
 DETERMINISM_BUDGET_S = 60.0
+NUMERIC_RTOL = 1e-9
+"""How far two runs' numbers may differ and still count as the same. A cell reused from the
+cache may have been computed on another CPU or with another BLAS thread count, which reorders
+floating-point reductions (a ridge probe's error moved by 1e-15 relative between CI machines);
+a changed seed, sample or code path moves the same numbers by 1e-3 or more."""
 
 
 @pytest.mark.slow
@@ -40,7 +45,7 @@ def test_every_notebook_runs_quick_and_is_deterministic(tmp_path):
                        only=cheap, fresh=True) == 0
     problems = []
     for name in cheap:
-        diffs = figures.compare_numbers(first / "_quick" / name, second / "_quick" / name)
+        diffs = figures.compare_numbers(first / "_quick" / name, second / "_quick" / name, rtol=NUMERIC_RTOL)
         diffs += figures.compare_files(first / "_quick" / name, second / "_quick" / name)
         if diffs:
             problems.append(f"{name}: quick run not deterministic:\n  " + "\n  ".join(diffs[:10]))
