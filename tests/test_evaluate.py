@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from wamlab import cli, keys
+from wamlab.errors import ConfigError
 from wamlab.evaluate import (
     EpisodeRecord,
     EvalResult,
@@ -163,6 +164,26 @@ def test_scripted_expert_solves_a_short_task(expert_result, tmp_path):
     assert [e.outcome() for e in back.episodes] == [e.outcome() for e in res.episodes]
     assert "SR 1.000 (3/3)" in res.summary()
     assert "| expert | Pick | 3 | 1.00 | 1.00 | 1.00 |" in format_table(res)
+
+
+def _outcome(e):
+    return (e.success, e.progress, e.steps, e.subtasks_done, e.subtask_done_steps, e.error)
+
+
+def test_a_shorter_step_limit_is_the_long_rollouts_cut_short():
+    """``EvalResult.within(c)`` against rollouts actually run with limit ``c``: before the
+    pick, between pick and place, and after the success of a two-subtask task."""
+    long = evaluate("expert", "PutInBowl", episodes=1, seed=0, max_steps=150, progress=False)
+    (ep,) = long.episodes
+    pick, place = ep.subtask_done_steps
+    assert ep.success and pick is not None and pick < place == ep.steps
+    for cut in (pick - 3, (pick + place) // 2, place, place + 5):
+        direct = evaluate("expert", "PutInBowl", episodes=1, seed=0, max_steps=cut, progress=False)
+        assert [_outcome(e) for e in long.within(cut).episodes] == [_outcome(e) for e in direct.episodes], cut
+        assert long.within(cut).max_steps == cut
+    assert long.within((pick + place) // 2).subtask_success == [1.0, 0.0]
+    with pytest.raises(ConfigError, match="beyond the limit"):
+        long.within(151)
 
 
 def test_results_do_not_depend_on_the_worker_count(expert_result):

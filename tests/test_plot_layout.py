@@ -219,3 +219,29 @@ def test_ood_success_condition_labels_do_not_overlap():
     assert all(_apart(_box(legend, fig), _box(ax, fig)) for ax in fig.axes)
     assert all(_apart(_box(legend, fig), _box(t, fig)) for ax in fig.axes for t in ax.get_xticklabels())
     _titles_clear(fig)
+
+
+def test_success_within_cap_steps_up_at_each_success_and_keeps_its_legend_off_the_panels():
+    from wamlab.studies.benchmark.config import BenchmarkConfig
+    from wamlab.studies.benchmark.ladder import BenchmarkResults
+    from wamlab.studies.plots.benchmark import success_within_cap
+
+    def row(policy, task, steps, n=4, mean=40.0):
+        return {"policy": policy, "task": task, "status": "ok", "n": n, "success_steps": steps,
+                "expert_mean_length": mean, "rollout_cap": 120, "converged": policy != "bc",
+                "by_cap": [{"factor": 1.5}, {"factor": 3.0}]}
+
+    cfg = BenchmarkConfig(policies=("bc", "act"), short_tasks=("PushToMark", "PutInBowl"))
+    rows = [row("act", "PushToMark", [40, 60, 80]), row("bc", "PushToMark", []), row("act", "PutInBowl", [100])]
+    fig = success_within_cap(BenchmarkResults(config=cfg.to_dict(), rows=rows))
+    fig.canvas.draw()
+    push = fig.axes[0]
+    act, bc = push.get_lines()[:2]
+    # the step curve reaches k/n at each success time (steps / expert mean) and holds to the cap
+    assert list(act.get_xdata()) == [0.0, 1.0, 1.5, 2.0, 3.0] and list(act.get_ydata()) == [0, 0.25, 0.5, 0.75, 0.75]
+    assert list(bc.get_ydata()) == [0.0, 0.0] and bc.get_linestyle() == "--"
+    assert [ax.get_title() for ax in fig.axes if ax.get_visible()] == ["PushToMark", "PutInBowl"]
+    legend = fig.legends[0]
+    assert all(_apart(_box(legend, fig), _box(ax, fig)) for ax in fig.axes if ax.get_visible())
+    _titles_clear(fig)
+    assert success_within_cap(BenchmarkResults(config=cfg.to_dict(), rows=[{**rows[0], "success_steps": None}])) is None

@@ -189,6 +189,37 @@ class EvalResult:
         return {"min": min(mins), "avg": sum(e.latency_sum_ms for e in self.episodes) / calls,
                 "max": max(maxs), "calls": calls}
 
+    def within(self, max_steps: int) -> EvalResult:
+        """This evaluation as it would have ended with a step limit of ``max_steps`` (at most
+        the limit it ran under).
+
+        A rollout's first ``max_steps`` steps do not depend on its limit: the limit only
+        truncates the episode (``WamlabEnv.step``), nothing before it reads it. So one set
+        of rollouts at a long limit answers every shorter one: an episode that ended by
+        step ``max_steps`` keeps its record; a longer one becomes a failure at
+        ``max_steps`` with the subtasks done by then (progress as ``World.progress``: their
+        fraction) and no error (an error after the limit never happened). What cannot be
+        cut -- the action digest, the latency totals and wall time -- is kept from the full
+        episode, so only the outcome fields (success, progress, steps, subtasks) are
+        comparable with a rollout run at the shorter limit.
+        """
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ConfigError(f"EvalResult.within: max_steps must be a positive int, got {max_steps!r}")
+        if self.max_steps is not None and max_steps > self.max_steps:
+            raise ConfigError(f"EvalResult.within: max_steps {max_steps} is beyond the limit of this evaluation "
+                              f"({self.max_steps})")
+        episodes = []
+        for e in self.episodes:
+            if e.steps <= max_steps:
+                episodes.append(e)
+                continue
+            done_steps = [s if s is not None and s <= max_steps else None for s in e.subtask_done_steps]
+            done = [s is not None for s in done_steps]
+            episodes.append(dataclasses.replace(e, success=False, steps=max_steps, subtasks_done=done,
+                                                subtask_done_steps=done_steps, error=None,
+                                                progress=sum(done) / max(1, len(done))))
+        return dataclasses.replace(self, episodes=episodes, max_steps=max_steps)
+
     def subtask_labels(self, kinds: bool = True) -> list[str]:
         """Column names ``S1 pick``, ``S2 place``, ... (``kinds=False``: ``S1``, ``S2``, ...)."""
         return [f"S{i + 1} {k}" if kinds else f"S{i + 1}" for i, k in enumerate(self.subtask_kinds)]

@@ -117,6 +117,48 @@ def test_rollout_cap_is_the_ceiling_of_factor_times_mean_length():
         B.rollout_cap(0.0)
 
 
+def _episode(i, success, steps, done_steps):
+    from wamlab.evaluate import EpisodeRecord
+
+    done = [d is not None for d in done_steps]
+    return EpisodeRecord(index=i, seed=100000 + i, success=success, progress=sum(done) / len(done), steps=steps,
+                         subtasks_done=done, subtask_done_steps=list(done_steps))
+
+
+def test_eval_fields_report_every_cap_from_one_set_of_rollouts():
+    from wamlab.evaluate import EvalResult
+
+    # expert mean 40 steps: caps 60 (1.5x) and 120 (3x); trials end at 50 (success), 90
+    # (success), 120 (picked at 30, never placed) and 120 (nothing done)
+    episodes = [_episode(0, True, 50, [20, 50]), _episode(1, True, 90, [70, 90]),
+                _episode(2, False, 120, [30, None]), _episode(3, False, 120, [None, None])]
+    ev = EvalResult(policy="act", task="PutInBowl", episodes=episodes, subtask_kinds=["pick", "place"],
+                    subtask_names=["pick", "place"], max_steps=120, checkpoint="/x/checkpoints/best_00000100")
+    cfg = B.BenchmarkConfig(rollout_factor=3.0, report_factors=(1.5,))
+    f = cells.eval_fields(ev, 40.0, cfg)
+    assert (f["k"], f["n"], f["rollout_cap"], f["checkpoint"]) == (2, 4, 120, "best_00000100")
+    assert (f["ci_lo"], f["ci_hi"]) == wilson_interval(2, 4) and f["subtask_success"] == [0.75, 0.5]
+    assert [(b["factor"], b["cap"], b["k"]) for b in f["by_cap"]] == [(1.5, 60, 1), (3.0, 120, 2)]
+    short = f["by_cap"][0]
+    assert short["subtask_success"] == [0.5, 0.25] and (short["ci_lo"], short["ci_hi"]) == wilson_interval(1, 4)
+    assert short["task_progress"] == pytest.approx((1 + 0.5 + 0 + 0) / 4)
+    assert f["success_steps"] == [50, 90] and f["by_cap"][-1]["success_rate"] == f["success_rate"]
+    row = {"policy": "act", "task": "PutInBowl", "status": "ok", **f}
+    flat = B.table(_results([row]))[0]
+    assert (flat["k_1.5x"], flat["cap_1.5x"], flat["rate_1.5x"]) == (1, 60, 0.25) and "k_3x" not in flat
+
+
+def test_report_factors_are_shorter_caps_and_old_records_had_none():
+    with pytest.raises(ConfigError, match="report_factors"):
+        B.BenchmarkConfig(rollout_factor=3.0, report_factors=(3.0,))
+    with pytest.raises(ConfigError, match="report_factors"):
+        B.BenchmarkConfig(report_factors=(1.5, 1.5))
+    old = {k: v for k, v in B.BenchmarkConfig.full().to_dict().items() if k != "report_factors"}
+    old["rollout_factor"] = 1.5  # a record written before report_factors existed
+    back = B.BenchmarkConfig.from_dict(old)
+    assert back.rollout_factor == 1.5 and back.report_factors == ()
+
+
 def test_expert_mean_length_counts_each_episodes_frames():
     import pyarrow.parquet as pq
 
@@ -302,7 +344,10 @@ def test_a_tiny_benchmark_runs_end_to_end_and_resumes_from_the_cache(tmp_cache):
     data = B.dataset("PushToMark", cfg)
     lengths = [e["length"] for e in read_collection(data)["episodes"]]
     assert row["demos"] == 2 and row["expert_mean_length"] == pytest.approx(sum(lengths) / 2)
-    assert row["rollout_cap"] == min(math.ceil(1.5 * sum(lengths) / 2), 6)
+    assert row["rollout_cap"] == min(math.ceil(cfg.rollout_factor * sum(lengths) / 2), 6)
+    assert [b["cap"] for b in row["by_cap"]] == [min(math.ceil(f * sum(lengths) / 2), 6)
+                                                 for f in (*cfg.report_factors, cfg.rollout_factor)]
+    assert row["run"].startswith("bench/runs/bc/") and (tmp_cache / "artifacts" / row["run"]).is_dir()
     assert row["n"] == 2 and row["eval_seed_first"] == cfg.eval_seed and row["stop_step"] == 2
     ev_dirs = list((tmp_cache / "artifacts" / "bench" / "evals").glob("*/result.json"))
     (ev,) = [EvalResult.from_dict(json.loads(p.read_text())) for p in ev_dirs]
@@ -328,3 +373,15 @@ def test_a_restricted_run_judges_the_paper_models_against_the_whole_ladder():
     rows += [_row(p, t, 0, 30) for p in ("flomo", "being") for t in ("CloseCabinet", "PutInBowl", "MovePick")]
     by = _by_what(B.claims(_results(rows, cfg=part)))
     assert by["flomo: short rungs at >= 0.60"].verdict == DISAGREES
+
+
+def test_summary_markdown_names_each_tasks_best_cell_with_its_shorter_caps():
+    by_cap = [{"factor": 1.5, "cap": 97, "k": 20, "n": 30}, {"factor": 3.0, "cap": 194, "k": 25, "n": 30}]
+    rows = [{**_row("act", "PushToMark", 25, 30), "rollout_cap": 194, "demos": 50, "by_cap": by_cap},
+            {**_row("bc", "PushToMark", 3, 30), "rollout_cap": 194, "demos": 50, "converged": False},
+            _row("bc", "Move", 0, 0, status="error")]
+    text = B.summary_markdown(_results(rows))
+    lo, hi = wilson_interval(25, 30)
+    assert text.startswith(f"* **PushToMark**: best act with 25/30 (0.83, interval [{lo:.2f}, {hi:.2f}]) within "
+                           "the rollout cap of 194 steps; 20/30 within 97 steps (1.5x), 50 demos")
+    assert "Failed cells: bc/Move." in text and "Not converged: bc/PushToMark." in text

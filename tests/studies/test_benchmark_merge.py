@@ -86,3 +86,39 @@ def test_the_wall_time_of_merged_runs_is_never_a_cold_full_run():
     assert timing[0].what.startswith("summed wall time of 2 merged runs")
     one = [c for c in claims(a, include_timing=True) if c.timing]
     assert one[0].what.startswith("wall time of this run")
+
+
+def test_a_records_per_cell_lists_come_back_and_flat_cap_columns_do_not_double(tmp_path):
+    from wamlab.studies.benchmark.report import summary, table
+
+    row = {**_row("act", "PutInBowl", 2, 4), "rollout_cap": 120, "success_steps": [50, 90], "run": "bench/runs/act/k",
+           "by_cap": [{"factor": 1.5, "cap": 60, "k": 1, "n": 4, "success_rate": 0.25, "ci_lo": 0.05, "ci_hi": 0.7},
+                      {"factor": 3.0, "cap": 120, "k": 2, "n": 4, "success_rate": 0.5, "ci_lo": 0.15, "ci_hi": 0.85}]}
+    res = BenchmarkResults(config=BenchmarkConfig.full().restricted(["PutInBowl"], ["act"]).to_dict(), rows=[row],
+                           wall_s=1.0, cache={})
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"suite": "policies", "results": summary(res)}))
+    back = load_results(path)
+    assert table(back) == table(res) and table(back)[0]["k_1.5x"] == 1
+    (got,) = back.rows
+    assert got["by_cap"] == row["by_cap"] and got["success_steps"] == [50, 90] and "k_1.5x" not in got
+
+
+def test_reevaluation_changes_only_how_cells_are_rolled_out(tmp_path, monkeypatch):
+    from wamlab.studies.benchmark.reevaluate import reevaluate, run_folder
+
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "cache"))
+    part = _part(["PushToMark"], ["act"], {("act", "PushToMark"): 23})
+    with pytest.raises(ConfigError, match=r"\['n_trials'\] are not evaluation settings"):
+        reevaluate(part, n_trials=50, progress=False)
+    with pytest.raises(ConfigError, match="cell act/PushToMark names no run folder"):
+        reevaluate(part, rollout_factor=3.0, progress=False)
+    run = tmp_path / "cache" / "artifacts" / "bench" / "runs" / "act" / "k"
+    assert run_folder({"policy": "act", "task": "PushToMark", "run": "bench/runs/act/k"}) == run
+    with pytest.raises(ConfigError, match="does not exist"):
+        reevaluate(part, runs={"act/PushToMark": run}, progress=False)
+    run.mkdir(parents=True)
+    (run / "_artifact.json").write_text(json.dumps({"result": {"wall_s": 99.0}}))
+    part.rows[0]["train_wall_s"] = 100.0
+    with pytest.raises(ConfigError, match="is not the recorded training"):
+        reevaluate(part, runs={"act/PushToMark": run}, progress=False)

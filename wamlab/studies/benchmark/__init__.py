@@ -39,12 +39,16 @@ One cell = (policy, task)
    seeds from ``eval_seed`` up (checked to be disjoint from every demonstration seed;
    for a segment task, seeds whose start state the expert cannot reach are skipped, the
    same for every policy: :func:`eval_seeds`), each capped at ``ceil(rollout_factor *
-   the demonstrations' mean episode length)`` control steps (:func:`rollout_cap`). The
-   evaluation is cached too (``wamlab.cache.cached_json``), per run folder and settings.
+   the demonstrations' mean episode length)`` control steps (:func:`rollout_cap`;
+   :data:`ROLLOUT_FACTOR` says why 3x). The evaluation is cached too
+   (``wamlab.cache.cached_json``), per run folder and settings.
 4. **The row**: successes ``k`` of ``n`` trials, the success rate with its Wilson 95 %
    interval (:func:`wamlab.evaluate.wilson_interval`), task progress, per-subtask
    success, the training fields above, training and evaluation wall time, demos, the
-   expert's mean length and the rollout cap.
+   expert's mean length, the rollout cap, the run folder, the step at which each
+   successful trial ended, and ``by_cap``: the same rates within each shorter cap of
+   ``report_factors`` (1.5x by default), read off the same rollouts
+   (:func:`eval_fields`).
 
 Cells run in ``workers`` spawn processes with one torch thread each (two independent
 1-thread trainings are ~1.7x faster than one 2-thread training on a 2-core machine); the
@@ -91,8 +95,10 @@ Modules
 -------
 :mod:`~wamlab.studies.benchmark.config` (the ladder, targets and :class:`BenchmarkConfig`),
 :mod:`~wamlab.studies.benchmark.cells` (one cell and its cached builds),
-:mod:`~wamlab.studies.benchmark.ladder` (:func:`run`), :mod:`~wamlab.studies.benchmark.report`
-(table, figures, ``wamlab bench policies``) and :mod:`~wamlab.studies.benchmark.verdicts`
+:mod:`~wamlab.studies.benchmark.ladder` (:func:`run`),
+:mod:`~wamlab.studies.benchmark.reevaluate` (a saved record's policies rolled out again under
+new closed-loop settings), :mod:`~wamlab.studies.benchmark.report` (table, figures,
+``wamlab bench policies``) and :mod:`~wamlab.studies.benchmark.verdicts`
 (:func:`claims`). The names of ``__all__`` are imported from them on first use, so that a
 cached cell depends on what it runs (``cells``, ``config`` and what they import) and not on
 the report, its plots or the verdicts (:mod:`wamlab.codekey`: this file runs whenever a
@@ -104,12 +110,13 @@ from __future__ import annotations
 from typing import Any
 
 _NAMES = {
-    "cells": ("dataset", "dataset_config", "eval_seeds", "expert_mean_length", "rollout_cap", "run_cell",
-              "trained_policy", "training_info"),
-    "config": ("BENCH_FILE", "FLOW_HEADS", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "SEGMENTS",
-               "SHORT_TASKS", "TARGETS", "BenchmarkConfig"),
+    "cells": ("dataset", "dataset_config", "eval_fields", "eval_seeds", "evaluate_run", "expert_mean_length",
+              "rollout_cap", "run_cell", "trained_policy", "training_info"),
+    "config": ("BENCH_FILE", "FLOW_HEADS", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "ROLLOUT_FACTOR",
+               "SEGMENTS", "SHORT_TASKS", "TARGETS", "BenchmarkConfig"),
     "ladder": ("BenchmarkResults", "rank_policies", "run"),
-    "report": ("bench_policies", "bench_record", "figures", "summary", "table"),
+    "reevaluate": ("EVAL_SETTINGS", "reevaluate"),
+    "report": ("bench_policies", "bench_record", "figures", "summary", "summary_markdown", "table"),
     "verdicts": ("WITHIN_NOISE", "claims", "threshold_verdict"),
 }
 """The submodule that defines each name of the package's API."""
@@ -126,6 +133,8 @@ def __getattr__(name: str) -> Any:
         from wamlab.studies.benchmark import config as module  # lazy: on first use
     elif name in _NAMES["ladder"]:
         from wamlab.studies.benchmark import ladder as module  # lazy: on first use
+    elif name in _NAMES["reevaluate"]:
+        from wamlab.studies.benchmark import reevaluate as module  # lazy: on first use
     elif name in _NAMES["report"]:
         from wamlab.studies.benchmark import report as module  # lazy: on first use
     elif name in _NAMES["verdicts"]:

@@ -175,15 +175,16 @@ def _seed_blocks(seeds: Sequence[int]) -> list[tuple[int, int]]:
     return [(a, b) for a, b in blocks]
 
 
-def _evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
-                  policy: str) -> dict[str, Any]:
-    """The cached closed-loop evaluation of a run folder on ``seeds`` (``EvalResult.to_dict``)."""
+def evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
+                  policy: str, workers: int = 1) -> dict[str, Any]:
+    """The cached closed-loop evaluation of a run folder on ``seeds`` (``EvalResult.to_dict``;
+    ``workers`` processes: the episodes do not depend on it, so it is not part of the key)."""
     key = {"run": os.fspath(run_dir), "task": task, "seeds": [int(s) for s in seeds], "max_steps": int(max_steps),
            "image_size": int(image_size), "device": "cpu"}
 
     def compute() -> dict[str, Any]:
         parts = [evaluate(os.fspath(run_dir), task, episodes=count, seed=first, max_steps=int(max_steps),
-                          image_size=int(image_size), workers=1, progress=False, device="cpu")
+                          image_size=int(image_size), workers=int(workers), progress=False, device="cpu")
                  for first, count in _seed_blocks(seeds)]
         episodes = []
         for part in parts:
@@ -211,23 +212,45 @@ def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "shor
     run_dir = trained_policy(policy, data, steps=cfg.steps, preset=cfg.preset, overrides=cfg.overrides_for(policy),
                              seed=cfg.seed)
     info = training_info(run_dir)
-    ev = EvalResult.from_dict(_evaluate_run(run_dir, task, seeds, cap, cfg.image_size, policy))
-    k = sum(bool(e.success) for e in ev.episodes)
-    lo, hi = wilson_interval(k, ev.n)
-    ckpt = Path(ev.checkpoint).name if ev.checkpoint else None
+    ev = EvalResult.from_dict(evaluate_run(run_dir, task, seeds, cap, cfg.image_size, policy))
     return {
         "policy": policy, "task": task, "stage": stage, "status": "ok", "error": None,
-        "subtasks": len(get_task(task).subtasks), "subtask_kinds": list(ev.subtask_kinds),
-        "k": k, "n": ev.n, "success_rate": k / ev.n, "ci_lo": lo, "ci_hi": hi,
-        "task_progress": ev.task_progress, "subtask_success": list(ev.subtask_success),
-        "mean_steps": ev.mean_steps, "episode_errors": sum(1 for e in ev.episodes if e.error),
-        "demos": demos, "expert_mean_length": mean_len, "rollout_cap": cap,
-        "eval_seed_first": int(seeds[0]), "eval_seed_last": int(seeds[-1]),
+        "subtasks": len(get_task(task).subtasks), **eval_fields(ev, mean_len, cfg),
+        "demos": demos, "eval_seed_first": int(seeds[0]), "eval_seed_last": int(seeds[-1]),
         "step_cap": info.get("max_steps", cfg.steps), "stop_step": info.get("step"),
         "best_step": info.get("best_step"), "stop_reason": info.get("stop_reason"),
-        "converged": info.get("converged"), "checkpoint": ckpt,
-        "train_wall_s": info.get("wall_s"), "eval_wall_s": ev.wall_s,
-        "num_parameters": ev.num_parameters, "curve": info.get("curve"),
+        "converged": info.get("converged"), "run": f"{KIND_RUN}/{policy}/{run_dir.name}",
+        "train_wall_s": info.get("wall_s"), "num_parameters": ev.num_parameters, "curve": info.get("curve"),
+    }
+
+
+def _rate_fields(ev: EvalResult) -> dict[str, Any]:
+    k = sum(bool(e.success) for e in ev.episodes)
+    lo, hi = wilson_interval(k, ev.n)
+    return {"k": k, "n": ev.n, "success_rate": k / ev.n, "ci_lo": lo, "ci_hi": hi,
+            "task_progress": ev.task_progress, "subtask_success": list(ev.subtask_success)}
+
+
+def eval_fields(ev: EvalResult, expert_mean: float, cfg: BenchmarkConfig) -> dict[str, Any]:
+    """The closed-loop fields of a cell's row from its evaluation ``ev`` (run to the cap of
+    ``cfg.rollout_factor``): successes ``k`` of ``n`` with the Wilson interval, task progress
+    and per-subtask success at that cap; ``by_cap``, the same at each cap of
+    ``cfg.report_factors`` and at the full cap (``{"factor", "cap", ...}``, shortest first,
+    read off the same rollouts: :meth:`EvalResult.within`); ``success_steps``, the step at
+    which each successful trial ended; the step counts, errors, checkpoint and wall time."""
+    cap = ev.max_steps
+    if cap is None:
+        raise ConfigError(f"eval_fields: the evaluation of {ev.policy} on {ev.task} has no step limit")
+    by_cap = []
+    for factor in (*sorted(cfg.report_factors), cfg.rollout_factor):
+        short = rollout_cap(expert_mean, factor, cfg.rollout_cap_max)
+        by_cap.append({"factor": float(factor), "cap": short, **_rate_fields(ev.within(min(short, cap)))})
+    return {
+        **_rate_fields(ev), "by_cap": by_cap, "subtask_kinds": list(ev.subtask_kinds),
+        "success_steps": sorted(int(e.steps) for e in ev.episodes if e.success),
+        "mean_steps": ev.mean_steps, "episode_errors": sum(1 for e in ev.episodes if e.error),
+        "expert_mean_length": expert_mean, "rollout_cap": cap,
+        "checkpoint": Path(ev.checkpoint).name if ev.checkpoint else None, "eval_wall_s": ev.wall_s,
     }
 
 

@@ -42,6 +42,14 @@ TARGETS: dict[str, Any] = {
 }
 """What the benchmark is expected to reach (the verdicts of :func:`claims`)."""
 
+ROLLOUT_FACTOR = 3.0
+"""Rollout cap of a cell as a multiple of the expert's mean episode length. The learned
+policies finish a task well after the expert does (notebook 08's time-to-success figure
+draws each cell's successes against the cap), and the field's suites leave room for that: robomimic's default rollout horizon is 400 steps, while
+its proficient-human Lift and Can demonstrations average 48 and 116 steps (9,666 and 23,207
+frames over 200 episodes each). 1.5x, the least the benchmark allows, is reported beside it
+(``report_factors``) from the same rollouts."""
+
 BENCH_FILE = "policies.json"
 KIND_RUN, KIND_EVAL, KIND_SEEDS = "bench/runs", "bench/evals", "bench/eval_seeds"
 
@@ -81,8 +89,13 @@ class BenchmarkConfig:
         preset: the policies' config preset.
         train_overrides: ``--set`` items for every training (e.g. ``"eval_every=50"``).
         policy_overrides: ``{policy: --set items}`` added after ``train_overrides``.
-        rollout_factor: rollout cap = ``ceil(rollout_factor * expert mean length)``.
-        rollout_cap_max: an upper bound on that cap (None: none; for smoke runs only).
+        rollout_factor: rollout cap = ``ceil(rollout_factor * expert mean length)``: the
+            limit every trial runs to and the one the headline rate and the verdicts use.
+        report_factors: shorter caps (factors of the expert mean length, below
+            ``rollout_factor``) whose rates are reported too, read off the same rollouts
+            (:meth:`wamlab.metrics.EvalResult.within`: a shorter limit only cuts an episode
+            short).
+        rollout_cap_max: an upper bound on the caps (None: none; for smoke runs only).
         eval_seed: the first evaluation seed.
         seed: the training seed (``train.seed``).
         image_size: rendered image size of the demonstrations and rollouts.
@@ -102,7 +115,8 @@ class BenchmarkConfig:
     preset: str = "cpu"
     train_overrides: tuple[str, ...] = ()
     policy_overrides: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
-    rollout_factor: float = 1.5
+    rollout_factor: float = ROLLOUT_FACTOR
+    report_factors: tuple[float, ...] = (1.5,)
     rollout_cap_max: int | None = None
     eval_seed: int = HELD_OUT_SEED
     seed: int = 0
@@ -124,6 +138,10 @@ class BenchmarkConfig:
                 raise ConfigError(f"BenchmarkConfig.{name} must be a mapping policy -> list of strings, got {v!r}")
             return {str(k): tup(v[k], f"{name}[{k!r}]") for k in sorted(v)}
 
+        factors = self.report_factors
+        if isinstance(factors, str) or not isinstance(factors, Iterable):
+            raise ConfigError(f"BenchmarkConfig.report_factors must be a sequence of numbers, got {factors!r}")
+        object.__setattr__(self, "report_factors", tuple(factors))
         for name in ("policies", "short_tasks", "long_tasks", "train_overrides", "tracks_policies"):
             object.__setattr__(self, name, tup(getattr(self, name), name))
         for name in ("own_tasks", "policy_overrides"):
@@ -160,6 +178,12 @@ class BenchmarkConfig:
         rf = self.rollout_factor
         if isinstance(rf, bool) or not isinstance(rf, int | float) or not math.isfinite(rf) or rf <= 0:
             raise ConfigError(f"BenchmarkConfig.rollout_factor must be a positive number, got {rf!r}")
+        for f in self.report_factors:
+            if isinstance(f, bool) or not isinstance(f, int | float) or not math.isfinite(f) or not 0 < f < rf:
+                raise ConfigError(f"BenchmarkConfig.report_factors must hold numbers in (0, rollout_factor={rf}), "
+                                  f"got {f!r}")
+        if len(set(self.report_factors)) != len(self.report_factors):
+            raise ConfigError(f"BenchmarkConfig.report_factors has duplicates: {list(self.report_factors)}")
         if not isinstance(self.preset, str) or not self.preset:
             raise ConfigError(f"BenchmarkConfig.preset must be a preset name, got {self.preset!r}")
 
@@ -195,7 +219,11 @@ class BenchmarkConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> BenchmarkConfig:
-        return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d})
+        """The config of :meth:`to_dict` (a saved record). A record without ``report_factors``
+        predates them: it reported its one cap only."""
+        fields = {f.name: d[f.name] for f in dataclasses.fields(cls) if f.name in d}
+        fields.setdefault("report_factors", ())
+        return cls(**fields)
 
     def overrides_for(self, policy: str) -> tuple[str, ...]:
         """The ``--set`` items of ``policy``'s trainings (``train_overrides`` then its own)."""

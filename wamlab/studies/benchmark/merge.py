@@ -49,13 +49,27 @@ def load_results(path: str | os.PathLike) -> BenchmarkResults:
     body = data.get("results", data)
     if not isinstance(body, dict) or "config" not in body or "rows" not in body and "cells" not in body:
         raise ConfigError(f"{path}: not a benchmark record (no 'config' and 'rows'/'cells')")
-    if "rows" not in body:  # the record: table rows ("cells") and their learning curves apart
+    if "rows" not in body:  # the record: table rows ("cells"), their curves and lists apart
         curves = body.get("curves") or {}
-        body = {**body, "rows": [{**{k: v for k, v in row.items() if not (k == "part" and v is None)},
-                                  **({"curve": curves[f"{row['policy']}/{row['task']}"]}
-                                     if f"{row['policy']}/{row['task']}" in curves else {})}
-                                 for row in body["cells"]]}
+        details = body.get("details") or {}
+
+        def row_of(row: dict[str, Any]) -> dict[str, Any]:
+            cell = f"{row['policy']}/{row['task']}"
+            out = {k: v for k, v in row.items() if not (k in ("part", "run") and v is None)
+                   and not _is_short_cap_column(k)}
+            if cell in curves:
+                out["curve"] = curves[cell]
+            out.update(details.get(cell, {}))
+            return out
+
+        body = {**body, "rows": [row_of(row) for row in body["cells"]]}
     return BenchmarkResults.from_dict(body)
+
+
+def _is_short_cap_column(name: str) -> bool:
+    """A flat column of a shorter cap (``k_1.5x``, ...: rebuilt from the row's ``by_cap``)."""
+    head, _, tail = name.rpartition("_")
+    return head in ("cap", "k", "rate", "ci_lo", "ci_hi") and tail.endswith("x") and tail[:-1].replace(".", "", 1).isdigit()
 
 
 def _ordered(names: Sequence[str], order: Sequence[str]) -> tuple[str, ...]:

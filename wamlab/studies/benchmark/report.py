@@ -14,21 +14,41 @@ from wamlab.io import save_json
 from wamlab.studies.benchmark.cells import _plain
 from wamlab.studies.benchmark.config import BENCH_FILE, BenchmarkConfig
 from wamlab.studies.benchmark.ladder import BenchmarkResults, run
-from wamlab.studies.plots.benchmark import learning_curves, success_heatmap
+from wamlab.studies.plots.benchmark import learning_curves, success_heatmap, success_within_cap
 from wamlab.viz.save import save_figure, save_numbers
 
 _TABLE_COLUMNS = ("policy", "task", "stage", "status", "subtasks", "k", "n", "success_rate", "ci_lo", "ci_hi",
                   "task_progress", "mean_steps", "episode_errors", "demos", "expert_mean_length", "rollout_cap",
                   "eval_seed_first", "step_cap", "stop_step", "best_step", "stop_reason", "converged",
-                  "checkpoint", "train_wall_s", "eval_wall_s", "num_parameters", "error", "part")
+                  "checkpoint", "run", "train_wall_s", "eval_wall_s", "num_parameters", "error", "part")
+
+
+DETAILS = ("curve", "by_cap", "success_steps")
+"""Per-cell lists the record keeps beside the flat table (``"details"``; the learning curves
+also as ``"curves"``)."""
+
+
+def _short_caps(row: Mapping[str, Any]) -> dict[str, Any]:
+    """Flat columns of a row's shorter caps: ``cap_1.5x``, ``k_1.5x``, ``rate_1.5x``,
+    ``ci_lo_1.5x``, ``ci_hi_1.5x`` per reported factor (the full cap is the row's own)."""
+    out: dict[str, Any] = {}
+    for b in (row.get("by_cap") or [])[:-1]:
+        tag = f"{float(b['factor']):g}x"
+        out.update({f"cap_{tag}": b["cap"], f"k_{tag}": b["k"], f"rate_{tag}": b["success_rate"],
+                    f"ci_lo_{tag}": b["ci_lo"], f"ci_hi_{tag}": b["ci_hi"]})
+    return out
+
+
+def _ordered_rows(results: BenchmarkResults) -> list[dict[str, Any]]:
+    order = {t: i for i, t in enumerate(results.tasks)}
+    pol = {p: i for i, p in enumerate(results.config.get("policies", results.policies))}
+    return sorted(results.rows, key=lambda r: (pol.get(r["policy"], len(pol)), order.get(r["task"], len(order))))
 
 
 def table(results: BenchmarkResults) -> list[dict[str, Any]]:
-    """One flat row per cell (the CSV's columns; no learning curve), policies x ladder order."""
-    order = {t: i for i, t in enumerate(results.tasks)}
-    pol = {p: i for i, p in enumerate(results.config.get("policies", results.policies))}
-    rows = sorted(results.rows, key=lambda r: (pol.get(r["policy"], len(pol)), order.get(r["task"], len(order))))
-    return [{c: r.get(c) for c in _TABLE_COLUMNS} for r in rows]
+    """One flat row per cell (the CSV's columns: :data:`_TABLE_COLUMNS`, then the shorter
+    caps' columns; no per-cell lists, :data:`DETAILS`), policies x ladder order."""
+    return [{**{c: r.get(c) for c in _TABLE_COLUMNS}, **_short_caps(r)} for r in _ordered_rows(results)]
 
 
 def bench_record(results: BenchmarkResults) -> dict[str, Any]:
@@ -39,16 +59,44 @@ def bench_record(results: BenchmarkResults) -> dict[str, Any]:
 
 def summary(results: BenchmarkResults) -> dict[str, Any]:
     """The benchmark's numbers as one JSON-ready mapping: config, ranking, promoted
-    policies, the table rows, the learning curves, wall time and cache use."""
+    policies, the table rows, the learning curves and the other per-cell lists
+    (:data:`DETAILS`), wall time and cache use."""
+    details = {f"{r['policy']}/{r['task']}": {k: r[k] for k in DETAILS if r.get(k) is not None}
+               for r in _ordered_rows(results)}
     return _plain({"config": results.config, "ranking": results.ranking, "promoted": results.promoted,
                    "cells": table(results),
                    "curves": {f"{r['policy']}/{r['task']}": r.get("curve") for r in results.rows if r.get("curve")},
+                   "details": {cell: d for cell, d in details.items() if d},
                    "wall_s": results.wall_s, "cache": results.cache})
+
+
+def summary_markdown(results: BenchmarkResults) -> str:
+    """The notebook's closing summary, rendered from ``results``: per task the best cell
+    (highest rate, then the higher interval bound) with its interval, cap and its rate within
+    each shorter reported cap; then the promoted policies, failed and not converged cells."""
+    ok = [r for r in results.rows if r.get("status") == "ok"]
+    lines = []
+    for t in results.tasks:
+        cells = [r for r in ok if r["task"] == t]
+        if not cells:
+            continue
+        r = max(cells, key=lambda r: (r["success_rate"], r["ci_lo"]))
+        shorter = "".join(f"; {b['k']}/{b['n']} within {b['cap']} steps ({float(b['factor']):g}x)"
+                          for b in (r.get("by_cap") or [])[:-1])
+        lines.append(f"* **{t}**: best {r['policy']} with {r['k']}/{r['n']} ({r['success_rate']:.2f}, interval "
+                     f"[{r['ci_lo']:.2f}, {r['ci_hi']:.2f}]) within the rollout cap of {r['rollout_cap']} steps"
+                     f"{shorter}, {r['demos']} demos")
+    promoted = ", ".join(results.promoted) or "none"
+    failed = ", ".join(f"{r['policy']}/{r['task']}" for r in results.errors) or "none"
+    not_conv = ", ".join(f"{r['policy']}/{r['task']}" for r in ok if r.get("converged") is False) or "none"
+    return ("\n".join(lines) + f"\n\nPromoted to the long rungs: {promoted}. Failed cells: {failed}. "
+            f"Not converged: {not_conv}.")
 
 
 def figures(results: BenchmarkResults, figure_dir: str | os.PathLike, *, bench_dir: str | os.PathLike | None = None,
             show: bool = False) -> dict[str, Path]:
-    """Save the heatmap (PNG), the learning curves (PNG, when training reports them) and the
+    """Save the heatmap (PNG), the learning curves (PNG, when training reports them), the
+    success within each rollout cap (PNG, when cells record their success steps) and the
     numbers (``policies.csv`` / ``policies.json``: :func:`table`; ``ranking.json``;
     ``learning_curves.json``) under ``figure_dir``, and, with ``bench_dir``, the record of
     :func:`bench_record` as ``<bench_dir>/policies.json``. Returns the paths by name."""
@@ -69,11 +117,19 @@ def figures(results: BenchmarkResults, figure_dir: str | os.PathLike, *, bench_d
             f"Held-out loss of every benchmark training (Unitree G1 robot), relative to its first evaluation, "
             f"one panel per task and one colour per policy; dashed: hit the step cap while still improving; "
             f"{budget}"))[0]
+    within = success_within_cap(results)
+    if within is not None:
+        caps = ", ".join(f"{float(f):g}x" for f in (*cfg.get("report_factors", ()), cfg.get("rollout_factor")))
+        out["within_cap"] = save_figure(within, "success_within_cap", figure_dir, caption=(
+            f"Fraction of each cell's held-out trials (Unitree G1 robot) that succeeded within a rollout cap, "
+            f"against the cap as a multiple of the expert's mean episode length, one panel per task and one colour "
+            f"per policy; the trials ran to the largest cap once and are cut at every shorter one (dotted: the "
+            f"reported caps, {caps}); {budget}"))[0]
     if show:
         plt.show()
-    plt.close(fig)
-    if curves is not None:
-        plt.close(curves)
+    for f in (fig, curves, within):
+        if f is not None:
+            plt.close(f)
     out["table"] = save_numbers(table(results), "policies", figure_dir)
     out["ranking"] = save_numbers({"ranking": results.ranking, "promoted": results.promoted,
                                    "config": results.config}, "ranking", figure_dir)

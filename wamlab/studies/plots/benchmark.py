@@ -1,6 +1,6 @@
 """Figures of the competence benchmark (``notebooks/08_policy_benchmark.ipynb``,
-``wamlab.studies.benchmark.figures``): the policy x task success heatmap and the held-out
-learning curves."""
+``wamlab.studies.benchmark.figures``): the policy x task success heatmap, the held-out
+learning curves and the success within a growing rollout cap."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from wamlab.sim.tasks import get_task
 if TYPE_CHECKING:
     from wamlab.studies.benchmark.ladder import BenchmarkResults
 
-__all__ = ["learning_curves", "success_heatmap"]
+__all__ = ["learning_curves", "success_heatmap", "success_within_cap"]
 
 
 def success_heatmap(results: BenchmarkResults):
@@ -61,6 +61,69 @@ def _subtasks(task: str) -> list:
     return get_task(task).subtasks
 
 
+def _policy_colours(results: BenchmarkResults) -> tuple[list[str], dict[str, tuple]]:
+    """The policies of ``results`` in config order and one tab10 colour each (the same in
+    every benchmark figure)."""
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
+
+    pols = [p for p in results.config.get("policies", results.policies) if p in results.policies]
+    return pols, {p: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(pols)}
+
+
+def _panel_grid(n: int, width: float, height: float):
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
+
+    ncol = min(3, n)
+    nrow = math.ceil(n / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(width * ncol + 2.4, height * nrow + 0.5), squeeze=False)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    return fig, axes, ncol, width
+
+
+def success_within_cap(results: BenchmarkResults):
+    """Fraction of a cell's trials that succeeded within ``x`` times the expert's mean episode
+    length, against ``x`` up to the rollout cap, one panel per task and one line per policy;
+    dotted verticals at the reported caps (None if no cell records its success steps). One
+    set of rollouts gives the whole curve: a shorter cap only cuts an episode short."""
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
+
+    ok = [r for r in results.rows if r.get("status") == "ok" and r.get("success_steps") is not None
+          and r.get("expert_mean_length")]
+    tasks = [t for t in results.tasks if any(r["task"] == t for r in ok)]
+    if not tasks:
+        return None
+    pols, colours = _policy_colours(results)
+    fig, axes, ncol, width = _panel_grid(len(tasks), 3.6, 2.8)
+    factors = sorted({float(b["factor"]) for r in ok for b in r.get("by_cap", [])})
+    for ax, t in zip(axes.flat, tasks):
+        top = 0.0
+        for r in (r for r in ok if r["task"] == t):
+            mean = float(r["expert_mean_length"])
+            limit = float(r["rollout_cap"]) / mean
+            top = max(top, limit)
+            x = [0.0] + [s / mean for s in r["success_steps"]] + [limit]
+            y = [0.0] + [(i + 1) / r["n"] for i in range(len(r["success_steps"]))] + [len(r["success_steps"]) / r["n"]]
+            ax.step(x, y, where="post", lw=1.2, color=colours.get(r["policy"]),
+                    ls="--" if r.get("converged") is False else "-")
+        for f in factors:
+            ax.axvline(f, color="grey", lw=0.8, ls=":")
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, 1.02)
+        ax.set_title(t, fontsize=9)
+        ax.set_xlabel("steps / expert mean episode length", fontsize=7)
+        ax.set_ylabel("trials succeeded", fontsize=7)
+        ax.tick_params(labelsize=6)
+    handles = [plt.Line2D([], [], color=colours[p], lw=1.2, label=p) for p in pols]
+    handles.append(plt.Line2D([], [], color="grey", ls="--", lw=1, label="not converged (hit the cap)"))
+    handles.append(plt.Line2D([], [], color="grey", ls=":", lw=0.8, label="reported caps"))
+    fig.legend(handles=handles, loc="center right", fontsize=7, frameon=False)
+    fig.suptitle("success within a rollout cap: the same trials, cut at every cap up to the one they ran to",
+                 fontsize=9)
+    fig.tight_layout(rect=(0, 0, 1 - 2.3 / (width * ncol + 2.4), 1))
+    return fig
+
+
 def learning_curves(results: BenchmarkResults):
     """Held-out loss relative to its first evaluation against step, per cell, one panel per
     task (None if no cell has a curve): the policies' losses have different scales."""
@@ -69,11 +132,8 @@ def learning_curves(results: BenchmarkResults):
     tasks = [t for t in results.tasks if any(r.get("curve") for r in results.rows if r["task"] == t)]
     if not tasks:
         return None
-    ncol = min(3, len(tasks))
-    nrow = math.ceil(len(tasks) / ncol)
-    pols = [p for p in results.config.get("policies", results.policies) if p in results.policies]
-    colours = {p: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(pols)}
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol + 2.4, 2.8 * nrow + 0.5), squeeze=False)
+    pols, colours = _policy_colours(results)
+    fig, axes, ncol, width = _panel_grid(len(tasks), 3.6, 2.8)
     for ax, t in zip(axes.flat, tasks):
         for r in results.rows:
             pts = [c for c in (r.get("curve") or []) if c.get("val_loss") is not None] if r["task"] == t else []
@@ -86,11 +146,9 @@ def learning_curves(results: BenchmarkResults):
         ax.set_ylabel("held-out loss / first", fontsize=7)
         ax.set_yscale("log")
         ax.tick_params(labelsize=6)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.set_visible(False)
     handles = [plt.Line2D([], [], color=colours[p], marker=".", lw=1, label=p) for p in pols]
     handles.append(plt.Line2D([], [], color="grey", ls="--", lw=1, label="not converged (hit the cap)"))
     fig.legend(handles=handles, loc="center right", fontsize=7, frameon=False)
     fig.suptitle("held-out learning curves, each relative to its first evaluation", fontsize=9)
-    fig.tight_layout(rect=(0, 0, 1 - 2.3 / (3.6 * ncol + 2.4), 1))
+    fig.tight_layout(rect=(0, 0, 1 - 2.3 / (width * ncol + 2.4), 1))
     return fig
