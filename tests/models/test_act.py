@@ -115,3 +115,22 @@ def test_presets_and_paper_parameter_count():
                        ({"n_decoder_layers": 0}, "n_decoder_layers")]:
         with pytest.raises(ValueError, match=field):
             ACTConfig(**bad)
+
+
+def test_instruction_conditions_the_chunk_and_padded_text_tokens_are_masked():
+    p = _policy(text_encoder="hashing").eval()
+    assert keys.TASK in p.input_keys() and keys.TASK not in _policy().input_keys()
+    obs = {**_obs(_batch(b=2)), keys.TASK: ["pick up the apple and put it in the bowl", "pick up the cup"]}
+    both = p.predict_action_chunk(obs)
+    for i in range(2):  # a short instruction padded in a batch equals it alone
+        row = {k: (v[i:i + 1] if torch.is_tensor(v) else [v[i]]) for k, v in obs.items()}
+        assert torch.allclose(p.predict_action_chunk(row), both[i:i + 1], atol=1e-5)
+    other = p.predict_action_chunk({**obs, keys.TASK: ["close the cabinet door", "pick up the cup"]})
+    assert not torch.allclose(other[0], both[0]) and torch.allclose(other[1], both[1], atol=1e-6)
+    p.train()
+    loss, _ = p({**_batch(b=2), keys.TASK: obs[keys.TASK]})
+    loss.backward()
+    assert p.tokenizer.text_proj[1].weight.grad.abs().sum() > 0
+    assert not any(k.startswith("tokenizer._text") for k in p.state_dict())
+    with pytest.raises(ValueError, match="text_encoder"):
+        ACTConfig(text_encoder="bert")

@@ -385,3 +385,22 @@ def test_summary_markdown_names_each_tasks_best_cell_with_its_shorter_caps():
     assert text.startswith(f"* **PushToMark**: best act with 25/30 (0.83, interval [{lo:.2f}, {hi:.2f}]) within "
                            "the rollout cap of 194 steps; 20/30 within 97 steps (1.5x), 50 demos")
     assert "Failed cells: bc/Move." in text and "Not converged: bc/PushToMark." in text
+
+
+def test_the_full_benchmark_gives_every_policy_with_an_instruction_input_the_instruction():
+    """PutInBowl names its target only in the instruction: a policy that could read it must."""
+    import dataclasses
+
+    from wamlab.policy import make_config
+    from wamlab.train import TrainConfig
+    from wamlab.train_entry import parse_overrides
+
+    full = B.BenchmarkConfig.full()
+    train_fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for p in full.policies:
+        cfg = make_config(p, "cpu")
+        fields = {f.name: f for f in dataclasses.fields(cfg)}
+        changes, _ = parse_overrides(full.overrides_for(p), fields, train_fields)
+        text = dataclasses.replace(cfg, **changes).__dict__.get("text_encoder")
+        assert ("text_encoder" not in fields) or text is not None, p
+        assert (p in B.INSTRUCTION_ON_REQUEST) == (changes.get("text_encoder") is not None), p

@@ -143,3 +143,24 @@ def test_trains_with_wamlab_train_and_reloads(tmp_path):
     obs = _obs(_batch())
     p.eval()
     assert torch.equal(q.predict_action_chunk(obs), p.predict_action_chunk(obs))
+
+
+@pytest.mark.parametrize("decoder", ["mrf", "act"])
+def test_instruction_token_conditions_the_chunk(decoder):
+    p = _policy(text_encoder="hashing", decoder=decoder).eval()
+    assert keys.TASK in p.input_keys() and keys.TASK not in _policy().input_keys()
+    tasks = ["put the apple in the bowl", "put the cup in the bowl"]
+    obs = {**_obs(_batch(b=2)), keys.TASK: tasks}
+    z = torch.zeros(2, p.config.latent_dim)
+    n_plain = _policy(decoder=decoder).tokens(_obs(_batch(b=2)), z).shape[1]
+    assert p.tokens(obs, z).shape[1] == n_plain + 1  # X_l, before X_z
+    both = p.predict_action_chunk(obs)
+    swapped = p.predict_action_chunk({**obs, keys.TASK: tasks[::-1]})
+    assert not torch.allclose(both, swapped)
+    row = {k: (v[:1] if torch.is_tensor(v) else v[:1]) for k, v in obs.items()}
+    assert torch.allclose(p.predict_action_chunk(row), both[:1], atol=1e-5)
+    p.train()
+    loss, _ = p({**_batch(b=2), keys.TASK: tasks})
+    loss.backward()
+    assert p.text_proj.weight.grad.abs().sum() > 0
+    assert not any(k.startswith("_text") for k in p.state_dict())

@@ -14,6 +14,9 @@ to bottom:
    sin-cos positions, as ACT's ResNet features + DETR sine positions.
 3. **Transformer encoder**: ``[z token, state token, image tokens]`` (the z and state
    tokens carry learned embeddings) through ``n_encoder_layers`` self-attention blocks.
+   With ``text_encoder`` set (a deviation, see :class:`ACTConfig`), the instruction's
+   token features follow the image tokens; padded text tokens are masked out of the
+   encoder's self-attention and of the decoder's cross-attention.
 4. **Transformer decoder**: ``H`` fixed learned positional queries (DETR's
    ``query_embed``) through ``n_decoder_layers`` blocks of self-attention +
    cross-attention to the encoder output + FFN, then LayerNorm and a Linear to
@@ -88,7 +91,7 @@ class ACTPolicy(Policy):
         # decoder p(a | obs, z)
         self.tokenizer = ObservationTokenizer(c.dim, cameras=c.cameras, state_dim=c.state_dim,
                                               image_size=c.image_size, vision_width=c.vision_width,
-                                              share_vision=c.share_vision)
+                                              share_vision=c.share_vision, text_encoder=c.text_encoder)
         self.latent_proj = nn.Linear(c.latent_dim, c.dim)
         self.latent_embed = nn.Parameter(torch.randn(c.dim) * 0.02)
         self.enc_blocks = _blocks(c.n_encoder_layers, c.dim, c.n_heads, ratio)
@@ -97,6 +100,10 @@ class ACTPolicy(Policy):
         self.dec_blocks = _blocks(c.n_decoder_layers, c.dim, c.n_heads, ratio, context=True)
         self.dec_norm = nn.LayerNorm(c.dim)
         self.action_head = nn.Linear(c.dim, c.action_dim)
+
+    def input_keys(self) -> list[str]:
+        out = super().input_keys()
+        return out + [keys.TASK] if self.config.text_encoder is not None else out
 
     # -- model
     def encode_latent(self, batch: Mapping[str, Any], actions: Tensor, is_pad: Tensor | None
@@ -121,15 +128,18 @@ class ACTPolicy(Policy):
 
     def decode(self, obs: Mapping[str, Any], z: Tensor) -> Tensor:
         """The action chunk ``[B, H, A]`` for observation ``obs`` and style ``z [B, latent_dim]``."""
-        tokens, _ = self.tokenizer(obs, parts=("state", "images"))
+        tokens, valid = self.tokenizer(obs, parts=("state", "images", "text"), batch=z.shape[0])
         z_tok = (self.latent_proj(z) + self.latent_embed).unsqueeze(1)
         memory = self.dropout(torch.cat([z_tok, tokens], dim=1))
+        if valid is not None:  # the z token is always real
+            valid = torch.cat([valid.new_ones(valid.shape[0], 1), valid], dim=1)
+        mask = None if valid is None else key_padding_mask(valid)
         for blk in self.enc_blocks:
-            memory = blk(memory)
+            memory = blk(memory, mask=mask)
         memory = self.enc_norm(memory)
         x = self.dropout(self.queries.expand(z.shape[0], -1, -1))
         for blk in self.dec_blocks:
-            x = blk(x, context=memory)
+            x = blk(x, context=memory, context_mask=valid)
         return self.action_head(self.dec_norm(x))
 
     def forward(self, batch: Mapping[str, Any]) -> tuple[Tensor, dict[str, float]]:

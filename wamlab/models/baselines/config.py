@@ -151,6 +151,12 @@ class ACTConfig(_BaselineChecks, PolicyConfig):
         dropout: dropout on the token embeddings entering each stack (wamlab's
             TransformerBlock has no internal dropout; ACT drops out inside its layers).
         use_vae: False trains a plain regressor (z = 0 always, ``kl`` = 0).
+        text_encoder: ``None`` (ACT's inputs: no instruction), ``"minilm"``, ``"hashing"``
+            or ``"auto"`` (:mod:`wamlab.encoders.text`): the instruction's token features
+            join the transformer encoder's input after the image tokens. A labelled
+            deviation from ACT, for tasks whose target is named only in the instruction
+            (PutInBowl: the apple or the cup); language-conditioned ACT is MT-ACT's
+            (Bharadhwaj et al. 2023, RoboAgent). Both presets keep ACT's ``None``.
 
     Presets:
         ``"cpu"``: 64 px head camera, width 64, 2+2+2 layers, chunk 16 executed with
@@ -217,11 +223,13 @@ class ACTConfig(_BaselineChecks, PolicyConfig):
     kl_weight: float = 10.0
     dropout: float = 0.0
     use_vae: bool = True
+    text_encoder: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_vision_fields()
         self._check_width("dim", "n_heads")
+        self._check_choice("text_encoder", (None, "minilm", "hashing", "auto"))
         self._check_int("ffn_dim", minimum=1)
         self._check_int("n_encoder_layers", minimum=0)
         self._check_int("n_decoder_layers", minimum=1)

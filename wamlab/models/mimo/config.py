@@ -71,6 +71,12 @@ class MIMOConfig(PolicyConfig):
             22 joint (positions + velocities), 2 hand closure, 11 base / body (gravity,
             base linear and angular velocity, gait phase).
         dropout: dropout on the token embeddings entering each stack.
+        text_encoder: ``None`` (MIMO's inputs: no instruction), ``"minilm"``, ``"hashing"``
+            or ``"auto"`` (:mod:`wamlab.encoders.text`): the instruction's sentence
+            embedding becomes one more token ``X_l`` before ``X_z``. A labelled deviation:
+            MIMO leaves language to future work (§VI, "add language for cross-task
+            generalization"); wamlab's PutInBowl names its target only in the instruction.
+            Both presets keep MIMO's ``None``.
     """
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
@@ -156,10 +162,12 @@ class MIMOConfig(PolicyConfig):
     conv_kernel: int = 3
     state_split: tuple[int, ...] = ()
     dropout: float = 0.0
+    text_encoder: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()
         self._check_choice("encoder", ENCODERS)
+        self._check_choice("text_encoder", (None, "minilm", "hashing", "auto"))
         self._check_choice("decoder", DECODERS)
         for f in ("image_size", "vision_width", "dim", "n_heads", "ffn_dim", "n_decoder_layers",
                   "n_encoder_layers", "latent_dim", "window", "grf_pool", "conv_kernel"):

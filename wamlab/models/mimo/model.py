@@ -12,6 +12,8 @@ MRF-Net decoder, registered as ``"mimo"``. Read top to bottom:
    ``d`` and given fixed 2-D sin-cos positions + a camera embedding; the state split
    into joint / gripper / base parts ``X_q, X_g, X_b`` (``state_split``), each through its
    own Linear; ``X_z`` from ``z``. Concatenated: ``X_MRF = [X_1^vis..X_m^vis, X_q, X_g, X_b, X_z]``.
+   With ``text_encoder`` set (a deviation, see :class:`MIMOConfig`), the instruction's
+   sentence embedding through a Linear is one more token ``X_l``, placed before ``X_z``.
 3. **MRF encoding** (§III-B.3 "Multi-Receptive Field Attention Encoding"):
    ``n_mrf_layers`` :class:`~wamlab.models.mimo.mrf.MRFBlock` over the 2-D token map
    (GRF: pooled global attention with ``round(alpha N_h)`` heads; LRF: ``k x k`` window
@@ -40,12 +42,14 @@ import torch
 from torch import Tensor, nn
 
 from wamlab import keys
+from wamlab.encoders.text import MINILM_DIM, get_text_encoder
 from wamlab.models.common import (
     action_target,
     batch_size,
     current_frame,
     gaussian_kl,
     masked_regression_loss,
+    task_list,
 )
 from wamlab.models.mimo.config import MIMOConfig
 from wamlab.models.mimo.ecm import ECMEncoder
@@ -86,8 +90,11 @@ class MIMOPolicy(Policy):
             self.image_proj = nn.ModuleDict({cam: nn.Linear(feat, d) for cam in c.cameras})
             self.register_buffer("image_pos", sinusoidal_positions_2d(grid, grid, d), persistent=False)
         self.grid = grid
-        n_extra = len(self.split) + 1
-        # learned type embeddings: one per camera, one per state part, one for z
+        self._text = None  # frozen text encoder, built lazily (not part of the state dict)
+        self.text_proj = nn.Linear(MINILM_DIM, d) if c.text_encoder is not None else None
+        n_extra = len(self.split) + 1 + (self.text_proj is not None)
+        # learned type embeddings: one per camera, one per state part, one for the
+        # instruction (when there is one), one for z
         self.type_embed = nn.Parameter(torch.randn(len(c.cameras) + n_extra, d) * 0.02)
         n_vis = len(c.cameras) * grid * grid
         self.layout = TokenMap(n_vis, n_extra, width=grid if grid else n_extra, window=c.window,
@@ -108,6 +115,15 @@ class MIMOPolicy(Policy):
         w = self.latent_proj.weight
         return current_frame(obs[keys.OBS_STATE], 1).to(device=w.device, dtype=w.dtype)
 
+    def input_keys(self) -> list[str]:
+        out = super().input_keys()
+        return out + [keys.TASK] if self.text_proj is not None else out
+
+    def _text_encoder(self):
+        if self._text is None:
+            self._text = get_text_encoder(self.config.text_encoder)
+        return self._text
+
     # -- model
     def encode_latent(self, obs: Mapping[str, Any], actions: Tensor, is_pad: Tensor | None
                       ) -> tuple[Tensor, Tensor]:
@@ -115,7 +131,8 @@ class MIMOPolicy(Policy):
         return self.encoder(self._state(obs), actions, is_pad)
 
     def tokens(self, obs: Mapping[str, Any], z: Tensor) -> Tensor:
-        """``X_MRF [B, N, d]``: camera grids, then ``X_q, X_g, X_b`` (the state parts), then ``X_z``."""
+        """``X_MRF [B, N, d]``: camera grids, then ``X_q, X_g, X_b`` (the state parts), then
+        ``X_l`` (the instruction, when conditioned on one), then ``X_z``."""
         c = self.config
         parts = []
         for i, cam in enumerate(c.cameras):
@@ -127,18 +144,21 @@ class MIMOPolicy(Policy):
         j = len(c.cameras)
         for s_i, (proj, chunk) in enumerate(zip(self.state_proj, state.split(list(self.split), dim=-1))):
             parts.append((proj(chunk) + self.type_embed[j + s_i]).unsqueeze(1))
+        if self.text_proj is not None:
+            emb = self._text_encoder().encode(task_list(obs[keys.TASK], state.shape[0]))
+            emb = emb.to(device=state.device, dtype=state.dtype)
+            parts.append((self.text_proj(emb) + self.type_embed[-2]).unsqueeze(1))
         parts.append((self.latent_proj(z.to(state.dtype)) + self.type_embed[-1]).unsqueeze(1))
         return torch.cat(parts, dim=1)
 
     def memory(self, obs: Mapping[str, Any], z: Tensor) -> Tensor:
         """``O_MRF [B, N, d]`` (the decoder's keys / values)."""
         x = self.dropout(self.tokens(obs, z))
-        lay = self.layout
         if self.config.decoder == "mrf":
-            x = lay.to_map(x)
+            x = self.layout.to_map(x)
             for blk in self.mrf_blocks:
                 x = blk(x)
-            x = lay.from_map(x)
+            x = self.layout.from_map(x)
         else:
             for blk in self.mrf_blocks:
                 x = blk(x)

@@ -112,8 +112,9 @@ from typing import Any
 _NAMES = {
     "cells": ("dataset", "dataset_config", "eval_fields", "eval_seeds", "evaluate_run", "expert_mean_length",
               "rollout_cap", "run_cell", "trained_policy", "training_info"),
-    "config": ("BENCH_FILE", "FLOW_HEADS", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "ROLLOUT_FACTOR",
-               "SEGMENTS", "SHORT_TASKS", "TARGETS", "BenchmarkConfig"),
+    "config": ("BENCH_FILE", "FLOW_HEADS", "INSTRUCTION_ON_REQUEST", "INSTRUCTION_OVERRIDE", "LONG_TASKS",
+               "OWN_TASKS", "PAPER_MODELS", "POLICIES", "ROLLOUT_FACTOR", "SEGMENTS", "SHORT_TASKS", "TARGETS",
+               "BenchmarkConfig"),
     "ladder": ("BenchmarkResults", "rank_policies", "run"),
     "reevaluate": ("EVAL_SETTINGS", "reevaluate"),
     "report": ("bench_policies", "bench_record", "figures", "summary", "summary_markdown", "table"),

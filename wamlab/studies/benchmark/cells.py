@@ -228,7 +228,8 @@ def _rate_fields(ev: EvalResult) -> dict[str, Any]:
     k = sum(bool(e.success) for e in ev.episodes)
     lo, hi = wilson_interval(k, ev.n)
     return {"k": k, "n": ev.n, "success_rate": k / ev.n, "ci_lo": lo, "ci_hi": hi,
-            "task_progress": ev.task_progress, "subtask_success": list(ev.subtask_success)}
+            "task_progress": ev.task_progress, "subtask_success": list(ev.subtask_success),
+            "mean_steps": ev.mean_steps}
 
 
 def eval_fields(ev: EvalResult, expert_mean: float, cfg: BenchmarkConfig) -> dict[str, Any]:
@@ -248,7 +249,7 @@ def eval_fields(ev: EvalResult, expert_mean: float, cfg: BenchmarkConfig) -> dic
     return {
         **_rate_fields(ev), "by_cap": by_cap, "subtask_kinds": list(ev.subtask_kinds),
         "success_steps": sorted(int(e.steps) for e in ev.episodes if e.success),
-        "mean_steps": ev.mean_steps, "episode_errors": sum(1 for e in ev.episodes if e.error),
+        "episode_errors": sum(1 for e in ev.episodes if e.error),
         "expert_mean_length": expert_mean, "rollout_cap": cap,
         "checkpoint": Path(ev.checkpoint).name if ev.checkpoint else None, "eval_wall_s": ev.wall_s,
     }

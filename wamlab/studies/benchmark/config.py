@@ -17,6 +17,12 @@ POLICIES = ("bc", "act", "diffusion", "flow_dit", "bet", "being", "flomo", "mimo
 PAPER_MODELS = ("being", "flomo", "mimo", "last", "rise")
 #: the policies whose action head is a flow-matching ODE (``wamlab.policy.FLOW_HEAD_REMEDY``)
 FLOW_HEADS = ("diffusion", "flow_dit", "being", "flomo", "last", "rise")
+#: the policies whose instruction input is off in their cpu preset (ACT and MIMO: off in
+#: their papers too, a labelled deviation in their configs); the full benchmark turns it on,
+#: because PutInBowl, MovePick and PickMovePlace name their target object only in the
+#: instruction (:data:`INSTRUCTION_OVERRIDE`). Diffusion and BeT have no instruction input.
+INSTRUCTION_ON_REQUEST = ("bc", "act", "flow_dit", "mimo")
+INSTRUCTION_OVERRIDE = "text_encoder=minilm"
 SEGMENTS = ("Move", "Pick", "Place")
 SHORT_TASKS = ("PushToMark", "CloseCabinet", "PutInBowl", "MovePick")
 LONG_TASKS = (*SEGMENTS, "PickMovePlace", "MovePickMovePlace", "BoxStowing")
@@ -194,9 +200,12 @@ class BenchmarkConfig:
         plateau after 5 evaluations without improvement. The flow heads (:data:`FLOW_HEADS`)
         train at ``lr=3e-4``: at the default 1e-4 the flow DiT's held-out loss is still
         falling at 3000 steps (``scripts/state_remedy_ablation.py``); the regression and CVAE
-        heads keep the default. See the module docstring for the cost."""
-        return cls(steps=2000, train_overrides=("eval_every=100", "patience=5"),
-                   policy_overrides={p: ("lr=3e-4",) for p in FLOW_HEADS})
+        heads keep the default. The policies of :data:`INSTRUCTION_ON_REQUEST` read the
+        instruction (MiniLM), as the paper models do. See the module docstring for the cost."""
+        overrides: dict[str, tuple[str, ...]] = {p: ("lr=3e-4",) for p in FLOW_HEADS}
+        for p in INSTRUCTION_ON_REQUEST:
+            overrides[p] = (*overrides.get(p, ()), INSTRUCTION_OVERRIDE)
+        return cls(steps=2000, train_overrides=("eval_every=100", "patience=5"), policy_overrides=overrides)
 
     def restricted(self, tasks: Sequence[str], policies: Sequence[str] | None = None) -> BenchmarkConfig:
         """This config on the short rungs ``tasks`` only (and only ``policies``, when given),
