@@ -385,6 +385,9 @@ def test_summary_markdown_names_each_tasks_best_cell_with_its_shorter_caps():
     assert text.startswith(f"* **PushToMark**: best act with 25/30 (0.83, interval [{lo:.2f}, {hi:.2f}]) within "
                            "the rollout cap of 194 steps; 20/30 within 97 steps (1.5x), 50 demos")
     assert "Failed cells: bc/Move." in text and "Not converged: bc/PushToMark." in text
+    cut = {**rows[0], "rollout_cap": 97, "k": 20, "success_rate": 20 / 30, "by_cap": by_cap[:1], "measured_cap": 194,
+           "measured_k": 25}
+    assert "; 25/30 within 194 steps, as far as its trials ran, 50 demos" in B.summary_markdown(_results([cut]))
 
 
 def test_the_full_benchmark_gives_every_policy_with_an_instruction_input_the_instruction():

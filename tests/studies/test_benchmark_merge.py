@@ -1,5 +1,6 @@
 """Merging restricted runs of one benchmark into one table (wamlab.studies.benchmark.merge)."""
 
+import dataclasses
 import json
 
 import pytest
@@ -123,3 +124,72 @@ def test_reevaluation_changes_only_how_cells_are_rolled_out(tmp_path, monkeypatc
     part.rows[0]["train_wall_s"] = 100.0
     with pytest.raises(ConfigError, match="is not the recorded training"):
         reevaluate(part, runs={"act/PushToMark": run}, progress=False)
+
+
+def _eval_row(policy, task, factor, report):
+    """A cell's row from eval_fields of one set of rollouts (expert mean 40 steps), run to
+    ``factor`` x 40 steps: trials succeed at 50 and 90 steps, two run out of time."""
+    from wamlab.evaluate import EvalResult
+    from wamlab.metrics import EpisodeRecord
+    from wamlab.studies.benchmark.cells import eval_fields
+
+    cap = int(factor * 40)
+    ends = [(True, 50, [20, 50]), (True, 90, [70, 90]), (False, 120, [30, None]), (False, 120, [None, None])]
+    episodes = []
+    for i, (ok, n, done) in enumerate(ends):  # each trial as it would have gone with this cap
+        reached = [s is not None and s <= cap for s in done]
+        episodes.append(EpisodeRecord(index=i, seed=100000 + i, success=ok and n <= cap, steps=min(n, cap),
+                                      progress=sum(reached) / 2, subtasks_done=reached,
+                                      subtask_done_steps=[s if r else None for s, r in zip(done, reached)]))
+    ev = EvalResult(policy=policy, task=task, episodes=episodes, subtask_kinds=["pick", "place"],
+                    subtask_names=["pick", "place"], max_steps=cap)
+    cfg = dataclasses.replace(BenchmarkConfig.full(), rollout_factor=factor, report_factors=report)
+    return {"policy": policy, "task": task, "stage": "short", "status": "ok", **eval_fields(ev, 40.0, cfg)}
+
+
+def test_parts_rolled_out_to_different_caps_merge_at_the_shortest():
+    long_cfg = dataclasses.replace(BenchmarkConfig.full().restricted(["PutInBowl"], ["act"]),
+                                   rollout_factor=3.0, report_factors=(1.5,))
+    short_cfg = dataclasses.replace(BenchmarkConfig.full().restricted(["PushToMark"], ["act"]),
+                                    rollout_factor=1.5, report_factors=())
+    long_row = _eval_row("act", "PutInBowl", 3.0, (1.5,))
+    assert (long_row["k"], long_row["rollout_cap"]) == (2, 120)
+    long = BenchmarkResults(config=long_cfg.to_dict(), rows=[long_row], wall_s=1.0, cache={})
+    short = BenchmarkResults(config=short_cfg.to_dict(), rows=[_eval_row("act", "PushToMark", 1.5, ())],
+                             wall_s=1.0, cache={})
+    m = merge_results([long, short])
+    assert (m.cfg.rollout_factor, m.cfg.report_factors) == (1.5, ())
+    got = m.cell("act", "PutInBowl")
+    # the reference: the same trials rolled out to 1.5x only
+    ref = _eval_row("act", "PutInBowl", 1.5, ())
+    for k in ("k", "n", "success_rate", "ci_lo", "ci_hi", "task_progress", "subtask_success", "mean_steps",
+              "rollout_cap", "by_cap"):
+        assert got[k] == ref[k], k
+    assert (got["measured_cap"], got["measured_k"], got["success_steps"]) == (120, 2, [50, 90])
+    assert "measured_cap" not in m.cell("act", "PushToMark")
+    assert [r["policy"] for r in m.ranking] == ["act"]
+    # a part whose longer cap is not reported at the other's cap cannot be cut to it
+    bare = dataclasses.replace(long_cfg, report_factors=(2.0,))
+    with pytest.raises(ConfigError, match=r"part 0 rolled out to 3x and does not report 1.5x"):
+        merge_results([BenchmarkResults(config=bare.to_dict(), rows=[long_row], wall_s=1.0, cache={}), short])
+
+
+def test_a_cut_row_survives_the_record_round_trip(tmp_path):
+    from wamlab.studies.benchmark.report import summary
+
+    long_cfg = dataclasses.replace(BenchmarkConfig.full().restricted(["PutInBowl"], ["act"]),
+                                   rollout_factor=3.0, report_factors=(1.5,))
+    short_cfg = dataclasses.replace(BenchmarkConfig.full().restricted(["PushToMark"], ["act"]),
+                                    rollout_factor=1.5, report_factors=())
+    long = BenchmarkResults(config=long_cfg.to_dict(), rows=[_eval_row("act", "PutInBowl", 3.0, (1.5,))],
+                            wall_s=1.0, cache={})
+    short = BenchmarkResults(config=short_cfg.to_dict(), rows=[_eval_row("act", "PushToMark", 1.5, ())],
+                             wall_s=1.0, cache={})
+    m = merge_results([long, short])
+    path = tmp_path / "merged.json"
+    path.write_text(json.dumps({"suite": "policies", "results": summary(m)}))
+    back = load_results(path)
+    for row in m.rows:
+        got = back.cell(row["policy"], row["task"])
+        assert {k: got.get(k) for k in row} == row
+        assert all(got[k] is None for k in set(got) - set(row))  # the table's other columns

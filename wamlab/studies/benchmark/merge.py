@@ -10,7 +10,14 @@ benchmark:
   policies and rungs ran (``policies``, ``short_tasks``, ``long_tasks``, ``top_k``,
   ``own_tasks``, ``workers``) may differ, and a policy's own ``policy_overrides`` must be
   the same in every part that ran it;
-* a (policy, task) cell may come from one part only.
+* a (policy, task) cell may come from one part only;
+* the rollout caps may differ: the merged table reports every cell at the shortest
+  headline cap of the parts (``rollout_factor``). A part that rolled out further must
+  report that cap among its ``report_factors``; its rows are cut to it
+  (:func:`cut_to_cap`, the same numbers its trials give when stopped there:
+  :meth:`wamlab.metrics.EvalResult.within`) and keep their longer measurement as
+  ``measured_cap`` / ``measured_k`` and in their ``success_steps``. The shorter caps
+  reported are those every part reports.
 
 The merged config lists the union of policies and rungs (in :data:`POLICIES` /
 ladder order), has no long stage of its own (``top_k=0``: the parts decided theirs), and
@@ -32,11 +39,39 @@ from wamlab.io import load_json
 from wamlab.studies.benchmark.config import LONG_TASKS, POLICIES, SHORT_TASKS, BenchmarkConfig
 from wamlab.studies.benchmark.ladder import BenchmarkResults, rank_policies
 
-__all__ = ["MAY_DIFFER", "load_results", "merge_files", "merge_results"]
+__all__ = ["CAP_FIELDS", "MAY_DIFFER", "cut_to_cap", "load_results", "merge_files", "merge_results"]
 
 MAY_DIFFER = ("policies", "short_tasks", "long_tasks", "top_k", "own_tasks", "policy_overrides", "workers")
 """Config fields in which the parts of one benchmark may differ (``policy_overrides`` per
 policy: see the module docstring)."""
+
+CAP_FIELDS = ("rollout_factor", "report_factors")
+"""Config fields in which parts may differ when their rows can be cut to one cap."""
+
+_ABSENT_IS_NONE = ("part", "run", "measured_cap", "measured_k")  # table columns of only some rows
+_RATE_FIELDS = ("k", "n", "success_rate", "ci_lo", "ci_hi", "task_progress", "subtask_success", "mean_steps")
+
+
+def cut_to_cap(row: dict[str, Any], factor: float, keep: Sequence[float] = ()) -> dict[str, Any]:
+    """``row`` (a cell rolled out to a longer cap) as reported at the cap of ``factor``: its
+    rate fields are those of its ``by_cap`` entry at ``factor``; ``by_cap`` keeps the entries
+    of the factors ``keep`` below it and that one; ``measured_cap`` / ``measured_k`` keep
+    the cap its trials ran to and their successes there (``success_steps`` stays whole).
+    A row that did not run (``status`` not ok) is returned unchanged."""
+    if row.get("status", "ok") != "ok":
+        return dict(row)
+    caps = row.get("by_cap") or []
+    entry = next((b for b in caps if float(b["factor"]) == float(factor)), None)
+    if entry is None:
+        raise ConfigError(f"cell {row['policy']}/{row['task']}: no rate within {float(factor):g}x the expert's "
+                          f"mean length (its by_cap factors: {[float(b['factor']) for b in caps]})")
+    wanted = {float(f) for f in keep if f < factor} | {float(factor)}
+    out = {**row, **{k: entry[k] for k in _RATE_FIELDS if k in entry}, "rollout_cap": entry["cap"],
+           "by_cap": [b for b in caps if float(b["factor"]) in wanted]}
+    if entry["cap"] != row["rollout_cap"]:
+        out["measured_cap"] = row.get("measured_cap", row["rollout_cap"])
+        out["measured_k"] = row.get("measured_k", row["k"])
+    return out
 
 
 def load_results(path: str | os.PathLike) -> BenchmarkResults:
@@ -55,7 +90,7 @@ def load_results(path: str | os.PathLike) -> BenchmarkResults:
 
         def row_of(row: dict[str, Any]) -> dict[str, Any]:
             cell = f"{row['policy']}/{row['task']}"
-            out = {k: v for k, v in row.items() if not (k in ("part", "run") and v is None)
+            out = {k: v for k, v in row.items() if not (k in _ABSENT_IS_NONE and v is None)
                    and not _is_short_cap_column(k)}
             if cell in curves:
                 out["curve"] = curves[cell]
@@ -91,7 +126,7 @@ def merge_results(parts: Sequence[BenchmarkResults], labels: Sequence[str] | Non
     first = cfgs[0]
     for label, cfg in zip(labels[1:], cfgs[1:]):
         for f in dataclasses.fields(BenchmarkConfig):
-            if f.name in MAY_DIFFER:
+            if f.name in MAY_DIFFER or f.name in CAP_FIELDS:
                 continue
             a, b = getattr(first, f.name), getattr(cfg, f.name)
             if a != b:
@@ -107,20 +142,29 @@ def merge_results(parts: Sequence[BenchmarkResults], labels: Sequence[str] | Non
                                   f"{list(overrides[p])} in {owner[p]}")
             overrides.setdefault(p, mine)
             owner.setdefault(p, label)
+    headline = min(float(cfg.rollout_factor) for cfg in cfgs)
+    reported = set.intersection(*({float(f) for f in (*cfg.report_factors, cfg.rollout_factor)} for cfg in cfgs))
+    for label, cfg in zip(labels, cfgs):
+        if headline not in reported:
+            raise ConfigError(f"merge_results: {label} rolled out to {cfg.rollout_factor:g}x and does not report "
+                              f"{headline:g}x (its report_factors: {list(cfg.report_factors)}), the cap of another part")
+    shorter = tuple(sorted(f for f in reported if f < headline))
     rows: list[dict[str, Any]] = []
     where: dict[tuple[str, str], str] = {}
     for label, part in zip(labels, parts):
+        cut = float(part.cfg.rollout_factor) != headline or set(part.cfg.report_factors) != set(shorter)
         for row in part.rows:
             cell = (row["policy"], row["task"])
             if cell in where:
                 raise ConfigError(f"merge_results: cell {cell[0]}/{cell[1]} is in both {where[cell]} and {label}")
             where[cell] = label
-            rows.append({**row, "part": label})
+            rows.append({**(cut_to_cap(row, headline, shorter) if cut else row), "part": label})
     policies = _ordered([p for cfg in cfgs for p in cfg.policies], POLICIES)
     short = _ordered([t for cfg in cfgs for t in cfg.short_tasks], SHORT_TASKS)
     long = _ordered([t for cfg in cfgs for t in cfg.long_tasks if t not in short], LONG_TASKS)
     merged = dataclasses.replace(first, policies=policies, short_tasks=short, long_tasks=long, top_k=0,
-                                 own_tasks={}, policy_overrides={p: v for p, v in overrides.items() if v})
+                                 own_tasks={}, policy_overrides={p: v for p, v in overrides.items() if v},
+                                 rollout_factor=headline, report_factors=shorter)
     ranking = rank_policies([r for r in rows if r.get("stage", "short") == "short"], policies, short)
     wall = [p.wall_s for p in parts]
     return BenchmarkResults(config=merged.to_dict(), rows=rows, ranking=ranking, promoted=[],

@@ -19,11 +19,12 @@ from wamlab.viz.save import save_figure, save_numbers
 
 _TABLE_COLUMNS = ("policy", "task", "stage", "status", "subtasks", "k", "n", "success_rate", "ci_lo", "ci_hi",
                   "task_progress", "mean_steps", "episode_errors", "demos", "expert_mean_length", "rollout_cap",
+                  "measured_cap", "measured_k",
                   "eval_seed_first", "step_cap", "stop_step", "best_step", "stop_reason", "converged",
                   "checkpoint", "run", "train_wall_s", "eval_wall_s", "num_parameters", "error", "part")
 
 
-DETAILS = ("curve", "by_cap", "success_steps")
+DETAILS = ("curve", "by_cap", "success_steps", "subtask_kinds", "subtask_success")
 """Per-cell lists the record keeps beside the flat table (``"details"``; the learning curves
 also as ``"curves"``)."""
 
@@ -83,6 +84,8 @@ def summary_markdown(results: BenchmarkResults) -> str:
         r = max(cells, key=lambda r: (r["success_rate"], r["ci_lo"]))
         shorter = "".join(f"; {b['k']}/{b['n']} within {b['cap']} steps ({float(b['factor']):g}x)"
                           for b in (r.get("by_cap") or [])[:-1])
+        if r.get("measured_cap"):  # a row cut to the merged table's cap
+            shorter += f"; {r['measured_k']}/{r['n']} within {r['measured_cap']} steps, as far as its trials ran"
         lines.append(f"* **{t}**: best {r['policy']} with {r['k']}/{r['n']} ({r['success_rate']:.2f}, interval "
                      f"[{r['ci_lo']:.2f}, {r['ci_hi']:.2f}]) within the rollout cap of {r['rollout_cap']} steps"
                      f"{shorter}, {r['demos']} demos")

@@ -100,7 +100,7 @@ def success_within_cap(results: BenchmarkResults):
         top = 0.0
         for r in (r for r in ok if r["task"] == t):
             mean = float(r["expert_mean_length"])
-            limit = float(r["rollout_cap"]) / mean
+            limit = float(r.get("measured_cap") or r["rollout_cap"]) / mean  # a cut row: as far as it ran
             top = max(top, limit)
             x = [0.0] + [s / mean for s in r["success_steps"]] + [limit]
             y = [0.0] + [(i + 1) / r["n"] for i in range(len(r["success_steps"]))] + [len(r["success_steps"]) / r["n"]]
