@@ -137,3 +137,38 @@ def test_ctrl_c_while_logging_to_a_served_viewer_leaves_no_error_lines():
     done = subprocess.run([sys.executable, "-c", INTERRUPTED_WHILE_LOGGING, str(SAMPLE)], cwd=REPO, env=_env(),
                           capture_output=True, text=True, timeout=120)
     _check_clean(done.returncode, done.stderr, set())  # the viewer's group: checked by the test above
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the viewer's processes")
+def test_ctrl_c_is_not_held_up_by_a_viewer_that_stopped_answering():
+    """A viewer that no longer reads (here: SIGSTOP) leaves Rerun's disconnect waiting for ever;
+    the CLI stops it after the flush timeout and exits with the Ctrl-C status."""
+    cmd = [sys.executable, "-m", "wamlab.cli", "view", "episode", str(SAMPLE), "--episode", "0", "--serve"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    viewer: set[int] = set()
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120:
+            line = proc.stdout.readline()
+            if not line or READY in line:
+                break
+        viewer = _descendants(proc.pid)
+        assert viewer, "no viewer process under the CLI"
+        for pid in viewer:
+            os.kill(pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=90)
+        waited = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in viewer:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+    assert proc.returncode == 130, err
+    assert waited < 60, f"Ctrl-C took {waited:.0f} s"
+    assert not any(_alive(p) for p in viewer), "the viewer outlived the CLI"

@@ -51,6 +51,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Mapping, Sequence
@@ -245,15 +246,36 @@ def close_live(rec, proc: subprocess.Popen | None, *, flush_timeout_s: float = 1
     ``Failed to flush ...`` when the recording is dropped at exit. A viewer that has already
     exited is not flushed to: what Rerun then reports is a real fault. The viewer is stopped
     even when flushing fails (a flush that takes over ``flush_timeout_s`` raises).
+
+    ``disconnect()`` waits, with no limit of its own, until the viewer has taken what was sent
+    (``flush()`` returns once the data is queued). A viewer that no longer answers (hung,
+    stopped, starved of CPU) would keep a Ctrl-C waiting for ever, so the disconnect runs in a
+    thread given ``flush_timeout_s``; past that the viewer is stopped, which ends the wait
+    (Rerun then reports the transport error: the viewer did fail).
     """
+    closing: threading.Thread | None = None
+    failure: list[BaseException] = []
+
+    def disconnect() -> None:
+        try:
+            rec.disconnect()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            failure.append(exc)
+
     try:
         if rec is not None:
             if proc is None or proc.poll() is None:
                 rec.flush(timeout_sec=flush_timeout_s)
-            rec.disconnect()
+            closing = threading.Thread(target=disconnect, name="rerun-disconnect", daemon=True)
+            closing.start()
+            closing.join(flush_timeout_s)  # a viewer that answers takes well under a second
     finally:
         if proc is not None:
             stop_viewer(proc)
+        if closing is not None:
+            closing.join(flush_timeout_s)  # the viewer gone, the disconnect returns
+    if failure:
+        raise failure[0]
 
 
 def _safe(name: str) -> str:
