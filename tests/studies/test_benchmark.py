@@ -388,6 +388,10 @@ def test_summary_markdown_names_each_tasks_best_cell_with_its_shorter_caps():
     cut = {**rows[0], "rollout_cap": 97, "k": 20, "success_rate": 20 / 30, "by_cap": by_cap[:1], "measured_cap": 194,
            "measured_k": 25}
     assert "; 25/30 within 194 steps, as far as its trials ran, 50 demos" in B.summary_markdown(_results([cut]))
+    assert "same demonstrations" not in text
+    apart = [{**rows[0], "expert_mean_length": 64.5}, {**rows[1], "expert_mean_length": 64.54}]
+    assert ("* **PushToMark**: the cells did not all train on the same demonstrations (expert mean length 64.5 for "
+            "act; 64.54 for bc)") in B.summary_markdown(_results(apart))
 
 
 def test_the_full_benchmark_gives_every_policy_with_an_instruction_input_the_instruction():

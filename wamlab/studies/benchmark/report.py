@@ -89,6 +89,14 @@ def summary_markdown(results: BenchmarkResults) -> str:
         lines.append(f"* **{t}**: best {r['policy']} with {r['k']}/{r['n']} ({r['success_rate']:.2f}, interval "
                      f"[{r['ci_lo']:.2f}, {r['ci_hi']:.2f}]) within the rollout cap of {r['rollout_cap']} steps"
                      f"{shorter}, {r['demos']} demos")
+    for t in results.tasks:  # merged parts collected their demonstrations apart
+        lengths: dict[float, list[str]] = {}
+        for r in ok:
+            if r["task"] == t and r.get("expert_mean_length") is not None:
+                lengths.setdefault(round(float(r["expert_mean_length"]), 2), []).append(r["policy"])
+        if len(lengths) > 1:
+            lines.append(f"* **{t}**: the cells did not all train on the same demonstrations (expert mean length "
+                         + "; ".join(f"{m:g} for {', '.join(p)}" for m, p in sorted(lengths.items())) + ")")
     promoted = ", ".join(results.promoted) or "none"
     failed = ", ".join(f"{r['policy']}/{r['task']}" for r in results.errors) or "none"
     not_conv = ", ".join(f"{r['policy']}/{r['task']}" for r in ok if r.get("converged") is False) or "none"
