@@ -1,0 +1,48 @@
+"""Run a part of the full benchmark (some rungs, some policies) and save its record.
+
+The part's cells are the full run's cells (``BenchmarkConfig.full().restricted``: same cache
+keys), so notebook 08 can merge its record with the other parts (``RESULTS``). ``--steps``
+changes the training step cap: such a record is an ablation of the budget, not a part of
+the table (``merge_results`` refuses it beside parts of another cap)::
+
+    MUJOCO_GL=egl .venv/bin/python scripts/bench_part.py figures/bench/parts/MovePick_act_mimo.json \\
+        --tasks MovePick --policies act mimo
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+
+from wamlab.studies import benchmark
+from wamlab.studies.benchmark.report import bench_record
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", help="the record to write (JSON)")
+    ap.add_argument("--tasks", nargs="+", required=True, help="short rungs")
+    ap.add_argument("--policies", nargs="+", required=True)
+    ap.add_argument("--steps", type=int, default=None, help="training step cap (default: the full run's)")
+    ap.add_argument("--note", default="", help="part_note of the record (what it is, when it was measured)")
+    args = ap.parse_args()
+    cfg = benchmark.BenchmarkConfig.full().restricted(args.tasks, args.policies)
+    if args.steps is not None:
+        cfg = dataclasses.replace(cfg, steps=args.steps)
+    results = benchmark.run(cfg)
+    record = {**bench_record(results), **({"part_note": args.note} if args.note else {})}
+    tmp = f"{args.out}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, args.out)
+    for r in results.rows:
+        caps = ", ".join(f"{b['k']}/{b['n']} within {b['factor']:g}x" for b in r.get("by_cap") or [])
+        print(f"{r['policy']} {r['task']}: {r.get('k')}/{r.get('n')} ({caps}); stop step {r.get('stop_step')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,68 @@
+"""Where do a policy's hands and the task's objects go? Closed-loop traces beside the expert's.
+
+For each held-out seed, one episode driven by the policy of RUN and one by the task's
+scripted expert (``wamlab.diagnose.rollout_trace``), summarised per object: the closest
+either palm came to it (cm, and the step), how far it moved (cm), its final position
+relative to the bowl when the scene has one (cm, x/y), and its final height; plus the step
+at which the first subtask ended and the base's lateral travel::
+
+    MUJOCO_GL=egl .venv/bin/python scripts/object_traces.py RUN_DIR PutInBowl --cap 208 \\
+        --out figures/bench/ablations/traces_act_PutInBowl.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import numpy as np
+import torch
+
+from wamlab.diagnose import rollout_trace
+
+
+def summarise(trace: dict) -> dict:
+    rows = trace["rows"]
+    start, end = rows[0]["objects"], rows[-1]["objects"]
+    objects = {}
+    for name in start:
+        gaps = [min(np.linalg.norm(np.subtract(r["ee_pos"][hand], r["objects"][name])) for hand in (0, 1))
+                for r in rows]
+        info = {"closest_palm_cm": round(100 * float(min(gaps)), 1), "closest_at_step": int(np.argmin(gaps)),
+                "moved_cm": round(100 * float(np.linalg.norm(np.subtract(end[name], start[name]))), 1),
+                "final_z": round(float(end[name][2]), 3)}
+        if "bowl" in end and name != "bowl":
+            info["minus_bowl_xy_cm"] = [round(100 * float(d), 1) for d in np.subtract(end[name], end["bowl"])[:2]]
+        objects[name] = info
+    lateral = [r["base_pose"][1] for r in rows]
+    return {"success": trace["success"], "steps": trace["steps"],
+            "first_subtask_done_at": next((r["step"] for r in rows if r["subtask_index"] >= 1), None),
+            "base_lateral_travel_cm": round(100 * float(max(lateral) - min(lateral)), 1), "objects": objects}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", help="a train output folder")
+    ap.add_argument("task")
+    ap.add_argument("--cap", type=int, required=True, help="rollout step limit")
+    ap.add_argument("--seeds", type=int, default=8, help="held-out seeds from 100000")
+    ap.add_argument("--out", required=True, help="the record to write (JSON)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    episodes = []
+    for seed in range(100000, 100000 + args.seeds):
+        row = {"seed": seed}
+        for who, autopilot in (("policy", False), ("expert", True)):
+            row[who] = summarise(rollout_trace(args.run, args.task, seed, max_steps=args.cap, autopilot=autopilot))
+        episodes.append(row)
+        print(json.dumps(row), flush=True)
+    tmp = f"{args.out}.tmp"
+    with open(tmp, "w") as f:
+        json.dump({"task": args.task, "max_steps": args.cap, "episodes": episodes}, f, indent=1)
+    os.replace(tmp, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
