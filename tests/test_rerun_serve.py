@@ -51,6 +51,15 @@ def _env() -> dict[str, str]:
     return env
 
 
+def _interactive_sigint() -> None:
+    """In the CLI's process before it starts: SIGINT as in a terminal's foreground job. A test
+    run started in the background by a shell without job control inherits SIGINT ignored, and
+    Python then installs no KeyboardInterrupt handler: the Ctrl-C this test sends would be
+    lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def _descendants(pid: int) -> set[int]:
     """Processes below ``pid`` (from /proc), e.g. the viewer's supervisor and binary."""
     children: dict[int, list[int]] = {}
@@ -91,7 +100,8 @@ def _check_clean(rc: int, err: str, viewer: set[int]) -> None:
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to find the viewer's processes")
 def test_ctrl_c_on_a_served_viewer_stops_it_without_error_lines():
     cmd = [sys.executable, "-m", "wamlab.cli", "view", "episode", str(SAMPLE), "--episode", "0", "--serve"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_interactive_sigint)
     try:
         lines, t0 = [], time.monotonic()
         while time.monotonic() - t0 < 120:
@@ -144,7 +154,8 @@ def test_ctrl_c_is_not_held_up_by_a_viewer_that_stopped_answering():
     """A viewer that no longer reads (here: SIGSTOP) leaves Rerun's disconnect waiting for ever;
     the CLI stops it after the flush timeout and exits with the Ctrl-C status."""
     cmd = [sys.executable, "-m", "wamlab.cli", "view", "episode", str(SAMPLE), "--episode", "0", "--serve"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_interactive_sigint)
     viewer: set[int] = set()
     try:
         t0 = time.monotonic()

@@ -49,6 +49,17 @@ def test_augment_state_dropout_rate():
     assert abs(float((rows == 0).float().mean()) - 0.3) < 0.015
 
 
+def test_a_state_without_a_batch_dimension_reaches_the_input_check():
+    from wamlab.errors import PolicyInputError
+
+    batch = {**_batch(), keys.OBS_STATE: torch.tensor(1.5)}
+    assert augment_state(batch, dropout=0.5, noise=0.1) is batch
+    policy = make_policy("bc", state_dim=5, action_dim=2, chunk_size=4, n_action_steps=4, cameras=(),
+                         state_dropout=0.5, device="cpu").train()
+    with pytest.raises(PolicyInputError, match=keys.OBS_STATE):
+        policy(batch)
+
+
 def test_hook_runs_in_training_forward_only():
     policy = make_policy("bc", state_dim=5, action_dim=2, chunk_size=4, n_action_steps=4, cameras=(),
                          state_dropout=1.0, device="cpu")

@@ -395,10 +395,12 @@ def augment_state(batch: Mapping[str, Any], *, dropout: float, noise: float,
     with probability ``dropout``; then ``N(0, noise**2)`` is added to every entry. Draws
     come from ``generator`` (default: the global torch RNG, which the training loop seeds
     and checkpoints, so a resumed run draws the same masks). A batch without a float
-    state is returned unchanged; otherwise a shallow copy with the new state.
+    state with a batch dimension is returned unchanged (the policy's input check then
+    names what is wrong with it); otherwise a shallow copy with the new state.
     """
     state = batch.get(keys.OBS_STATE) if isinstance(batch, Mapping) else None
-    if (dropout <= 0 and noise <= 0) or not isinstance(state, Tensor) or not state.is_floating_point():
+    if ((dropout <= 0 and noise <= 0) or not isinstance(state, Tensor) or not state.is_floating_point()
+            or state.ndim == 0):
         return batch
     out = dict(batch)
     if dropout > 0:
