@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 
+from wamlab.io import save_json
 from wamlab.studies import benchmark
 from wamlab.studies.benchmark.report import bench_record
 
@@ -33,11 +32,7 @@ def main() -> int:
         cfg = dataclasses.replace(cfg, steps=args.steps)
     results = benchmark.run(cfg)
     record = {**bench_record(results), **({"part_note": args.note} if args.note else {})}
-    tmp = f"{args.out}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(record, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, args.out)
+    save_json(args.out, record)
     for r in results.rows:
         caps = ", ".join(f"{b['k']}/{b['n']} within {b['factor']:g}x" for b in r.get("by_cap") or [])
         print(f"{r['policy']} {r['task']}: {r.get('k')}/{r.get('n')} ({caps}); stop step {r.get('stop_step')}")

@@ -10,12 +10,11 @@ without ensembling, and an action queue of 8; the same held-out seeds (100000+) 
 from __future__ import annotations
 
 import argparse
-import json
-import os
 
 import torch
 
 from wamlab.evaluate import evaluate
+from wamlab.io import save_json
 from wamlab.metrics import wilson_interval
 
 VARIANTS = {
@@ -43,10 +42,7 @@ def main() -> int:
         rows.append({"variant": name, "overrides": changes, "k": k, "n": ev.n, "ci": list(wilson_interval(k, ev.n)),
                      "subtask_success": list(ev.subtask_success), "task_progress": ev.task_progress})
         print(rows[-1], flush=True)
-    tmp = f"{args.out}.tmp"
-    with open(tmp, "w") as f:
-        json.dump({"task": args.task, "max_steps": args.cap, "rows": rows}, f, indent=1)
-    os.replace(tmp, args.out)
+    save_json(args.out, {"task": args.task, "max_steps": args.cap, "rows": rows})
     return 0
 
 

@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import numpy as np
 import torch
 
 from wamlab.diagnose import rollout_trace
+from wamlab.io import save_json
 
 
 def summarise(trace: dict) -> dict:
@@ -57,10 +57,7 @@ def main() -> int:
             row[who] = summarise(rollout_trace(args.run, args.task, seed, max_steps=args.cap, autopilot=autopilot))
         episodes.append(row)
         print(json.dumps(row), flush=True)
-    tmp = f"{args.out}.tmp"
-    with open(tmp, "w") as f:
-        json.dump({"task": args.task, "max_steps": args.cap, "episodes": episodes}, f, indent=1)
-    os.replace(tmp, args.out)
+    save_json(args.out, {"task": args.task, "max_steps": args.cap, "episodes": episodes})
     return 0
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import torch
 
 from wamlab.evaluate import evaluate
+from wamlab.io import save_json
 from wamlab.metrics import wilson_interval
 from wamlab.studies.benchmark import BenchmarkConfig
 from wamlab.train_entry import train_cli
@@ -60,14 +61,10 @@ def main() -> int:
         rows.append({"checkpoint": ckpt.name, "step": step, "val_loss": val.get(step), "k": k, "n": ev.n,
                      "ci": list(wilson_interval(k, ev.n)), "subtask_success": list(ev.subtask_success)})
         print(rows[-1], flush=True)
-        tmp = f"{args.out}.tmp"
         summary = {k: v for k, v in json.load(open(run / "training_summary.json")).items()
                    if k in ("stop_step", "best_step", "best_val_loss", "max_steps", "stop_reason", "converged")}
-        with open(tmp, "w") as f:
-            json.dump({"policy": args.policy, "task": args.task, "max_steps": args.cap, "steps": args.steps,
-                       "training": summary, "rows": sorted(rows, key=lambda r: (r["step"], r["checkpoint"]))},
-                      f, indent=1)
-        os.replace(tmp, args.out)
+        save_json(args.out, {"policy": args.policy, "task": args.task, "max_steps": args.cap, "steps": args.steps,
+                             "training": summary, "rows": sorted(rows, key=lambda r: (r["step"], r["checkpoint"]))})
     return 0
 
 
