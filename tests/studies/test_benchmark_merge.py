@@ -172,6 +172,8 @@ def test_parts_rolled_out_to_different_caps_merge_at_the_shortest():
     bare = dataclasses.replace(long_cfg, report_factors=(2.0,))
     with pytest.raises(ConfigError, match=r"part 0 rolled out to 3x and does not report 1.5x"):
         merge_results([BenchmarkResults(config=bare.to_dict(), rows=[long_row], wall_s=1.0, cache={}), short])
+    with pytest.raises(ConfigError, match=r"part 1 rolled out to 3x and does not report 1.5x"):
+        merge_results([short, BenchmarkResults(config=bare.to_dict(), rows=[long_row], wall_s=1.0, cache={})])
 
 
 def test_a_cut_row_survives_the_record_round_trip(tmp_path):

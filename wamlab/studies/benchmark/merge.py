@@ -143,9 +143,10 @@ def merge_results(parts: Sequence[BenchmarkResults], labels: Sequence[str] | Non
             overrides.setdefault(p, mine)
             owner.setdefault(p, label)
     headline = min(float(cfg.rollout_factor) for cfg in cfgs)
-    reported = set.intersection(*({float(f) for f in (*cfg.report_factors, cfg.rollout_factor)} for cfg in cfgs))
-    for label, cfg in zip(labels, cfgs):
-        if headline not in reported:
+    factors = [{float(f) for f in (*cfg.report_factors, cfg.rollout_factor)} for cfg in cfgs]
+    reported = set.intersection(*factors)
+    for label, cfg, own in zip(labels, cfgs, factors):
+        if headline not in own:
             raise ConfigError(f"merge_results: {label} rolled out to {cfg.rollout_factor:g}x and does not report "
                               f"{headline:g}x (its report_factors: {list(cfg.report_factors)}), the cap of another part")
     shorter = tuple(sorted(f for f in reported if f < headline))
