@@ -121,10 +121,10 @@ GALLERY_CAPTIONS: dict[str, dict[str, str]] = {
             "(model only, random inputs): forward time against sequence length N, log-log (x, dashed: "
             "the token-mixing step alone), with the fitted exponents b in the legend (targets: ECM <= "
             "1.15, softmax ~ 2); a timing on the shared 2-core CPU, different on every run."),
-        "table1_subtask_success": (
-            "MIMO Table I analogue on the robot's (Unitree G1) BoxStowing, BoxTransport and "
-            "ObjectSorting tasks: for each method (BeT, DP, ACT, ECM-Net only, MRF-Net only, MIMO) the "
-            "share of trials that completed each subtask, ours (bars) beside the paper's (black ticks)."),
+        "table1_heldout_l1": (
+            "MIMO Table I methods (BeT, DP, ACT, ECM-Net only, MRF-Net only, MIMO) on the robot's "
+            "(Unitree G1) BoxStowing, BoxTransport and ObjectSorting tasks, offline: the held-out action "
+            "L1 (normalised) of each, trained at the same CPU budget; lower is better."),
     },
     "06_being_latent_wam": {
         "table1_bars": (

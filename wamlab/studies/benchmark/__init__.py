@@ -130,7 +130,7 @@ _NAMES = {
     "config": ("BASE_VELOCITY_HIDDEN", "BENCH_FILE", "FLOW_HEADS", "HIDDEN_STATE_OVERRIDE", "INSTRUCTION_ON_REQUEST",
                "INSTRUCTION_OVERRIDE", "LONG_TASKS", "OWN_TASKS", "PAPER_MODELS", "POLICIES", "ROLLOUT_FACTOR", "SEGMENTS", "SHORT_TASKS", "TARGETS",
                "BenchmarkConfig"),
-    "ladder": ("BenchmarkResults", "rank_policies", "run"),
+    "ladder": ("BenchmarkResults", "rank_policies", "run", "run_cells"),
     "reevaluate": ("EVAL_SETTINGS", "reevaluate"),
     "report": ("bench_policies", "bench_record", "compare_budgets", "figures", "summary", "summary_markdown", "table"),
     "verdicts": ("WITHIN_NOISE", "claims", "threshold_verdict"),

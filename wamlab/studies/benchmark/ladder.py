@@ -152,6 +152,28 @@ def _pool_map(jobs: Sequence[tuple[Callable[..., Any], tuple]], workers: int,
             raise
 
 
+def run_cells(jobs: Sequence[tuple[BenchmarkConfig, str, str]], *, workers: int, stage: str,
+              progress: bool = True, desc: str = "cells") -> list[dict[str, Any]]:
+    """Rows of the cells ``(config, policy, task)`` (in order), each under its own config, in
+    ``workers`` spawn processes: a study whose cells differ in their overrides (the MIMO
+    alpha x k grid) runs them as benchmark cells. Their datasets must be collected first
+    (:func:`~wamlab.studies.benchmark.cells.dataset`): workers would collect them side by side."""
+    rows: list[dict[str, Any] | None] = [None] * len(jobs)
+    bar = tqdm(total=len(jobs), desc=desc, unit="cell", disable=not progress, dynamic_ncols=True)
+
+    def done(i: int, row: dict[str, Any]) -> None:
+        rows[i] = row
+        bar.update(1)
+        if row["status"] != "ok":
+            tqdm.write(f"{desc}: {row['policy']} on {row['task']} failed: {row['error']}")
+
+    try:
+        _pool_map([(_cell_job, (cfg, policy, task, stage)) for cfg, policy, task in jobs], workers, done)
+    finally:
+        bar.close()
+    return rows  # type: ignore[return-value]
+
+
 def _run_stage(cfg: BenchmarkConfig, cells: Sequence[tuple[str, str]], stage: str, progress: bool
                ) -> list[dict[str, Any]]:
     """Rows of ``cells`` (in order): datasets and segment seeds first, then the cells, the

@@ -30,9 +30,12 @@ def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowin
     alphas, ks, sr, trials = heatmap_grid(results, "success_rate")
     _, _, l1, _ = heatmap_grid(results, "heldout_l1")
     _, _, tp, _ = heatmap_grid(results, "task_progress")
-    fig, axes = plt.subplots(1, 3, figsize=(4.2 * 3, 0.55 * len(alphas) + 2.2), squeeze=False)
     panels = [(sr, "success rate", "inferno", (0, 1)), (tp, "task progress", "inferno", (0, 1)),
               (l1, "held-out L1 (normalised)", "viridis_r", None)]
+    panels = [p for p in panels if not np.isnan(p[0]).all()]  # offline cells (no trials): the L1 alone
+    rolled_out = len(panels) == 3
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels) + (0 if rolled_out else 1.5),
+                                                      0.55 * len(alphas) + 2.2), squeeze=False)
     for ax, (vals, title, cmap, lim) in zip(axes[0], panels):
         im = ax.imshow(vals, cmap=cmap, aspect="auto", origin="lower",
                        vmin=None if lim is None else lim[0], vmax=None if lim is None else lim[1])
@@ -51,12 +54,13 @@ def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowin
                                        1, 1, fill=False, ec="cyan", lw=2))
         ax.set_title(title)
         fig.colorbar(im, ax=ax, shrink=0.8)
-    fig.suptitle(f"MIMO alpha x k on {task} (ours; n = trials per cell). Paper Fig. 7: best SR "
+    fig.suptitle(f"MIMO alpha x k on {task} (ours; {'n = trials per cell' if rolled_out else 'offline: no rollouts'}). "
+                 f"Paper Fig. 7: best SR "
                  f"{PAPER_FIG7['best_success_rate']} at alpha={PAPER_FIG7['best_alpha']}, k={PAPER_FIG7['best_k']} "
                  f"(cyan box), {PAPER_FIG7['trials_per_cell']} trials per cell", fontsize=9)
     fig.tight_layout()
 
-    pf = make_subplots(rows=1, cols=3, subplot_titles=("success rate", "task progress", "held-out L1"),
+    pf = make_subplots(rows=1, cols=len(panels), subplot_titles=[p[1] for p in panels],
                        horizontal_spacing=PLOTLY_SPACING)
     hover = [[f"alpha={a}, k={k}<br>trials={trials[i, j]}" for j, k in enumerate(ks)] for i, a in enumerate(alphas)]
     for col, (vals, _, _cmap, lim) in enumerate(panels, start=1):
@@ -75,8 +79,10 @@ def heatmap_figures(results: Sequence[Mapping[str, Any]], task: str = "BoxStowin
             pf.update_yaxes(title_text="alpha", row=1, col=col)
     pf.update_layout(title=f"MIMO alpha x k on {task} (ours). Paper: best {PAPER_FIG7['best_success_rate']} "
                            f"at alpha=0.4, k=6 (50 trials/cell)", height=420, width=PLOTLY_WIDTH)
+    measured = ("closed-loop success rate, task progress and held-out L1 (normalised)" if rolled_out
+                else "held-out action L1 (normalised; offline, no rollouts)")
     caption = (f"MIMO (ECM-Net encoder, MRF-Net decoder; CVAE) on the {task} task of the Unitree G1 robot: "
-               "closed-loop success rate, task progress and held-out L1 (normalised) over the receptive-field "
+               f"{measured} over the receptive-field "
                "fusion ratio alpha and the local window size k (n = trials per cell); cyan box: the paper's "
                f"Fig. 7 optimum (alpha = {PAPER_FIG7['best_alpha']}, k = {PAPER_FIG7['best_k']}, SR "
                f"{PAPER_FIG7['best_success_rate']} over {PAPER_FIG7['trials_per_cell']} trials per cell).")
