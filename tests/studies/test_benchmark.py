@@ -58,6 +58,9 @@ def test_a_restricted_config_runs_the_full_configs_cells():
     ({"policy_overrides": {"rise": ["a=1"]}, "policies": ("act",)}, "policy_overrides"),
     ({"train_overrides": ("lr",)}, "override"), ({"rollout_factor": 0.0}, "rollout_factor"),
     ({"rollout_cap_max": 0}, "rollout_cap_max"), ({"own_tasks": {"rise": ("Nope",)}}, "own_tasks"),
+    ({"eval_overrides": {"rise": {"n_action_steps": 1}}, "policies": ("act",)}, "eval_overrides"),
+    ({"eval_overrides": {"act": {"n_action_steps": [1]}}, "policies": ("act",)}, "eval_overrides"),
+    ({"eval_overrides": {"act": 1}, "policies": ("act",)}, "eval_overrides"),
 ])
 def test_config_rejects_bad_fields_naming_them(kw, field):
     with pytest.raises(ConfigError, match=field):
@@ -66,9 +69,12 @@ def test_config_rejects_bad_fields_naming_them(kw, field):
 
 def test_config_round_trips_through_json_and_carries_overrides():
     cfg = B.BenchmarkConfig(policies=("act", "flow_dit"), policy_overrides={"flow_dit": ["state_dropout=0.5"]},
-                            train_overrides=["eval_every=50"], own_tasks={"mimo": ["BoxStowing"]})
+                            train_overrides=["eval_every=50"], own_tasks={"mimo": ["BoxStowing"]},
+                            eval_overrides={"flow_dit": {"temporal_ensemble_m": None, "n_action_steps": 1}})
     back = B.BenchmarkConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg
+    assert cfg.restricted(["PushToMark"], ["act"]).eval_overrides == {}
+    assert cfg.restricted(["PushToMark"]).eval_overrides == cfg.eval_overrides
     assert cfg.overrides_for("flow_dit") == ("eval_every=50", "state_dropout=0.5")
     assert cfg.overrides_for("act") == ("eval_every=50",)
 
@@ -389,6 +395,38 @@ def test_a_cell_with_a_choice_tests_the_checkpoint_its_validation_rollouts_chose
     assert row["by_loss"]["checkpoint"].startswith("best_") and row["by_loss"]["n"] == 2
     flat = B.table(B.BenchmarkResults.from_dict(B.run(cfg, progress=False).to_dict()))[0]
     assert flat["selected_step"] == row["selected_step"] and flat["k_by_loss"] == row["by_loss"]["k"]
+
+
+@pytest.mark.slow
+def test_eval_overrides_reach_every_rollout_of_a_cell_and_a_reevaluation(tmp_cache, monkeypatch):
+    from wamlab.studies.benchmark import cells
+    from wamlab.studies.benchmark.reevaluate import reevaluate
+
+    calls = []
+    real_evaluate = cells.evaluate
+
+    def recording_evaluate(*args, **kwargs):
+        calls.append(kwargs.get("config_overrides"))
+        return real_evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(cells, "evaluate", recording_evaluate)
+    replan = {"n_action_steps": 1}
+    cfg = B.BenchmarkConfig(policies=("bc",), short_tasks=("PushToMark",), long_tasks=(), top_k=0, own_tasks={},
+                            n_demos=2, n_trials=2, steps=4, rollout_cap_max=6, workers=1,
+                            train_overrides=("eval_every=2",), select_trials=2, select_every=2,
+                            eval_overrides={"bc": replan})
+    res = B.run(cfg, progress=False)
+    (row,) = res.rows
+    assert row["status"] == "ok", row["error"]
+    assert row["eval_overrides"] == replan
+    assert calls and all(c == replan for c in calls)  # validation and test rollouts alike
+    calls.clear()
+    again = reevaluate(res, eval_overrides={}, progress=False)
+    (back,) = again.rows
+    assert calls and all(c is None for c in calls)  # the preset's execution: new rollouts, keyed apart
+    assert back["eval_overrides"] == {} and back["checkpoint"] == row["checkpoint"]
+    assert back["selection"] == row["selection"] and back["by_loss"]["checkpoint"] == row["by_loss"]["checkpoint"]
+    assert again.cfg.eval_overrides == {}
 
 
 def test_a_restricted_run_judges_the_paper_models_against_the_whole_ladder():

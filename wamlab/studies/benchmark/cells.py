@@ -178,15 +178,20 @@ def _seed_blocks(seeds: Sequence[int]) -> list[tuple[int, int]]:
 
 
 def evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
-                  policy: str, workers: int = 1) -> dict[str, Any]:
-    """The cached closed-loop evaluation of a run folder on ``seeds`` (``EvalResult.to_dict``;
-    ``workers`` processes: the episodes do not depend on it, so it is not part of the key)."""
+                  policy: str, workers: int = 1, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The cached closed-loop evaluation of a run folder (or one of its checkpoints) on
+    ``seeds`` (``EvalResult.to_dict``), the trained config changed by ``overrides`` for the
+    rollouts (``BenchmarkConfig.eval_overrides``); ``workers`` processes: the episodes do
+    not depend on it, so it is not part of the key."""
     key = {"run": os.fspath(run_dir), "task": task, "seeds": [int(s) for s in seeds], "max_steps": int(max_steps),
            "image_size": int(image_size), "device": "cpu"}
+    if overrides:  # keyed only when set: the evaluations of the preset's execution keep their key
+        key["config_overrides"] = dict(sorted(overrides.items()))
 
     def compute() -> dict[str, Any]:
         parts = [evaluate(os.fspath(run_dir), task, episodes=count, seed=first, max_steps=int(max_steps),
-                          image_size=int(image_size), workers=int(workers), progress=False, device="cpu")
+                          image_size=int(image_size), workers=int(workers), progress=False, device="cpu",
+                          config_overrides=dict(overrides) if overrides else None)
                  for first, count in _seed_blocks(seeds)]
         episodes = []
         for part in parts:
@@ -200,14 +205,15 @@ def evaluate_run(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int,
 
 
 def select_checkpoint(run_dir: Path, task: str, seeds: Sequence[int], max_steps: int, image_size: int,
-                      policy: str) -> tuple[Path, list[dict[str, Any]]]:
+                      policy: str, overrides: Mapping[str, Any] | None = None) -> tuple[Path, list[dict[str, Any]]]:
     """The checkpoint of ``run_dir`` that :func:`wamlab.selection.choose` prefers after a
     cached rollout of every candidate (:func:`wamlab.selection.checkpoint_candidates`) on
-    the validation ``seeds``, and every candidate's score (``Score.to_dict``, by step)."""
+    the validation ``seeds`` (under ``overrides``, as :func:`evaluate_run`), and every
+    candidate's score (``Score.to_dict``, by step)."""
     scores = []
     for cand in checkpoint_candidates(run_dir):
         ev = EvalResult.from_dict(evaluate_run(run_dir / CHECKPOINTS / cand.name, task, seeds, max_steps,
-                                               image_size, policy))
+                                               image_size, policy, overrides=overrides))
         k = sum(bool(e.success) for e in ev.episodes)
         scores.append(Score(cand, k, ev.n, float(ev.task_progress)))
     chosen = choose(scores)
@@ -227,7 +233,8 @@ def _selection_fields(cfg: BenchmarkConfig, task: str, run_dir: Path, test_seeds
     if clash:
         raise ConfigError(f"BenchmarkConfig.select_seed: validation seeds {clash[:5]} of {task} are test or "
                           f"demonstration seeds")
-    chosen, scores = select_checkpoint(run_dir, task, val_seeds, cap, cfg.image_size, policy)
+    overrides = cfg.eval_overrides.get(policy)
+    chosen, scores = select_checkpoint(run_dir, task, val_seeds, cap, cfg.image_size, policy, overrides)
     step = next(s["step"] for s in scores if s["checkpoint"] == chosen.name)
     fields: dict[str, Any] = {"selection": scores, "selected_step": step,
                               "select_seed_first": int(val_seeds[0]), "select_trials": len(val_seeds)}
@@ -236,7 +243,7 @@ def _selection_fields(cfg: BenchmarkConfig, task: str, run_dir: Path, test_seeds
         # the best-loss checkpoint of the chosen step holds the chosen weights: reuse its (cached) test rollouts
         same = checkpoint_step(by_loss.name) == step
         ev = EvalResult.from_dict(evaluate_run(chosen if same else by_loss, task, test_seeds, cap, cfg.image_size,
-                                               policy))
+                                               policy, overrides=overrides))
         fields["by_loss"] = {"checkpoint": by_loss.name, **_rate_fields(ev),
                              "by_cap": _by_cap(ev, expert_mean, cfg)}
     return chosen, fields
@@ -259,7 +266,8 @@ def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "shor
                              seed=cfg.seed)
     info = training_info(run_dir)
     tested, selection = _selection_fields(cfg, task, run_dir, seeds, demo_seeds, cap, mean_len, policy)
-    ev = EvalResult.from_dict(evaluate_run(tested, task, seeds, cap, cfg.image_size, policy))
+    ev = EvalResult.from_dict(evaluate_run(tested, task, seeds, cap, cfg.image_size, policy,
+                                           overrides=cfg.eval_overrides.get(policy)))
     return {
         "policy": policy, "task": task, "stage": stage, "status": "ok", "error": None,
         "subtasks": len(get_task(task).subtasks), **eval_fields(ev, mean_len, cfg),
@@ -268,7 +276,7 @@ def run_cell(cfg: BenchmarkConfig, policy: str, task: str, *, stage: str = "shor
         "best_step": info.get("best_step"), "stop_reason": info.get("stop_reason"),
         "converged": info.get("converged"), "run": f"{KIND_RUN}/{policy}/{run_dir.name}",
         "train_wall_s": info.get("wall_s"), "num_parameters": ev.num_parameters, "curve": info.get("curve"),
-        **selection,
+        "eval_overrides": dict(cfg.eval_overrides.get(policy) or {}), **selection,
     }
 
 

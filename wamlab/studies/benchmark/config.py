@@ -128,6 +128,10 @@ class BenchmarkConfig:
             (``save_every``, all kept), with ``select_trials``.
         select_seed: the first validation seed (apart from the demonstration and test
             seeds: checked per cell).
+        eval_overrides: ``{policy: {config field: value}}`` changed in the trained policy's
+            config for every closed-loop rollout of its cells (validation and test), never
+            in training: how its chunks are executed (``n_action_steps``,
+            ``temporal_ensemble_m``). Part of the evaluations' cache keys and of the rows.
     """
 
     policies: tuple[str, ...] = POLICIES
@@ -152,6 +156,7 @@ class BenchmarkConfig:
     select_trials: int = 0
     select_every: int = 500
     select_seed: int = VALIDATION_SEED
+    eval_overrides: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         def tup(v: Any, name: str) -> tuple[str, ...]:
@@ -191,6 +196,24 @@ class BenchmarkConfig:
             if p not in self.policies:
                 raise ConfigError(f"BenchmarkConfig.policy_overrides: {p!r} is not one of the policies "
                                   f"{list(self.policies)}")
+        if not isinstance(self.eval_overrides, Mapping):
+            raise ConfigError(f"BenchmarkConfig.eval_overrides must be a mapping policy -> {{field: value}}, got "
+                              f"{self.eval_overrides!r}")
+        evals: dict[str, dict[str, Any]] = {}
+        for p in sorted(self.eval_overrides):
+            fields = self.eval_overrides[p]
+            if p not in self.policies:
+                raise ConfigError(f"BenchmarkConfig.eval_overrides: {p!r} is not one of the policies "
+                                  f"{list(self.policies)}")
+            if not isinstance(fields, Mapping) or not all(isinstance(k, str) and k for k in fields):
+                raise ConfigError(f"BenchmarkConfig.eval_overrides[{p!r}] must map config field names to values, "
+                                  f"got {fields!r}")
+            bad = {k: v for k, v in fields.items() if not (v is None or isinstance(v, bool | int | float | str))}
+            if bad:
+                raise ConfigError(f"BenchmarkConfig.eval_overrides[{p!r}]: values must be numbers, strings, "
+                                  f"booleans or None, got {bad!r}")
+            evals[str(p)] = dict(sorted(fields.items()))
+        object.__setattr__(self, "eval_overrides", evals)
         for item in (*self.train_overrides, *(x for v in self.policy_overrides.values() for x in v)):
             if "=" not in item:
                 raise ConfigError(f"BenchmarkConfig: an override must be key=value, got {item!r}")
@@ -247,7 +270,8 @@ class BenchmarkConfig:
         pols = self.policies if policies is None else tuple(policies)
         return dataclasses.replace(self, short_tasks=tuple(tasks), long_tasks=(), top_k=0, own_tasks={},
                                    policies=pols,
-                                   policy_overrides={p: v for p, v in self.policy_overrides.items() if p in pols})
+                                   policy_overrides={p: v for p, v in self.policy_overrides.items() if p in pols},
+                                   eval_overrides={p: v for p, v in self.eval_overrides.items() if p in pols})
 
     @classmethod
     def quick(cls) -> BenchmarkConfig:

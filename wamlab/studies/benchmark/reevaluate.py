@@ -2,9 +2,12 @@
 
 Training is the cost of a cell; evaluation is minutes. When only how cells are rolled out
 changes -- the rollout cap (``rollout_factor``), the shorter caps reported beside it
-(``report_factors``) -- :func:`reevaluate` rolls each recorded cell's run folder out again
-through the benchmark's own cached evaluation (:func:`~wamlab.studies.benchmark.cells.
-eval_fields` of the same seeds) and keeps everything its training measured. The record's
+(``report_factors``), how a policy executes its chunks (``eval_overrides``) --
+:func:`reevaluate` rolls each recorded cell's tested checkpoint out again through the
+benchmark's own cached evaluation (:func:`~wamlab.studies.benchmark.cells.eval_fields` of
+the same seeds), and its best-loss checkpoint where the row compares one (``by_loss``), and
+keeps everything its training measured. A row's choice of checkpoint (``selection``) is
+kept as recorded: it was made on validation rollouts under the record's settings. The record's
 other settings cannot change this way (:data:`EVAL_SETTINGS`), and a run folder must be the
 training the row recorded: same policy and task, and its stored training result (wall
 time, best checkpoint) equal to the row's, or the cell is refused.
@@ -26,7 +29,10 @@ from tqdm.auto import tqdm
 from wamlab.cache import cache_root
 from wamlab.errors import ConfigError
 from wamlab.evaluate import EvalResult
+from wamlab.checkpoint import CHECKPOINTS
 from wamlab.studies.benchmark.cells import (
+    _by_cap,
+    _rate_fields,
     eval_fields,
     eval_seeds,
     evaluate_run,
@@ -38,7 +44,7 @@ from wamlab.studies.benchmark.ladder import BenchmarkResults
 
 __all__ = ["EVAL_SETTINGS", "reevaluate", "run_folder"]
 
-EVAL_SETTINGS = ("rollout_factor", "report_factors", "rollout_cap_max", "workers")
+EVAL_SETTINGS = ("rollout_factor", "report_factors", "rollout_cap_max", "workers", "eval_overrides")
 """The config fields :func:`reevaluate` may change: how cells are rolled out, not what was
 trained nor on which seeds."""
 
@@ -90,12 +96,22 @@ def reevaluate(results: BenchmarkResults, *, runs: Mapping[str, str | os.PathLik
                               f"recorded {row['eval_seed_first']}..{row['eval_seed_last']}")
         mean = float(row["expert_mean_length"])
         cap = rollout_cap(mean, cfg.rollout_factor, cfg.rollout_cap_max)
-        ev = EvalResult.from_dict(evaluate_run(run_dir, task, seeds, cap, cfg.image_size, policy,
-                                                workers=cfg.workers))
-        fields = eval_fields(ev, mean, cfg)
+        overrides = cfg.eval_overrides.get(policy)
+
+        def rollouts(target: Path) -> EvalResult:
+            return EvalResult.from_dict(evaluate_run(target, task, seeds, cap, cfg.image_size, policy,
+                                                     workers=cfg.workers, overrides=overrides))
+
+        chosen = row.get("selected_step") is not None and row.get("checkpoint")
+        fields = eval_fields(rollouts(run_dir / CHECKPOINTS / row["checkpoint"] if chosen else run_dir), mean, cfg)
         if row.get("checkpoint") and fields["checkpoint"] != row["checkpoint"]:
             raise ConfigError(f"reevaluate: cell {policy}/{task}: evaluated {fields['checkpoint']}, the row "
                               f"recorded {row['checkpoint']}")
+        fields["eval_overrides"] = dict(overrides or {})
+        if row.get("by_loss"):
+            by_loss = rollouts(run_dir / CHECKPOINTS / row["by_loss"]["checkpoint"])
+            fields["by_loss"] = {"checkpoint": row["by_loss"]["checkpoint"], **_rate_fields(by_loss),
+                                 "by_cap": _by_cap(by_loss, mean, cfg)}
         rows.append({**row, **fields, "run": row.get("run") or _relative_run(run_dir)})
     return dataclasses.replace(results, config=cfg.to_dict(), rows=rows)
 
