@@ -27,9 +27,9 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from wamlab.cache import cache_root
+from wamlab.checkpoint import CHECKPOINTS
 from wamlab.errors import ConfigError
 from wamlab.evaluate import EvalResult
-from wamlab.checkpoint import CHECKPOINTS
 from wamlab.studies.benchmark.cells import (
     _by_cap,
     _rate_fields,
