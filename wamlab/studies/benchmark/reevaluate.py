@@ -96,24 +96,25 @@ def reevaluate(results: BenchmarkResults, *, runs: Mapping[str, str | os.PathLik
                               f"recorded {row['eval_seed_first']}..{row['eval_seed_last']}")
         mean = float(row["expert_mean_length"])
         cap = rollout_cap(mean, cfg.rollout_factor, cfg.rollout_cap_max)
-        overrides = cfg.eval_overrides.get(policy)
-
-        def rollouts(target: Path) -> EvalResult:
-            return EvalResult.from_dict(evaluate_run(target, task, seeds, cap, cfg.image_size, policy,
-                                                     workers=cfg.workers, overrides=overrides))
-
         chosen = row.get("selected_step") is not None and row.get("checkpoint")
-        fields = eval_fields(rollouts(run_dir / CHECKPOINTS / row["checkpoint"] if chosen else run_dir), mean, cfg)
+        tested = run_dir / CHECKPOINTS / row["checkpoint"] if chosen else run_dir
+        fields = eval_fields(_rollouts(cfg, tested, policy, task, seeds, cap), mean, cfg)
         if row.get("checkpoint") and fields["checkpoint"] != row["checkpoint"]:
             raise ConfigError(f"reevaluate: cell {policy}/{task}: evaluated {fields['checkpoint']}, the row "
                               f"recorded {row['checkpoint']}")
-        fields["eval_overrides"] = dict(overrides or {})
+        fields["eval_overrides"] = dict(cfg.eval_overrides.get(policy) or {})
         if row.get("by_loss"):
-            by_loss = rollouts(run_dir / CHECKPOINTS / row["by_loss"]["checkpoint"])
+            by_loss = _rollouts(cfg, run_dir / CHECKPOINTS / row["by_loss"]["checkpoint"], policy, task, seeds, cap)
             fields["by_loss"] = {"checkpoint": row["by_loss"]["checkpoint"], **_rate_fields(by_loss),
                                  "by_cap": _by_cap(by_loss, mean, cfg)}
         rows.append({**row, **fields, "run": row.get("run") or _relative_run(run_dir)})
     return dataclasses.replace(results, config=cfg.to_dict(), rows=rows)
+
+
+def _rollouts(cfg: BenchmarkConfig, target: Path, policy: str, task: str, seeds, cap: int) -> EvalResult:
+    """The cached evaluation of ``target`` (a run folder or one of its checkpoints) under ``cfg``."""
+    return EvalResult.from_dict(evaluate_run(target, task, seeds, cap, cfg.image_size, policy, workers=cfg.workers,
+                                             overrides=cfg.eval_overrides.get(policy)))
 
 
 def _relative_run(run_dir: Path) -> str:
