@@ -68,6 +68,27 @@ def test_quick_and_fresh_environment_gallery_and_index(tmp_path, monkeypatch):
     assert names == ["01_a", "02_b"]
 
 
+def test_a_rerun_leaves_no_stale_figure_and_a_failed_one_keeps_the_last_outputs(tmp_path):
+    nb_dir, out = tmp_path / "nb", tmp_path / "fig"
+    nb_dir.mkdir()
+    both = ENV_CELL + 'fig2, _ = plt.subplots(); save_figure(fig2, "old_figure", FIGURE_DIR)\n'
+    nbformat.write(_notebook([both]), nb_dir / "01_a.ipynb")
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out) == 0
+    assert (out / "01_a" / "old_figure.png").is_file()
+
+    nbformat.write(_notebook([ENV_CELL]), nb_dir / "01_a.ipynb")  # the notebook no longer draws it
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out) == 0
+    assert (out / "01_a" / "curve.png").is_file() and not (out / "01_a" / "old_figure.png").exists()
+    assert "old_figure" not in json.loads((out / "01_a" / "figures.json").read_text())
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+    kept = sorted(p.name for p in (out / "01_a").iterdir())
+
+    nbformat.write(_notebook([ENV_CELL + "raise RuntimeError('boom')"]), nb_dir / "01_a.ipynb")
+    assert figures.run(notebooks_dir=nb_dir, figures_dir=out) != 0
+    assert sorted(p.name for p in (out / "01_a").iterdir()) == kept  # the last complete outputs
+    assert (out / ".01_a.failed" / ".01_a.partial.ipynb").is_file()  # where the failed run stopped
+
+
 def test_compare_numbers_ignores_timings_and_finds_changes(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d, val, wall in ((a, 0.5, 1.0), (b, 0.5, 2.0)):

@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -236,7 +237,7 @@ def execute_notebook(
 
     kernel, _ = notebook_kernel(path)
     out_dir = (figures_dir / path.stem).resolve()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    previous = _set_aside(out_dir)
     output = out_dir / f"{path.stem}.ipynb"
     partial = out_dir / f".{path.stem}.partial.ipynb"
     start = time.perf_counter()
@@ -245,12 +246,47 @@ def execute_notebook(
         res = _execute(papermill, path, partial, params, timeout_s, start, progress, kernel)
     res.cache, res.kernel = stats, kernel
     if res.status != "ok":
+        failed = _restore(out_dir, previous)
+        res.output = str(failed / partial.name)
         return res
     _stabilise(partial, path.parent)
     os.replace(partial, output)
+    if previous is not None:
+        shutil.rmtree(previous)
     res.output = str(output)
     res.files = sorted(str(p.relative_to(figures_dir.resolve())) for p in out_dir.iterdir() if p.is_file())
     return res
+
+
+def _set_aside(out_dir: Path) -> Path | None:
+    """Move a notebook's previous outputs to ``.<name>.previous`` beside ``out_dir`` and give
+    the run an empty ``out_dir``, so that a figure the notebook no longer makes does not stay
+    behind; returns the folder set aside (None: there were no outputs). A ``.previous`` folder
+    left by a run that was killed holds the last complete outputs: it is put back first."""
+    previous = out_dir.with_name(f".{out_dir.name}.previous")
+    if previous.is_dir():
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(previous, out_dir)
+    had = out_dir.is_dir() and any(out_dir.iterdir())
+    if had:
+        os.replace(out_dir, previous)
+    elif out_dir.exists():
+        out_dir.rmdir()
+    out_dir.mkdir(parents=True)
+    return previous if had else None
+
+
+def _restore(out_dir: Path, previous: Path | None) -> Path:
+    """After a failed run: its outputs go to ``.<name>.failed`` beside ``out_dir`` (returned:
+    the partial executed notebook shows where it stopped) and the previous outputs come back."""
+    failed = out_dir.with_name(f".{out_dir.name}.failed")
+    if failed.exists():
+        shutil.rmtree(failed)
+    os.replace(out_dir, failed)
+    if previous is not None:
+        os.replace(previous, out_dir)
+    return failed
 
 
 RESERVED_PARAMS = ("QUICK", "SEED", "FIGURE_DIR")
