@@ -164,7 +164,9 @@ def run_cells(jobs: Sequence[tuple[BenchmarkConfig, str, str]], *, workers: int,
     def done(i: int, row: dict[str, Any]) -> None:
         rows[i] = row
         bar.update(1)
-        if row["status"] != "ok":
+        if row["status"] == "ok":
+            bar.set_postfix_str(f"{row['policy']}/{row['task']}: {row['k']}/{row['n']}")
+        else:
             tqdm.write(f"{desc}: {row['policy']} on {row['task']} failed: {row['error']}")
 
     try:
@@ -190,22 +192,11 @@ def _run_stage(cfg: BenchmarkConfig, cells: Sequence[tuple[str, str]], stage: st
     _pool_map([(_seeds_job, (t, cfg.n_trials, cfg.eval_seed, cfg.image_size)) for t in segs], cfg.workers,
               lambda i, v: None)
     order = sorted(range(len(cells)), key=lambda i: -cost[cells[i][1]])
+    done = run_cells([(cfg, *cells[i]) for i in order], workers=cfg.workers, stage=stage, progress=progress,
+                     desc=f"benchmark ({stage} rungs)")
     rows: list[dict[str, Any] | None] = [None] * len(cells)
-    bar = tqdm(total=len(cells), desc=f"benchmark ({stage} rungs)", unit="cell", disable=not progress,
-               dynamic_ncols=True)
-
-    def done(j: int, row: dict[str, Any]) -> None:
-        rows[order[j]] = row
-        bar.update(1)
-        if row["status"] == "ok":
-            bar.set_postfix_str(f"{row['policy']}/{row['task']}: {row['k']}/{row['n']}")
-        else:
-            tqdm.write(f"benchmark: {row['policy']} on {row['task']} failed: {row['error']}")
-
-    try:
-        _pool_map([(_cell_job, (cfg, *cells[i], stage)) for i in order], cfg.workers, done)
-    finally:
-        bar.close()
+    for j, row in zip(order, done):
+        rows[j] = row
     return rows  # type: ignore[return-value]
 
 
