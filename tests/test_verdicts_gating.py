@@ -1,6 +1,9 @@
 """The verdicts of notebook 05 (wamlab.studies.verdicts.gating): the committed full run's claims
 recomputed from its numbers files, and synthetic numbers files (written as the notebook writes
-them) whose claims must come out "agrees", "disagrees" or "not comparable"."""
+them) whose claims must come out "agrees", "disagrees", "partly", "within noise" or "not
+comparable". The success claims read Wilson 95 % intervals, so the synthetic runs use 40 rollouts
+per (method, horizon) and per (method, checkpoint), enough for the paper-like and reversed rates
+below to separate; the few-rollout runs check that overlapping intervals stay within noise."""
 
 from __future__ import annotations
 
@@ -11,7 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from wamlab.studies.findings import AGREES, DISAGREES, FINDING_JSON, NOT_COMPARABLE, PARTLY
+from wamlab.studies.findings import (
+    AGREES,
+    DISAGREES,
+    FINDING_JSON,
+    NOT_COMPARABLE,
+    PARTLY,
+    WITHIN_NOISE,
+)
 from wamlab.studies.verdicts import gating as verdicts
 from wamlab.viz.save import save_numbers
 
@@ -20,7 +30,7 @@ FULL_RUN = REPO / "figures" / "05_gating_transitions"
 HORIZON_TASKS = {"2-subtask": "MovePick", "3-subtask": "PickMovePlace", "4-subtask": "MovePickMovePlace"}
 SEGMENTS = ("walk to the table", "pick", "carry to the goal", "put in the goal")
 CURVE_STEPS = (100, 200, 300)
-TRIALS = 4
+TRIALS = 40
 TOLERANCE = 20
 
 
@@ -40,29 +50,30 @@ def _detection_row(method, mode, boundaries, detections, matched):
             "recall": matched / boundaries if boundaries else None, "mean_lag_steps": 1.0 if matched else None}
 
 
-def write_run(folder, *, success, curve, rise_gate, detection):
+def write_run(folder, *, success, curve, rise_gate, detection, trials=TRIALS):
     """The numbers files of a run, saved with ``save_numbers`` like the notebook does.
 
     ``success``: ``{method: (SR % at 2, 3, 4 subtasks)}``; ``curve``: ``{method: SR % per
     step of CURVE_STEPS}``; ``rise_gate``: RISE's mean manipulation gate per training segment;
-    ``detection``: transition_detection rows (empty: the notebook's placeholder row)."""
+    ``detection``: transition_detection rows (empty: the notebook's placeholder row); ``trials``:
+    rollouts per (method, horizon) and per (method, checkpoint)."""
     study = {"data": {"episodes": 8, "per_subtask": {str(k): 2 for k in range(4)}, "instructions": []},
-             "config": {"seed": 0, "train_steps": 30, "trials": TRIALS, "tolerance": TOLERANCE},
+             "config": {"seed": 0, "train_steps": 30, "trials": trials, "tolerance": TOLERANCE},
              "delta": 0.7, "window": 5}
     save_numbers(study, "study_config", folder)
     rows = []
     for i, (horizon, task) in enumerate(HORIZON_TASKS.items()):
         row = {"horizon": horizon, "task": task}
         for method, rates in success.items():
-            row.update({method: rates[i], f"{method} TP": rates[i], f"{method} trials": TRIALS})
+            row.update({method: rates[i], f"{method} TP": rates[i], f"{method} trials": trials})
         rows.append(row)
     average = {"horizon": "Average", "task": ""}
     for method, rates in success.items():
         average.update({method: sum(rates) / len(rates), f"{method} TP": sum(rates) / len(rates),
-                        f"{method} trials": TRIALS * len(rates)})
+                        f"{method} trials": trials * len(rates)})
     save_numbers([*rows, average], "success_by_horizon", folder)
-    save_numbers([{"method": method, "step": step, "task": "MovePick", "trials": TRIALS,
-                   "successes": round(rate * TRIALS / 100), "SR": rate, "TP": rate}
+    save_numbers([{"method": method, "step": step, "task": "MovePick", "trials": trials,
+                   "successes": round(rate * trials / 100), "SR": rate, "TP": rate}
                   for method, rates in curve.items() for step, rate in zip(CURVE_STEPS, rates)],
                  "success_vs_steps", folder)
     segments = [{"method": method, "segment": k, "name": name, "frames": 24, "gate_manip": gate, "pseudo_manip": gate}
@@ -72,14 +83,22 @@ def write_run(folder, *, success, curve, rise_gate, detection):
     return folder
 
 
+# pooled over the horizons (3 x 40 rollouts): RISE 116/120 [0.917, 0.987], RISE w/o warm-up 92/120
+# [0.683, 0.833], GR00T 60/120 [0.412, 0.588] -- each interval above the next, and RISE's and GR00T's
+# low bounds above half the paper's 87.3 and 73.6 %; per checkpoint (40 rollouts) RISE 24/40
+# [0.446, 0.737], 32/40 [0.652, 0.895], 40/40 [0.912, 1] over GR00T 4/40 [0.040, 0.231], 12/40
+# [0.181, 0.454], 20/40 [0.352, 0.648]
 PAPER_LIKE = {
-    "success": {"GR00T": (70, 75, 65), "RISE w/o warm-up": (80, 85, 80), "RISE (energy-guided only)": (60, 50, 40),
-                "RISE": (90, 90, 80)},
-    "curve": {"GR00T": (25, 50, 75), "RISE": (50, 75, 100)},
+    "success": {"GR00T": (55, 50, 45), "RISE w/o warm-up": (80, 75, 75), "RISE (energy-guided only)": (60, 50, 40),
+                "RISE": (100, 95, 95)},
+    "curve": {"GR00T": (10, 30, 50), "RISE": (60, 80, 100)},
     "rise_gate": (0.05, 0.9, 0.1, 0.85),
     "detection": [_detection_row("RISE w/o warm-up", "offline", 10, 1, 1),
                   _detection_row("RISE", "closed loop", 8, 8, 7)],
 }
+# RISE and GR00T 0/120 [0, 0.031] (wholly below half the paper's rates, from 0), under RISE w/o
+# warm-up's 10/120 [0.046, 0.147]; at the first checkpoint RISE 0/40 [0, 0.088] under GR00T's
+# 10/40 [0.142, 0.402]
 REVERSED = {
     "success": {"GR00T": (0, 0, 0), "RISE w/o warm-up": (25, 0, 0), "RISE (energy-guided only)": (0, 0, 0),
                 "RISE": (0, 0, 0)},
@@ -100,7 +119,9 @@ def test_paper_like_numbers_agree(tmp_path):
     assert [c.source for c in claims] == ["Table I (Average)", "Table I (Average)", "Table I", "Fig. 5, §V-E",
                                           "§IV-C, Fig. 7", "Fig. 7, §V-F", "§V-F"]
     assert [c.paper for c in claims[:3]] == [87.3, 73.6, "87.3 / 84.5 / 73.6 %"]
-    assert claims[0].ours == pytest.approx(260 / 3) and claims[3].ours == "3/3"
+    assert [c.ours for c in claims[:4]] == ["116/120 [92, 99] %", "60/120 [41, 59] %",
+                                            "116/120 [92, 99] % / 92/120 [68, 83] % / 60/120 [41, 59] %",
+                                            "above at 3/3, below at 0"]
 
 
 def test_reversed_numbers_disagree(tmp_path):
@@ -108,12 +129,43 @@ def test_reversed_numbers_disagree(tmp_path):
 
 
 def test_ties_do_not_count_as_rise_ahead(tmp_path):
-    """RISE equal to GR00T at a checkpoint does not beat it; the gate split only in the segment
-    means is partly."""
-    run = {**PAPER_LIKE, "curve": {"GR00T": (25, 50, 75), "RISE": (50, 50, 100)}, "rise_gate": (0.05, 0.9, 0.6, 0.7)}
+    """RISE equal to GR00T at a checkpoint (12/40 each) does not beat it: above at the other two
+    only is partly; the gate split only in the segment means is partly."""
+    run = {**PAPER_LIKE, "curve": {"GR00T": (10, 30, 50), "RISE": (60, 30, 100)}, "rise_gate": (0.05, 0.9, 0.6, 0.7)}
     claims = verdicts.claims(verdicts.load(write_run(tmp_path, **run)))
-    assert (claims[3].ours, claims[3].verdict) == ("2/3", PARTLY)
+    assert (claims[3].ours, claims[3].verdict) == ("above at 2/3, below at 0", PARTLY)
     assert claims[4].verdict == PARTLY
+
+
+def test_few_rollouts_are_within_noise(tmp_path):
+    """4 rollouts per cell: the point estimates rank as the paper does and RISE leads at every
+    checkpoint, but the intervals overlap. Pooled over the horizons RISE 6/12 [0.254, 0.746] and
+    GR00T 3/12 [0.089, 0.532] straddle half the paper's rates (0.437, 0.368) and overlap RISE w/o
+    warm-up's 5/12 [0.193, 0.680]; per checkpoint RISE 3/4 [0.301, 0.954], 3/4, 4/4 [0.510, 1]
+    overlap GR00T 1/4 [0.046, 0.699], 2/4 [0.150, 0.850], 2/4."""
+    run = {**PAPER_LIKE, "success": {"GR00T": (25, 25, 25), "RISE w/o warm-up": (50, 50, 25),
+                                     "RISE (energy-guided only)": (25, 25, 25), "RISE": (50, 50, 50)},
+           "curve": {"GR00T": (25, 50, 50), "RISE": (75, 75, 100)}}
+    claims = verdicts.claims(verdicts.load(write_run(tmp_path, **run, trials=4)))
+    assert [c.verdict for c in claims[:4]] == [WITHIN_NOISE] * 4
+    assert [c.ours for c in claims[:4]] == ["6/12 [25, 75] %", "3/12 [9, 53] %",
+                                            "6/12 [25, 75] % / 5/12 [19, 68] % / 3/12 [9, 53] %",
+                                            "above at 0/3, below at 0"]
+    assert [c.verdict for c in claims[4:]] == [AGREES] * 3  # the gate claims do not read the rollouts
+
+
+def test_tied_zero_rates_are_within_noise(tmp_path):
+    """Every method 0/10 at every horizon and checkpoint: no comparison of two rates decides
+    (the ranking and the curve are within noise), while against the paper 0/30 [0, 0.114] lies
+    wholly below half its rates, from 0: disagrees."""
+    zeros = (0, 0, 0)
+    run = {**PAPER_LIKE, "success": dict.fromkeys(PAPER_LIKE["success"], zeros),
+           "curve": {"GR00T": zeros, "RISE": zeros}}
+    claims = verdicts.claims(verdicts.load(write_run(tmp_path, **run, trials=10)))
+    assert [c.verdict for c in claims[:4]] == [DISAGREES, DISAGREES, WITHIN_NOISE, WITHIN_NOISE]
+    assert [c.ours for c in claims[:4]] == ["0/30 [0, 11] %", "0/30 [0, 11] %",
+                                            "0/30 [0, 11] % / 0/30 [0, 11] % / 0/30 [0, 11] %",
+                                            "above at 0/3, below at 0"]
 
 
 @pytest.mark.parametrize(("boundaries", "detections", "matched", "expected"), [

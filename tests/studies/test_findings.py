@@ -88,3 +88,71 @@ def test_timing_claims_are_marked_and_left_out_of_run_comparisons(tmp_path):
     assert figures.compare_files(tmp_path / "a", tmp_path / "b") == []  # finding.md: via its json
     F.report([F.Claim("success", "2/10", "7/15", F.PARTLY)], tmp_path / "b" / "06_x")
     assert any("claims[0].ours" in d for d in figures.compare_numbers(tmp_path / "a", tmp_path / "b"))
+
+
+def test_rate_carries_its_wilson_interval():
+    from wamlab.metrics import wilson_interval
+
+    rate = F.Rate(3, 10)
+    assert rate.interval == wilson_interval(3, 10) and rate.value == 0.3 and rate.measured
+    lo, hi = wilson_interval(3, 10)
+    assert rate.text() == f"3/10 [{lo:.2f}, {hi:.2f}]"
+    assert rate.text(percent=True) == f"3/10 [{100 * lo:.0f}, {100 * hi:.0f}] %"
+    assert F.Rate.pooled([F.Rate(1, 4), F.Rate(2, 6), F.Rate(0, 0)]) == F.Rate(3, 10)
+    unmeasured = F.Rate(0, 0)
+    assert not unmeasured.measured and unmeasured.value is None and unmeasured.interval == (0.0, 1.0)
+    assert unmeasured.text() == "not run"
+    with pytest.raises(ValueError, match="k=5, n=4"):
+        F.Rate(5, 4)
+
+
+def test_intervals_order_only_when_disjoint():
+    assert F.compare_intervals((0.6, 0.9), (0.1, 0.5)) == F.ABOVE
+    assert F.compare_intervals((0.1, 0.5), (0.6, 0.9)) == F.BELOW
+    assert F.compare_intervals((0.1, 0.6), (0.6, 0.9)) == F.WITHIN_NOISE  # touching is overlapping
+    assert F.threshold_verdict((0.8, 0.9), 0.8) == F.AGREES
+    assert F.threshold_verdict((0.7, 0.79), 0.8) == F.DISAGREES
+    assert F.threshold_verdict((0.7, 0.85), 0.8) == F.WITHIN_NOISE
+
+
+def test_rate_above_reads_the_intervals():
+    assert F.rate_above(F.Rate(25, 30), F.Rate(5, 30)) == F.AGREES
+    assert F.rate_above(F.Rate(5, 30), F.Rate(25, 30)) == F.DISAGREES
+    assert F.rate_above(F.Rate(0, 10), F.Rate(0, 10)) == F.WITHIN_NOISE  # two zeros: a tie the trials cannot break
+    assert F.rate_above(F.Rate(3, 4), F.Rate(1, 4)) == F.WITHIN_NOISE  # 0.75 vs 0.25 on 4 trials each
+    assert F.rate_above(F.Rate(3, 4), F.Rate(0, 0)) == F.NOT_COMPARABLE
+
+
+def test_rate_ordering_orders_only_separated_rates():
+    paper = ["a", "b", "c"]
+    assert F.rate_ordering({"a": F.Rate(29, 30), "b": F.Rate(15, 30), "c": F.Rate(1, 30)}, paper) == F.AGREES
+    # a is above both, b and c overlap: only the paper's best is established
+    assert F.rate_ordering({"a": F.Rate(29, 30), "b": F.Rate(5, 30), "c": F.Rate(3, 30)}, paper) == F.PARTLY
+    # c wholly above a: reversed by more than the noise
+    assert F.rate_ordering({"a": F.Rate(1, 30), "b": F.Rate(10, 30), "c": F.Rate(29, 30)}, paper) == F.DISAGREES
+    # every rate 0: nothing can be ordered
+    assert F.rate_ordering({k: F.Rate(0, 12) for k in paper}, paper) == F.WITHIN_NOISE
+    # items not measured drop out; fewer than two left: not comparable
+    assert F.rate_ordering({"a": F.Rate(29, 30), "b": F.Rate(0, 0)}, paper) == F.NOT_COMPARABLE
+    assert F.rate_ordering({"a": F.Rate(29, 30), "c": F.Rate(1, 30)}, paper) == F.AGREES
+
+
+def test_rate_reproduced_reads_the_interval_against_half_the_paper():
+    # the mark is half of the paper's 0.9: 0.45
+    assert F.rate_reproduced(F.Rate(30, 30), 0.9) == F.AGREES  # (0.886, 1)
+    assert F.rate_reproduced(F.Rate(0, 30), 0.9) == F.DISAGREES  # (0, 0.114)
+    assert F.rate_reproduced(F.Rate(5, 30), 0.9) == F.PARTLY  # (0.073, 0.336): above 0, below the mark
+    assert F.rate_reproduced(F.Rate(3, 4), 0.9) == F.WITHIN_NOISE  # (0.30, 0.95) straddles 0.45
+    assert F.rate_reproduced(F.Rate(0, 4), 0.9) == F.WITHIN_NOISE  # (0, 0.49): 4 trials cannot rule it out
+    assert F.rate_reproduced(F.Rate(0, 0), 0.9) == F.NOT_COMPARABLE
+    assert F.rate_reproduced(F.Rate(3, 4), 0.0) == F.NOT_COMPARABLE
+
+
+def test_all_of_combines_the_parts_it_can_compare():
+    assert F.all_of([]) == F.NOT_COMPARABLE
+    assert F.all_of([F.NOT_COMPARABLE, F.NOT_COMPARABLE]) == F.NOT_COMPARABLE
+    assert F.all_of([F.AGREES, F.NOT_COMPARABLE]) == F.AGREES
+    assert F.all_of([F.AGREES, F.WITHIN_NOISE]) == F.PARTLY
+    assert F.all_of([F.AGREES, F.DISAGREES]) == F.PARTLY
+    assert F.all_of([F.WITHIN_NOISE, F.DISAGREES]) == F.DISAGREES
+    assert F.all_of([F.WITHIN_NOISE, F.WITHIN_NOISE]) == F.WITHIN_NOISE

@@ -42,7 +42,14 @@ from typing import Any
 
 from wamlab.errors import ConfigError
 from wamlab.metrics import wilson_interval
-from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE, WITHIN_NOISE, Claim
+from wamlab.studies.findings import (
+    AGREES,
+    DISAGREES,
+    NOT_COMPARABLE,
+    WITHIN_NOISE,
+    Claim,
+    compare_intervals,
+)
 
 __all__ = ["ALPHAS", "ANSWERABLE", "FULL_STEPS", "KS", "PAPER", "TASK", "AlphaKConfig", "AlphaKResults",
            "cell_config", "claims", "compare_rates", "figures", "grid", "pooled", "run"]
@@ -208,14 +215,9 @@ def pooled(rows: Sequence[Mapping[str, Any]], *, by: str) -> dict[Any, dict[str,
 
 
 def compare_rates(a: Mapping[str, Any], b: Mapping[str, Any]) -> str:
-    """``"above"`` when rate ``a``'s Wilson interval lies wholly above ``b``'s, ``"below"``
-    when wholly below, else ``"within noise"`` (they overlap: the trials cannot order them).
-    Each is a row or pooled entry with ``ci_lo`` / ``ci_hi``."""
-    if float(a["ci_lo"]) > float(b["ci_hi"]):
-        return "above"
-    if float(a["ci_hi"]) < float(b["ci_lo"]):
-        return "below"
-    return WITHIN_NOISE
+    """:func:`~wamlab.studies.findings.compare_intervals` of two rows or pooled entries (their
+    ``ci_lo`` / ``ci_hi``): ``"above"``, ``"below"`` or ``"within noise"``."""
+    return compare_intervals((a["ci_lo"], a["ci_hi"]), (b["ci_lo"], b["ci_hi"]))
 
 
 def _rate(r: Mapping[str, Any]) -> str:

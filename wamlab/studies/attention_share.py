@@ -45,10 +45,14 @@ from wamlab.studies.flomo_pipeline import (
     train_two_stage,
 )
 
-__all__ = ["StudyConfig", "action_attention_shares", "quick_config", "renormalise", "run", "shares_from_probs",
+__all__ = ["PAPER", "StudyConfig", "action_attention_shares", "quick_config", "renormalise", "run", "shares_from_probs",
            "split_episodes", "summarise"]
 
 MODALITIES = ("image", "flow", "video")  # the paper's three input modalities (flow = "motion")
+#: FLOMO §4.5 / Fig. 5 (1,000 held-out robot samples, a 30-layer Wan 2.2 5B DiT): averaged over
+#: layers action queries attend to motion ~3x more than to video; motion reaches ~55 % at the
+#: late-middle layers; video falls to ~10 % at the deepest layers
+PAPER = {"ratio_motion_over_video": 3.0, "motion_late_middle": 0.55, "video_deepest": 0.10}
 
 
 def shares_from_probs(probs: Tensor, groups: Tensor, queries: Tensor, n_groups: int = len(GROUPS)) -> Tensor:
@@ -171,5 +175,5 @@ def summarise(shares: np.ndarray) -> dict[str, Any]:
         "layer_avg_share": {g: float(avg[:, i].mean()) for i, g in enumerate(MODALITIES)},
         "late_layers_share": {g: float(late[:, i].mean()) for i, g in enumerate(MODALITIES)},
         "motion_gt_video_late_all_seeds": bool((late[:, 1] > late[:, 2]).all()),
-        "paper": {"ratio_motion_over_video": 3.0, "motion_late_middle": 0.55, "video_deepest": 0.10},
+        "paper": dict(PAPER),
     }

@@ -14,6 +14,15 @@ Verdicts are computed too, with the helpers below:
 * :func:`holds` — a claim that is a condition on our numbers ("flow error < video error").
 * :func:`ordering` — the paper ranks several items; do ours rank the same way?
 * :func:`reproduced` — a success rate / score the paper reports as clearly above a floor.
+
+Closed-loop success rates come from a finite number of trials, so their verdicts read the
+Wilson 95 % interval (:class:`Rate`), never the point estimate alone: a rate *reaches* a
+threshold when its whole interval is at or above it (:func:`threshold_verdict`), one rate is
+*above* another when their intervals are disjoint (:func:`compare_intervals`), and a
+comparison the trials cannot decide -- overlapping intervals, an interval straddling the
+threshold, two methods that both scored 0 -- is :data:`WITHIN_NOISE`, never agreement or
+disagreement. :func:`rate_above`, :func:`rate_ordering` and :func:`rate_reproduced` are the
+interval forms of :func:`holds`, :func:`ordering` and :func:`reproduced`.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from wamlab.io import atomic_write, save_json
+from wamlab.metrics import wilson_interval
 
 AGREES, PARTLY, DISAGREES, NOT_COMPARABLE = "agrees", "partly", "disagrees", "not comparable"
 #: a comparison of rates whose Wilson intervals overlap (or straddle a threshold): the trials
@@ -122,6 +132,129 @@ def reproduced(ours: float, paper: float, *, floor: float = 0.0, fraction: float
     return PARTLY if ours > floor else DISAGREES
 
 
+@dataclass(frozen=True)
+class Rate:
+    """``k`` successes out of ``n`` trials, with its Wilson 95 % interval (``n = 0``: not
+    measured; its interval is the whole of [0, 1], so it never decides a comparison)."""
+
+    k: int
+    n: int
+
+    def __post_init__(self) -> None:
+        if not (0 <= int(self.k) <= int(self.n)):
+            raise ValueError(f"Rate: need 0 <= k <= n, got k={self.k}, n={self.n}")
+        object.__setattr__(self, "k", int(self.k))
+        object.__setattr__(self, "n", int(self.n))
+
+    @classmethod
+    def pooled(cls, rates: Sequence[Rate]) -> Rate:
+        """The successes and trials of ``rates`` summed (one rate over all their trials)."""
+        return cls(sum(r.k for r in rates), sum(r.n for r in rates))
+
+    @property
+    def measured(self) -> bool:
+        return self.n > 0
+
+    @property
+    def value(self) -> float | None:
+        return self.k / self.n if self.n else None
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.k, self.n) if self.n else (0.0, 1.0)
+
+    def text(self, percent: bool = False) -> str:
+        """``"k/n [lo, hi]"`` (bounds as fractions, or whole percentages with ``percent``);
+        ``"not run"`` without trials."""
+        if not self.n:
+            return "not run"
+        lo, hi = self.interval
+        bounds = f"[{100 * lo:.0f}, {100 * hi:.0f}] %" if percent else f"[{lo:.2f}, {hi:.2f}]"
+        return f"{self.k}/{self.n} {bounds}"
+
+
+ABOVE, BELOW = "above", "below"
+
+
+def compare_intervals(a: Sequence[float], b: Sequence[float]) -> str:
+    """:data:`ABOVE` when interval ``a = (lo, hi)`` lies wholly above ``b``, :data:`BELOW` when
+    wholly below, else :data:`WITHIN_NOISE` (they overlap: the trials cannot order them)."""
+    if float(a[0]) > float(b[1]):
+        return ABOVE
+    if float(a[1]) < float(b[0]):
+        return BELOW
+    return WITHIN_NOISE
+
+
+def threshold_verdict(interval: Sequence[float], threshold: float) -> str:
+    """``agrees`` if the interval ``(lo, hi)`` lies at or above ``threshold``, ``disagrees`` if
+    it lies below, else :data:`WITHIN_NOISE` (it straddles it)."""
+    lo, hi = float(interval[0]), float(interval[1])
+    if lo >= threshold:
+        return AGREES
+    if hi < threshold:
+        return DISAGREES
+    return WITHIN_NOISE
+
+
+def rate_above(ours: Rate, other: Rate) -> str:
+    """Verdict of "``ours`` succeeds more often than ``other``": agrees when its interval lies
+    above, disagrees when below, within noise when they overlap, not comparable when either
+    has no trials."""
+    if not (ours.measured and other.measured):
+        return NOT_COMPARABLE
+    order = compare_intervals(ours.interval, other.interval)
+    return AGREES if order == ABOVE else DISAGREES if order == BELOW else WITHIN_NOISE
+
+
+def rate_ordering(rates: Mapping[str, Rate], paper_order: Sequence[str]) -> str:
+    """Do the rates rank as ``paper_order`` (best first)? Over the items measured here (not
+    comparable with fewer than two): ``agrees`` when every item's interval lies above the
+    next one's, ``disagrees`` when some pair lies the other way round (an item wholly below
+    one the paper ranks after it), ``partly`` when only the paper's best item lies above all
+    the others, else ``within noise``."""
+    items = [name for name in paper_order if name in rates and rates[name].measured]
+    if len(items) < 2:
+        return NOT_COMPARABLE
+    iv = {name: rates[name].interval for name in items}
+    if any(compare_intervals(iv[a], iv[b]) == BELOW for i, a in enumerate(items) for b in items[i + 1:]):
+        return DISAGREES
+    if all(compare_intervals(iv[a], iv[b]) == ABOVE for a, b in zip(items, items[1:])):
+        return AGREES
+    if all(compare_intervals(iv[items[0]], iv[b]) == ABOVE for b in items[1:]):
+        return PARTLY
+    return WITHIN_NOISE
+
+
+def rate_reproduced(ours: Rate, paper: float, *, floor: float = 0.0, fraction: float = 0.5) -> str:
+    """:func:`reproduced` read off the interval: ``agrees`` when the whole interval reaches
+    ``fraction`` of the paper's gain over ``floor``; below that mark, ``partly`` when the
+    interval lies above the floor and ``disagrees`` when it does not; ``within noise`` when it
+    straddles the mark. Not comparable without trials or when the paper is at the floor."""
+    if not ours.measured or paper <= floor:
+        return NOT_COMPARABLE
+    mark = floor + fraction * (paper - floor)
+    verdict = threshold_verdict(ours.interval, mark)
+    if verdict != DISAGREES:
+        return verdict
+    return PARTLY if ours.interval[0] > floor else DISAGREES
+
+
+def all_of(verdicts: Sequence[str]) -> str:
+    """One verdict for a claim made of several parts ("on every axis", "under every condition"),
+    over the parts that could be compared: not comparable without any, the common verdict when they share one, partly when some
+    agree (or partly agree) and some do not, otherwise disagrees if a part disagrees, else
+    within noise."""
+    verdicts = [v for v in verdicts if v != NOT_COMPARABLE]
+    if not verdicts:
+        return NOT_COMPARABLE
+    if len(set(verdicts)) == 1:
+        return verdicts[0]
+    if AGREES in verdicts or PARTLY in verdicts:
+        return PARTLY
+    return DISAGREES if DISAGREES in verdicts else WITHIN_NOISE
+
+
 def to_markdown(claims: Sequence[Claim], title: str | None = None) -> str:
     """The claims as a Markdown table (ours beside the paper's, with the verdict)."""
     if not claims:
@@ -160,4 +293,6 @@ def report(claims: Sequence[Claim], figure_dir: str | os.PathLike | None = None,
 
 
 __all__ = ["Claim", "VERDICTS", "AGREES", "PARTLY", "DISAGREES", "WITHIN_NOISE", "NOT_COMPARABLE", "FINDING_MD",
-           "FINDING_JSON", "format_value", "holds", "ordering", "reproduced", "to_markdown", "report"]
+           "FINDING_JSON", "ABOVE", "BELOW", "Rate", "compare_intervals", "threshold_verdict", "rate_above",
+           "rate_ordering", "rate_reproduced", "all_of", "format_value", "holds", "ordering", "reproduced", "to_markdown",
+           "report"]

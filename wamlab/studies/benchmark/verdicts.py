@@ -4,7 +4,7 @@ verdicts: a rate agrees with a threshold when its whole Wilson interval is at or
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 from wamlab.sim.tasks import get_task
@@ -16,18 +16,14 @@ from wamlab.studies.benchmark.config import (
     BenchmarkConfig,
 )
 from wamlab.studies.benchmark.ladder import BenchmarkResults
-from wamlab.studies.findings import AGREES, DISAGREES, NOT_COMPARABLE, WITHIN_NOISE, Claim
-
-
-def threshold_verdict(interval: Sequence[float], threshold: float) -> str:
-    """``agrees`` if the interval ``(lo, hi)`` lies at or above ``threshold``, ``disagrees`` if
-    it lies below, else :data:`~wamlab.studies.findings.WITHIN_NOISE` (it straddles it)."""
-    lo, hi = float(interval[0]), float(interval[1])
-    if lo >= threshold:
-        return AGREES
-    if hi < threshold:
-        return DISAGREES
-    return WITHIN_NOISE
+from wamlab.studies.findings import (
+    AGREES,
+    DISAGREES,
+    NOT_COMPARABLE,
+    WITHIN_NOISE,
+    Claim,
+    threshold_verdict,
+)
 
 
 def _rate_text(row: Mapping[str, Any] | None) -> str:

@@ -13,8 +13,9 @@ to image, motion (scene-flow) and video tokens, renormalised over those three mo
 * the video share is the lowest at the deepest layer and falls with depth, and is the lowest
   share at every layer.
 
-The paper's numbers are typed below from FLOMO §4.5 ("Where and when does action prediction
-use motion?") and the caption of its Fig. 5 (../shared/papers/flomo_scene-flow-wam.md).
+The paper's numbers come from FLOMO §4.5 ("Where and when does action prediction
+use motion?") and the caption of its Fig. 5 (../shared/papers/flomo_scene-flow-wam.md); the
+numeric ones are typed once, in :data:`wamlab.studies.attention_share.PAPER`.
 The paper's "late-middle layers" of its 30-layer DiT (App. A.1) are read here as the later
 half of our trunk (layers ``n_layers // 2`` to the last).
 """
@@ -29,6 +30,7 @@ from typing import Any
 
 import pandas as pd
 
+from wamlab.studies.attention_share import PAPER
 from wamlab.studies.findings import DISAGREES, Claim, holds, ordering, reproduced
 
 __all__ = ["FLAT_TOLERANCE", "PAPER_MOTION_LATE", "PAPER_MOTION_OVER_VIDEO", "PAPER_MOTION_RISE", "PAPER_RANKING",
@@ -39,19 +41,19 @@ __all__ = ["FLAT_TOLERANCE", "PAPER_MOTION_LATE", "PAPER_MOTION_OVER_VIDEO", "PA
 # DiT, App. A.1).
 #: §4.5 and the Fig. 5 caption: "averaged over layers, action queries attend to motion roughly 3x
 #: more than to video"
-PAPER_MOTION_OVER_VIDEO = 3.0
+PAPER_MOTION_OVER_VIDEO = PAPER["ratio_motion_over_video"]
 #: §4.5: "this ordering is consistent across both robot teleoperation datasets we evaluate"
 PAPER_RATIO_EVERY_DATASET = "~3x on both robot datasets"
 #: Fig. 5, best first: §4.5 has motion dominate and video "remaining the lowest across all layers";
 #: image between them is the figure's layer average
 PAPER_RANKING = ("motion", "image", "video")
 #: §4.5: attention to motion reaches "~55%" at the late-middle layers
-PAPER_MOTION_LATE = 0.55
+PAPER_MOTION_LATE = PAPER["motion_late_middle"]
 #: §4.5: "beginning from an approximately uniform distribution at the input layer, action queries
 #: progressively reallocate attention toward motion tokens ... reaching ~55%"
 PAPER_MOTION_RISE = "rises from ~uniform to ~0.55"
 #: §4.5: attention to video declines "to ~10% at the deepest layers"
-PAPER_VIDEO_DEEPEST = 0.10
+PAPER_VIDEO_DEEPEST = PAPER["video_deepest"]
 #: Fig. 5 caption: "attention to video stays lowest throughout"
 PAPER_VIDEO_LOWEST_AT = "all layers"
 

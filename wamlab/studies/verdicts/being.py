@@ -33,12 +33,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from wamlab.studies.findings import NOT_COMPARABLE, Claim, holds, ordering, reproduced
+from wamlab.studies.being import PAPER_TABLE1
+from wamlab.studies.findings import (
+    NOT_COMPARABLE,
+    Claim,
+    Rate,
+    holds,
+    ordering,
+    rate_above,
+    rate_reproduced,
+)
 
 #: Table 1, "Overall" column: successes out of the trials of the three task settings
-PAPER_TRIALS = 15
-PAPER_BEING_SUCCESSES = 7
-PAPER_GR00T_SUCCESSES = 2
+#: (read from :data:`wamlab.studies.being.PAPER_TABLE1`, their one home)
+PAPER_BEING_SUCCESSES, PAPER_TRIALS = map(int, PAPER_TABLE1["Being-M0.7"]["Overall"].split("/"))
+PAPER_GR00T_SUCCESSES = int(PAPER_TABLE1["GR00T-N1.6"]["Overall"].split("/")[0])
 #: App. A.5: one prior rollout is reused for approximately this many action-expert queries
 PAPER_QUERIES_PER_PRIOR = 9
 #: App. A.5: "a single action-expert query requires less than 0.01 seconds"
@@ -114,25 +123,27 @@ def _prediction_text(prediction: Mapping[str, Mapping[str, float]], ours: str, r
 
 
 def _success_claims(cells: Sequence[Mapping[str, Any]]) -> list[Claim]:
-    """Table 1: Being's overall success, and Being above the GR00T-like baseline."""
+    """Table 1: Being's overall success against the paper's
+    (:func:`~wamlab.studies.findings.rate_reproduced`), and Being above the GR00T-like
+    baseline, both read off the Wilson intervals; task progress (no interval: the rows hold
+    its mean per task) compared as numbers, a tie not comparable."""
     being_successes, being_trials, being_progress = overall(cells, BEING)
     baseline_successes, baseline_trials, baseline_progress = overall(cells, GR00T_LIKE)
+    being, baseline = Rate(being_successes, being_trials), Rate(baseline_successes, baseline_trials)
     paper_being = f"{PAPER_BEING_SUCCESSES}/{PAPER_TRIALS}"
     paper_baseline = f"{PAPER_GR00T_SUCCESSES}/{PAPER_TRIALS}"
     progress_missing = being_progress is None or baseline_progress is None
     return [
-        Claim("Being-M0.7 overall success (both long-horizon tasks)", f"{being_successes}/{being_trials}",
-              paper_being,
-              reproduced(being_successes / being_trials, PAPER_BEING_SUCCESSES / PAPER_TRIALS)
-              if being_trials else NOT_COMPARABLE, "Table 1"),
+        Claim("Being-M0.7 overall success (both long-horizon tasks)", being.text(), paper_being,
+              rate_reproduced(being, PAPER_BEING_SUCCESSES / PAPER_TRIALS), "Table 1"),
         Claim("Being above the GR00T-like baseline (flow DiT), overall success",
-              f"{being_successes}/{being_trials} vs {baseline_successes}/{baseline_trials}",
-              f"{paper_being} vs {paper_baseline}",
-              holds(being_successes / being_trials > baseline_successes / baseline_trials)
-              if being_trials and baseline_trials else NOT_COMPARABLE, "Table 1 (GR00T-N1.6)"),
+              f"{being.text()} vs {baseline.text()}", f"{paper_being} vs {paper_baseline}",
+              rate_above(being, baseline), "Table 1 (GR00T-N1.6)"),
         Claim("Being above the GR00T-like baseline, mean task progress",
               "not run" if progress_missing else f"{being_progress:.2f} vs {baseline_progress:.2f}", None,
-              NOT_COMPARABLE if progress_missing else holds(being_progress > baseline_progress),
+              NOT_COMPARABLE if progress_missing
+              else ordering({BEING: being_progress, GR00T_LIKE: baseline_progress}, (BEING, GR00T_LIKE),
+                            lower_is_better=False),
               "Table 1 reports SR only"),
     ]
 

@@ -29,11 +29,20 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from wamlab.studies.findings import NOT_COMPARABLE, Claim, holds, ordering, reproduced
+from wamlab.studies.findings import (
+    NOT_COMPARABLE,
+    Claim,
+    Rate,
+    all_of,
+    ordering,
+    rate_above,
+    rate_ordering,
+    rate_reproduced,
+)
 from wamlab.studies.flomo_ood import CONDITIONS, PAPER
 
 __all__ = ["PAPER_ID_SR", "PAPER_OOD_SR", "PAPER_FLOMO_OOD_SUCCESSES", "PAPER_OOD_TP", "PAPER_ROLLOUTS",
-           "PAPER_ID_TASKS", "RunNumbers", "load", "claims", "episodes_per_condition"]
+           "PAPER_ID_TASKS", "RunNumbers", "load", "claims", "episodes_per_condition", "pooled_rate"]
 
 FLOMO = "FLOMO"
 NO_HUMAN_VIDEO = "FLOMO (no human video)"
@@ -121,12 +130,17 @@ def mean_over(rows: Sequence[Row], model: str, conditions: Sequence[str], metric
     return sum(values) / len(values)
 
 
+def pooled_rate(rows: Sequence[Row], model: str, conditions: Sequence[str]) -> Rate:
+    """The model's successes / episodes summed over its measured ``conditions`` (no trials if
+    none was measured)."""
+    return Rate.pooled([Rate(row["successes"], row["episodes"]) for row in measured_rows(rows, model, conditions)])
+
+
 def success_count(rows: Sequence[Row], model: str, conditions: Sequence[str]) -> str:
-    """Successes / episodes summed over the model's measured conditions ("no episodes" if none)."""
-    measured = measured_rows(rows, model, conditions)
-    if not measured:
-        return "no episodes"
-    return f"{sum(row['successes'] for row in measured)}/{sum(row['episodes'] for row in measured)}"
+    """Successes / episodes summed over the model's measured conditions, with the Wilson
+    interval ("no episodes" if none)."""
+    rate = pooled_rate(rows, model, conditions)
+    return rate.text() if rate.measured else "no episodes"
 
 
 def ranking_text(values: Mapping[str, float | None], order: Sequence[str]) -> str:
@@ -141,13 +155,11 @@ def ranking_text(values: Mapping[str, float | None], order: Sequence[str]) -> st
     return text
 
 
-def ranking_verdict(values: Mapping[str, float | None], paper_order: Sequence[str]) -> str:
-    """:func:`~wamlab.studies.findings.ordering` (higher is better) over the models of
-    ``paper_order`` measured here; not comparable with fewer than two. A tie never agrees."""
-    measured = [m for m in paper_order if values.get(m) is not None]
-    if len(measured) < 2:
-        return NOT_COMPARABLE
-    return ordering({m: values[m] for m in measured}, measured, lower_is_better=False)
+def ranking_verdict(rates: Mapping[str, Rate], paper_order: Sequence[str]) -> str:
+    """:func:`~wamlab.studies.findings.rate_ordering` over the models of ``paper_order``
+    measured here, ordered only where their Wilson intervals separate; not comparable with
+    fewer than two."""
+    return rate_ordering(rates, paper_order)
 
 
 def claims(numbers: RunNumbers) -> list[Claim]:
@@ -157,6 +169,8 @@ def claims(numbers: RunNumbers) -> list[Claim]:
     id_sr = {m: mean_over(rows, m, (IN_DISTRIBUTION,), "SR") for m in models}
     ood_sr = {m: mean_over(rows, m, OOD_CONDITIONS, "SR") for m in models}
     ood_tp = {m: mean_over(rows, m, OOD_CONDITIONS, "TP") for m in models}
+    id_rates = {m: pooled_rate(rows, m, (IN_DISTRIBUTION,)) for m in models}
+    ood_rates = {m: pooled_rate(rows, m, OOD_CONDITIONS) for m in models}
     found: list[Claim] = []
 
     # in distribution: FLOMO's success, and the ranking of the prediction targets (Fig. 3)
@@ -166,13 +180,13 @@ def claims(numbers: RunNumbers) -> list[Claim]:
         ours="not run" if flomo_id is None
         else f"{success_count(rows, FLOMO, (IN_DISTRIBUTION,))} ({percent(flomo_id)})",
         paper=percent(PAPER_ID_SR[FLOMO]),
-        verdict=NOT_COMPARABLE if flomo_id is None else reproduced(flomo_id, PAPER_ID_SR[FLOMO]),
+        verdict=rate_reproduced(id_rates.get(FLOMO, Rate(0, 0)), PAPER_ID_SR[FLOMO]),
         source=f"Fig. 3, §4.2 ({PAPER_ID_TASKS} tasks x {PAPER_ROLLOUTS} rollouts)"))
     found.append(Claim(
         what="in-distribution SR ranking: " + " > ".join(MODEL_LABELS[m] for m in ID_ORDER),
         ours=ranking_text(id_sr, ID_ORDER),
         paper=ranking_text(PAPER_ID_SR, ID_ORDER),
-        verdict=ranking_verdict(id_sr, ID_ORDER),
+        verdict=ranking_verdict(id_rates, ID_ORDER),
         source="Fig. 3, §4.2"))
 
     # out of distribution: FLOMO's average, and its success on each axis (Table 1)
@@ -184,19 +198,20 @@ def claims(numbers: RunNumbers) -> list[Claim]:
         ours="no OOD episodes" if flomo_ood is None
         else f"{success_count(rows, FLOMO, OOD_CONDITIONS)} ({percent(flomo_ood)})",
         paper=f"{paper_successes}/{paper_rollouts} ({percent(PAPER_OOD_SR[FLOMO])})",
-        verdict=NOT_COMPARABLE if flomo_ood is None else reproduced(flomo_ood, PAPER_OOD_SR[FLOMO]),
+        verdict=rate_reproduced(ood_rates.get(FLOMO, Rate(0, 0)), PAPER_OOD_SR[FLOMO]),
         source="Table 1 / Table 5"))
     flomo_axes = [(condition, measured_row(rows, FLOMO, condition)) for condition in OOD_CONDITIONS]
     flomo_axes = [(condition, row) for condition, row in flomo_axes if row is not None]
-    axis_succeeded = [row["successes"] > 0 for _condition, row in flomo_axes]
+    axis_verdicts = [rate_reproduced(Rate(row["successes"], row["episodes"]),
+                                     PAPER_FLOMO_OOD_SUCCESSES[condition][1] / PAPER_ROLLOUTS)
+                     for condition, row in flomo_axes]
     found.append(Claim(
         what="FLOMO SR per OOD axis (unseen object / motion primitive / task)",
-        ours=", ".join(f"{OUR_AXIS_NAMES[condition]} {row['successes']}/{row['episodes']}"
+        ours=", ".join(f"{OUR_AXIS_NAMES[condition]} {Rate(row['successes'], row['episodes']).text()}"
                        for condition, row in flomo_axes) or "no OOD episodes",
         paper=", ".join(f"{axis} {successes}/{PAPER_ROLLOUTS}"
                         for axis, successes in (PAPER_FLOMO_OOD_SUCCESSES[c] for c in OOD_CONDITIONS)),
-        verdict=NOT_COMPARABLE if not flomo_axes
-        else holds(all(axis_succeeded), partly=any(axis_succeeded) and not all(axis_succeeded)),
+        verdict=all_of(axis_verdicts),
         source="Table 1"))
 
     # out of distribution: every target that predicts video degrades (Table 1 averages)
@@ -204,7 +219,7 @@ def claims(numbers: RunNumbers) -> list[Claim]:
         what="OOD average SR ranking: " + " > ".join(MODEL_LABELS[m] for m in OOD_ORDER),
         ours=ranking_text(ood_sr, OOD_ORDER),
         paper=ranking_text(PAPER_OOD_SR, OOD_ORDER),
-        verdict=ranking_verdict(ood_sr, OOD_ORDER),
+        verdict=ranking_verdict(ood_rates, OOD_ORDER),
         source="Table 1, §4.3"))
 
     # without the human video, FLOMO's OOD success and task progress fall (Table 5)
@@ -217,15 +232,16 @@ def claims(numbers: RunNumbers) -> list[Claim]:
         return found
     found.append(Claim(
         what=sr_what,
-        ours=f"{percent(flomo_ood)} vs {percent(no_human_ood)}",
+        ours=f"{ood_rates[FLOMO].text()} vs {ood_rates[NO_HUMAN_VIDEO].text()}",
         paper=paper_sr,
-        verdict=holds(flomo_ood > no_human_ood),
+        verdict=rate_above(ood_rates[FLOMO], ood_rates[NO_HUMAN_VIDEO]),
         source="Table 5"))
     found.append(Claim(
         what="human video raises FLOMO's OOD task progress (with vs without)",
         ours=f"{percent(ood_tp[FLOMO])} vs {percent(ood_tp[NO_HUMAN_VIDEO])}",
         paper=f"{percent(PAPER_OOD_TP[FLOMO])} vs {percent(PAPER_OOD_TP[NO_HUMAN_VIDEO])}",
-        verdict=holds(ood_tp[FLOMO] > ood_tp[NO_HUMAN_VIDEO]),
+        verdict=ordering({FLOMO: ood_tp[FLOMO], NO_HUMAN_VIDEO: ood_tp[NO_HUMAN_VIDEO]}, (FLOMO, NO_HUMAN_VIDEO),
+                         lower_is_better=False),
         source="Table 5"))
     return found
 

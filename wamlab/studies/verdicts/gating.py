@@ -39,21 +39,27 @@ from pathlib import Path
 from typing import Any
 
 from wamlab.studies.findings import (
+    ABOVE,
     AGREES,
+    BELOW,
     DISAGREES,
     NOT_COMPARABLE,
     PARTLY,
+    WITHIN_NOISE,
     Claim,
+    Rate,
+    compare_intervals,
     holds,
-    ordering,
-    reproduced,
+    rate_ordering,
+    rate_reproduced,
 )
 from wamlab.studies.gating.paper import HORIZONS, PAPER_TABLE_I_AVERAGE
 
 __all__ = ["AVERAGE_ROW", "GATE_MARGIN", "LOCOMOTION_SEGMENTS", "MANIPULATION_SEGMENTS", "PAPER_CURVE",
            "PAPER_NO_WARMUP_GATE", "PAPER_NO_WARMUP_GATE_UNMEASURED", "PAPER_RANKING", "PAPER_SETUP",
            "PAPER_SPECIALISATION", "PAPER_TRANSITIONS", "PAPER_TRANSITIONS_UNMEASURED", "PARTLY_RECALL",
-           "RELIABLE_RATE", "SUCCESS_METHODS", "UNRELIABLE_RECALL", "GatingNumbers", "claims", "curve_claim", "load",
+           "RELIABLE_RATE", "SUCCESS_METHODS", "UNRELIABLE_RECALL", "GatingNumbers", "average_rate", "claims", "curve_claim",
+           "horizon_rate", "load",
            "specialisation_claims", "success_claims", "transition_claims"]
 
 # --- the paper's side --------------------------------------------------------------------
@@ -124,37 +130,60 @@ def _percent(value: float | None) -> str:
     return "-" if value is None else f"{value:.0f}"
 
 
+def horizon_rate(row: Mapping[str, Any], method: str) -> Rate:
+    """The method's successes / rollouts in one row of ``success_by_horizon`` (its SR in % and
+    its trial count; no trials or no SR: not measured)."""
+    trials, success = int(row.get(f"{method} trials") or 0), row.get(method)
+    if not trials or success is None:
+        return Rate(0, 0)
+    return Rate(round(float(success) * trials / 100), trials)
+
+
+def average_rate(success_by_horizon: Sequence[Mapping[str, Any]], method: str) -> Rate:
+    """The method's rollouts pooled over the horizons (Table I's Average row is the mean of
+    the horizons' rates; with the same rollouts per horizon the two are equal)."""
+    return Rate.pooled([horizon_rate(row, method) for row in success_by_horizon
+                        if row["horizon"] in HORIZONS])
+
+
 def success_claims(success_by_horizon: Sequence[Mapping[str, Any]]) -> list[Claim]:
-    """Table I: RISE's and GR00T's success averaged over the horizons, and the ranking of the
-    three methods the table has. A method without a success rate counts as 0 %."""
+    """Table I: RISE's and GR00T's success pooled over the horizons, with its Wilson interval,
+    against the table's Average row (:func:`~wamlab.studies.findings.rate_reproduced`), and the
+    ranking of the three methods the table has, ordered only where the intervals separate."""
     by_horizon = {row["horizon"]: row for row in success_by_horizon}
-    average = by_horizon[AVERAGE_ROW]
     out = []
     for method in SUCCESS_METHODS:
         per_horizon = " / ".join(_percent(by_horizon[h].get(method)) for h in HORIZONS if h in by_horizon)
-        ours, paper = float(average[method] or 0.0), PAPER_TABLE_I_AVERAGE[method]
-        out.append(Claim(f"{method} success, average over horizons (2 / 3 / 4 subtasks: {per_horizon} %; "
-                         f"{average.get(f'{method} trials')} rollouts in all)", ours, paper,
-                         reproduced(ours, paper), "Table I (Average)", unit="%", fmt=".1f"))
-    ours_average = {method: float(average[method] or 0.0) for method in PAPER_TABLE_I_AVERAGE}
+        rate, paper = average_rate(success_by_horizon, method), PAPER_TABLE_I_AVERAGE[method]
+        out.append(Claim(f"{method} success, pooled over horizons (2 / 3 / 4 subtasks: {per_horizon} %)",
+                         rate.text(percent=True), paper, rate_reproduced(rate, paper / 100),
+                         "Table I (Average)", unit="%", fmt=".1f"))
+    rates = {method: average_rate(success_by_horizon, method) for method in PAPER_RANKING}
     out.append(Claim(f"average success {' / '.join(PAPER_RANKING)} (paper: in this order)",
-                     " / ".join(f"{ours_average[m]:.1f}" for m in PAPER_RANKING) + " %",
+                     " / ".join(rates[m].text(percent=True) for m in PAPER_RANKING),
                      " / ".join(f"{PAPER_TABLE_I_AVERAGE[m]}" for m in PAPER_RANKING) + " %",
-                     ordering(ours_average, PAPER_RANKING, lower_is_better=False), "Table I"))
+                     rate_ordering(rates, PAPER_RANKING), "Table I"))
     return out
 
 
 def curve_claim(success_vs_steps: Sequence[Mapping[str, Any]]) -> Claim:
-    """Fig. 5: at how many of the checkpoints that both were tested at RISE's success rate is
-    strictly above GR00T's."""
-    success = {(row["method"], int(row["step"])): float(row["SR"]) for row in success_vs_steps}
-    steps = sorted({step for _, step in success if ("RISE", step) in success and ("GR00T", step) in success})
-    above = sum(success["RISE", step] > success["GR00T", step] for step in steps)
-    verdict = AGREES if steps and above == len(steps) else (PARTLY if above else DISAGREES)
-    return Claim(f"checkpoints ({'/'.join(map(str, steps))} steps) where RISE's success beats GR00T's "
-                 f"(RISE {'/'.join(_percent(success['RISE', s]) for s in steps)} %, "
-                 f"GR00T {'/'.join(_percent(success['GR00T', s]) for s in steps)} %)",
-                 f"{above}/{len(steps)}", PAPER_CURVE, verdict, "Fig. 5, §V-E")
+    """Fig. 5: at the checkpoints both methods were tested at, is RISE's success above
+    GR00T's? Agrees when RISE's Wilson interval lies above GR00T's at every checkpoint,
+    disagrees when it lies below at one, partly when above at some, else within noise."""
+    rates = {(row["method"], int(row["step"])): Rate(row["successes"], row["trials"]) for row in success_vs_steps}
+    steps = sorted({step for _, step in rates if ("RISE", step) in rates and ("GR00T", step) in rates})
+    order = [compare_intervals(rates["RISE", s].interval, rates["GR00T", s].interval) for s in steps]
+    above, below = order.count(ABOVE), order.count(BELOW)
+    if not steps:
+        verdict = NOT_COMPARABLE
+    elif below:
+        verdict = DISAGREES
+    else:
+        verdict = AGREES if above == len(steps) else PARTLY if above else WITHIN_NOISE
+    return Claim(f"checkpoints ({'/'.join(map(str, steps))} steps) where RISE's success is above GR00T's, "
+                 f"Wilson intervals apart (RISE {', '.join(rates['RISE', s].text() for s in steps)}; "
+                 f"GR00T {', '.join(rates['GR00T', s].text() for s in steps)})",
+                 f"above at {above}/{len(steps)}, below at {below}", PAPER_CURVE, verdict, "Fig. 5, §V-E")
 
 
 def specialisation_claims(gate_by_training_segment: Sequence[Mapping[str, Any]]) -> list[Claim]:

@@ -13,7 +13,8 @@ is about 22 % lower than video's (0.058 vs 0.074), and above 10 % the gap collap
 4. flow's error is below video's in every (fraction, seed) pair of runs;
 5. the error of both signals falls with every increase in data.
 
-The paper's values are typed below from FLOMO (``/work/shared/papers/flomo_scene-flow-wam.md``):
+The paper's values come from FLOMO (``/work/shared/papers/flomo_scene-flow-wam.md``), typed once
+in :data:`wamlab.studies.id_scaling.PAPER` and named below:
 the §4.4 text gives the two errors at 1 % and the large-data gap, and Fig. 4's caption gives the
 shape of the curves. Our absolute errors are a flow-matching loss on another action space and are
 not comparable to the paper's; the verdicts compare relative gaps, orderings and directions.
@@ -29,19 +30,20 @@ from pathlib import Path
 from typing import Any
 
 from wamlab.studies.findings import DISAGREES, Claim, holds, ordering, reproduced
+from wamlab.studies.id_scaling import PAPER
 
 #: §4.4: the probes are trained on {1%, 10%, 100%} of the MolmoAct2-BimanualYAM subset
 PAPER_FRACTIONS = (0.01, 0.1, 1.0)
 PAPER_SMALLEST_FRACTION = PAPER_FRACTIONS[0]
 #: §4.4 text and Fig. 4: the minimum held-out action error at 1 % of the data
 #: ("roughly 22% lower action error than video (0.058 vs. 0.074)")
-PAPER_FLOW_ERROR_AT_1PCT = 0.058
-PAPER_VIDEO_ERROR_AT_1PCT = 0.074
+PAPER_FLOW_ERROR_AT_1PCT = PAPER["flow_1pct"]
+PAPER_VIDEO_ERROR_AT_1PCT = PAPER["video_1pct"]
 #: how much lower flow's error is than video's at 1 % (1 - flow / video: the §4.4 text's "22%")
-PAPER_GAP_AT_1PCT = 1 - PAPER_FLOW_ERROR_AT_1PCT / PAPER_VIDEO_ERROR_AT_1PCT
+PAPER_GAP_AT_1PCT = PAPER["gap_1pct"]
 #: §4.4 text: "the gap collapses to roughly 1% – 2% at scales above 10% of the dataset"
 PAPER_LARGE_DATA_FROM = 0.1
-PAPER_LARGE_DATA_GAP = (0.01, 0.02)
+PAPER_LARGE_DATA_GAP = tuple(PAPER["gap_above_10pct"])
 
 #: the small-data gap agrees when ours reaches this share of the paper's gap above the floor
 #: (the paper's large-data gap: a smaller gap is no sample-efficiency advantage)

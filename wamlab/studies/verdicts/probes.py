@@ -27,9 +27,9 @@ held-out episodes.
 The paper's numbers are the constants below, typed from
 ``shared/papers/last1.0_control-centric-latent-wam.md``: Table III holds probe errors on
 RLBench, Fig. 3 and Table IV average success over RLBench's ten tasks, Table VI success on the
-real-robot task "Put Object in Bag". The same numbers fill the ``paper_*`` columns of the
-notebook's tables (:data:`wamlab.studies.probes.PAPER`); this module does not import that study
-module, whose source keys its cached builds.
+real-robot task "Put Object in Bag". They are read from the study's
+:data:`wamlab.studies.probes.PAPER` (their one home, which also fills the ``paper_*`` columns of
+the notebook's tables), re-keyed below under the names the claims use.
 """
 
 from __future__ import annotations
@@ -42,43 +42,61 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from wamlab.studies.findings import NOT_COMPARABLE, Claim, holds, ordering, reproduced
+from wamlab.studies.findings import (
+    ABOVE,
+    AGREES,
+    BELOW,
+    DISAGREES,
+    NOT_COMPARABLE,
+    WITHIN_NOISE,
+    Claim,
+    Rate,
+    all_of,
+    compare_intervals,
+    holds,
+    ordering,
+    rate_above,
+    rate_reproduced,
+    reproduced,
+)
+from wamlab.studies.probes import PAPER, PAPER_OOD_NAME
 
 __all__ = ["OOD_CONDITIONS", "OOD_KEPT_FRACTION", "PAPER_ABLATIONS", "PAPER_OOD_SR", "PAPER_PROBE_CM",
            "PAPER_SR_DEFAULT", "PAPER_SR_NO_LATENT", "PAPER_TARGET_LABELS", "PROBE_AGREES_BELOW",
            "PROBE_PARTLY_BELOW", "TARGETS", "ProbeNumbers", "claims", "load"]
 
+#: our variant -> its short name, the stand-in for the Table III target of that name
+TARGETS = {"geometry_registers": "registers", "geometry_pooled": "pooled", "reconstruction": "autoencoder",
+           "semantic": "semantic"}
+
 # ----------------------------------------------------------------------------------
 # the paper's numbers
 
-#: Table III: probe error (cm) of the predicted future latents per latent target, best first, under
-#: our short names (the paper's fifth target, Uni3D-g point-cloud latents, has no stand-in here)
-PAPER_PROBE_CM = {"registers": 0.23, "pooled": 0.29, "autoencoder": 1.88, "semantic": 2.69}
+#: Table III: probe error (cm) of the predicted future latents per latent target, under our short
+#: names (the paper's fifth target, Uni3D-g point-cloud latents, has no stand-in here)
+PAPER_PROBE_CM = {short: PAPER["table_iii_error_cm"][variant] for variant, short in TARGETS.items()}
 #: Table III: how the ranking row names each target (with the paper's encoder where ours differs)
 PAPER_TARGET_LABELS = {"registers": "registers", "pooled": "pooled", "autoencoder": "autoencoder (Wan VAE)",
                        "semantic": "semantic (DINOv3)"}
 #: Fig. 3a and Table I: success (%) of the default LaST 1.0 (VGGT-Ω registers, lambda_lat 0.1, F 4,
 #: decoupled mask, 4D-RoPE, MoE), averaged over RLBench's ten tasks
-PAPER_SR_DEFAULT = 92.0
+PAPER_SR_DEFAULT = PAPER["fig3a_sr"]["geometry_registers"]
 #: Fig. 3a and Table IV (lambda_lat 0): success (%) without latent supervision
-PAPER_SR_NO_LATENT = 81.8
+PAPER_SR_NO_LATENT = PAPER["fig3a_sr"]["none"]
 #: one change each against the default: our ablation -> (the claim, the paper's success (%), its source)
 PAPER_ABLATIONS = {
-    "coupled": ("Fig. 3c: decoupled mask beats the coupled one", 89.2, "Fig. 3c"),
-    "lambda_1.0": ("Table IV: lambda_lat 0.1 beats 1.0", 87.8, "Table IV"),
-    "rope_1d": ("Fig. 3e: 4D-RoPE beats 1D-RoPE", 84.4, "Fig. 3e"),
+    "coupled": ("Fig. 3c: decoupled mask beats the coupled one", PAPER["fig3c_mask_sr"]["coupled"], "Fig. 3c"),
+    "lambda_1.0": ("Table IV: lambda_lat 0.1 beats 1.0", PAPER["table_iv_lambda_sr"]["1.0"], "Table IV"),
+    "rope_1d": ("Fig. 3e: 4D-RoPE beats 1D-RoPE", PAPER["fig3e_rope_sr"]["1d"], "Fig. 3e"),
 }
 #: Table VI, the LaST 1.0 row: success (%) on "Put Object in Bag" per condition, under our names (the
 #: paper's "background" OOD scatters distractors, our ``distractors`` axis; its position OOD has no
 #: counterpart in the sim, and our texture-and-lighting ``background`` axis none in the paper)
-PAPER_OOD_SR = {"original": 70.0, "object": 55.0, "distractors": 70.0}
+PAPER_OOD_SR = {ours: PAPER["table_vi_sr"][PAPER_OOD_NAME[ours]] for ours in ("original", "object", "distractors")}
 
 # ----------------------------------------------------------------------------------
 # our side: which rows stand in for the paper's, and the thresholds of the verdicts
 
-#: our variant -> its short name, the stand-in for the Table III target of that name
-TARGETS = {"geometry_registers": "registers", "geometry_pooled": "pooled", "reconstruction": "autoencoder",
-           "semantic": "semantic"}
 #: row 1 agrees when the registers' probe error is below this fraction of the mean's error, and is
 #: partly true from there up to :data:`PROBE_PARTLY_BELOW` (the claim's text spells both out)
 PROBE_AGREES_BELOW = 0.5
@@ -143,28 +161,42 @@ def _text(value: float | None, fmt: str = ".2f") -> str:
     return "n/a" if value is None else format(value, fmt)
 
 
-def _success_text(row: Row | None, episodes: float | None) -> str:
-    """A row's success as "k/n" over its own rollouts (else ``episodes``), as a percentage when
-    neither count is known, "n/a" when it has no success rate."""
+def _rate(row: Row | None, episodes: float | None) -> Rate:
+    """A row's closed-loop success as a :class:`Rate` over its own rollouts (else
+    ``episodes``); no trials when the row has no success rate or no count."""
     rate = _number(row, "sr")
     count = _number(row, "eval_episodes") or episodes
+    if rate is None or not count:
+        return Rate(0, 0)
+    return Rate(round(rate * count), int(count))
+
+
+def _success_text(row: Row | None, episodes: float | None) -> str:
+    """A row's success as "k/n [lo, hi]" over its own rollouts (else ``episodes``), as a
+    percentage when neither count is known, "n/a" when it has no success rate."""
+    rate = _number(row, "sr")
     if rate is None:
         return "n/a"
-    return f"{round(rate * count)}/{int(count)}" if count else f"{100 * rate:.0f} %"
+    counted = _rate(row, episodes)
+    return counted.text() if counted.measured else f"{100 * rate:.0f} %"
 
 
-def _better(row: Row, other: Row, episodes: float | None) -> tuple[bool, str]:
-    """Is the policy of ``row`` better than that of ``other``? By closed-loop success where it
-    separates them, else by open-loop action MSE; with the comparison as text."""
-    rate, other_rate = _number(row, "sr"), _number(other, "sr")
-    both_rolled_out = rate is not None and other_rate is not None
+def _better(row: Row, other: Row, episodes: float | None) -> tuple[str, str]:
+    """Is the policy of ``row`` better than that of ``other``? By closed-loop success where the
+    Wilson intervals separate them (:func:`~wamlab.studies.findings.rate_above`), else by
+    open-loop action MSE (not comparable when either MSE is missing); the verdict with the
+    comparison as text."""
+    rate, other_rate = _rate(row, episodes), _rate(other, episodes)
+    both_rolled_out = rate.measured and other_rate.measured
     success = f"SR {_success_text(row, episodes)} vs {_success_text(other, episodes)}"
-    if both_rolled_out and rate != other_rate:
-        return rate > other_rate, success
+    by_success = rate_above(rate, other_rate)
+    if by_success in (AGREES, DISAGREES):
+        return by_success, success
     mse, other_mse = _number(row, "open_loop_mse"), _number(other, "open_loop_mse")
-    better = mse is not None and other_mse is not None and mse < other_mse
+    verdict = (NOT_COMPARABLE if mse is None or other_mse is None
+               else ordering({"ours": mse, "other": other_mse}, ("ours", "other")))
     text = f"open-loop MSE {_text(mse, '.4f')} vs {_text(other_mse, '.4f')}"
-    return better, text + (f"; {success}" if both_rolled_out else "")
+    return verdict, text + (f"; {success} (within noise)" if both_rolled_out else "")
 
 
 def _paper_vs_default(paper_sr: float) -> str:
@@ -208,11 +240,14 @@ def _default_success(numbers: ProbeNumbers) -> list[Claim]:
     rate = _number(registers, "sr")
     if rate is None:
         return []
+    counted = _rate(registers, numbers.eval_episodes)
     best = max((_number(row, "sr") or 0.0) for row in [*numbers.core.values(), *numbers.ablations.values()])
     return [Claim(f"Fig. 3a: closed-loop success of the default LaST policy (registers; best of all variants: "
                   f"{100 * best:.0f} %)",
                   f"{_success_text(registers, numbers.eval_episodes)} ({100 * rate:.0f} %)",
-                  f"{PAPER_SR_DEFAULT:.1f} % (RLBench, 10 tasks)", reproduced(100 * rate, PAPER_SR_DEFAULT),
+                  f"{PAPER_SR_DEFAULT:.1f} % (RLBench, 10 tasks)",
+                  rate_reproduced(counted, PAPER_SR_DEFAULT / 100) if counted.measured
+                  else reproduced(100 * rate, PAPER_SR_DEFAULT),
                   "Fig. 3a, Table I")]
 
 
@@ -225,12 +260,13 @@ def _latent_supervision(numbers: ProbeNumbers) -> list[Claim]:
         return []
     better, text = _better(registers, no_latent, numbers.eval_episodes)
     action_cm, action_cm_no_latent = _number(registers, "probe_action_cm"), _number(no_latent, "probe_action_cm")
-    adds_geometry = action_cm is not None and action_cm_no_latent is not None and action_cm < action_cm_no_latent
+    adds_geometry = (NOT_COMPARABLE if action_cm is None or action_cm_no_latent is None
+                     else ordering({"registers": action_cm, "none": action_cm_no_latent}, ("registers", "none")))
     return [Claim("Fig. 3a / Table IV: registers latent target beats no latent supervision (lambda 0)", text,
-                  _paper_vs_default(PAPER_SR_NO_LATENT), holds(better), "Fig. 3a, Table IV"),
+                  _paper_vs_default(PAPER_SR_NO_LATENT), better, "Fig. 3a, Table IV"),
             Claim("latent supervision adds geometry to the action pathway: probe of the action tokens, registers vs "
                   "no latent", f"{_text(action_cm)} vs {_text(action_cm_no_latent)} cm", "qualitative (no number)",
-                  holds(adds_geometry), "§IV-A results text")]
+                  adds_geometry, "§IV-A results text")]
 
 
 def _ablations(numbers: ProbeNumbers) -> list[Claim]:
@@ -240,7 +276,7 @@ def _ablations(numbers: ProbeNumbers) -> list[Claim]:
     for name, (what, paper_sr, source) in PAPER_ABLATIONS.items():
         if name in numbers.ablations:
             better, text = _better(default, numbers.ablations[name], numbers.eval_episodes)
-            out.append(Claim(what, text, _paper_vs_default(paper_sr), holds(better), source))
+            out.append(Claim(what, text, _paper_vs_default(paper_sr), better, source))
     return out
 
 
@@ -250,6 +286,17 @@ def _paper_ood_text() -> str:
     drops = [f"{condition} {sr:.0f} (-{100 * (original - sr) / original:.0f} %)"
              for condition, sr in PAPER_OOD_SR.items() if condition != "original"]
     return ", ".join([f"original {original:.0f}", *drops])
+
+
+def _kept_verdict(ood: Rate, base: Rate) -> str:
+    """Does a condition keep :data:`OOD_KEPT_FRACTION` of the base success? Its Wilson interval
+    against the base's scaled by that fraction: agrees when wholly above, disagrees when wholly
+    below, else within noise (not comparable when either was not rolled out)."""
+    if not (ood.measured and base.measured):
+        return NOT_COMPARABLE
+    lo, hi = base.interval
+    order = compare_intervals(ood.interval, (OOD_KEPT_FRACTION * lo, OOD_KEPT_FRACTION * hi))
+    return AGREES if order == ABOVE else DISAGREES if order == BELOW else WITHIN_NOISE
 
 
 def _generalization(numbers: ProbeNumbers) -> list[Claim]:
@@ -262,12 +309,12 @@ def _generalization(numbers: ProbeNumbers) -> list[Claim]:
     text = ", ".join(f"{condition} {_success_text(rows[condition], numbers.eval_episodes)}"
                      for condition in ["original", *ood_sr])
     if original > 0:
-        kept = [c for c, sr in ood_sr.items() if sr is not None and sr >= OOD_KEPT_FRACTION * original]
-        verdict = holds(len(kept) == len(ood_sr), partly=0 < len(kept) < len(ood_sr))
+        base = _rate(rows["original"], numbers.eval_episodes)
+        verdict = all_of([_kept_verdict(_rate(rows[condition], numbers.eval_episodes), base) for condition in ood_sr])
     else:
         text += " (no success at the base, so no drop to measure)"
         verdict = NOT_COMPARABLE
-    return [Claim("Table VI: success kept under OOD (agrees if every condition keeps half the base SR)", text,
+    return [Claim("Table VI: success kept under OOD (agrees if every condition's interval lies above half the base's)", text,
                   _paper_ood_text(), verdict, "Table VI (real robot)")]
 
 
