@@ -238,6 +238,129 @@ def test_missing_batch_key_is_named():
         train(_bc(), Windows(n=4), _cfg(steps=2))
 
 
+# ---------------------------------------------------------------------------- modules that are not policies
+
+
+@dataclasses.dataclass
+class _RegressionConfig:
+    width: int = H * A
+
+    def to_dict(self):
+        return dataclasses.asdict(self)
+
+
+class _Regression(nn.Module):
+    """Not a Policy: a noisy linear regression with the loop's training contract, a parameter
+    kept out of weight decay, and an ``after_step`` that records each call and keeps a
+    running average of the weights in a buffer."""
+
+    name = "test_regression"
+
+    def __init__(self, seed=0):
+        super().__init__()
+        self.config = _RegressionConfig()
+        torch.manual_seed(seed)
+        self.lin = nn.Linear(S, H * A)
+        self.scale = nn.Parameter(torch.ones(2, 2))  # no gradient signal: only weight decay could move it
+        self.register_buffer("average", torch.zeros(H * A, S))
+        self.register_buffer("steps_seen", torch.zeros((), dtype=torch.long))
+        self.calls = []
+
+    def no_weight_decay(self):
+        return ["scale"]
+
+    def forward(self, batch):
+        noisy = batch[keys.OBS_STATE] + 0.1 * torch.randn(batch[keys.OBS_STATE].shape)  # the loop's RNG
+        pred = self.lin(noisy).view(-1, H, A)
+        loss = (pred - batch[keys.ACTION]).square().mean() + 0.0 * self.scale.sum()
+        return loss, {"loss": loss.item()}
+
+    def after_step(self, step):
+        self.calls.append((step, self.lin.weight.detach().clone()))
+        self.average.lerp_(self.lin.weight.detach(), 0.5)
+        self.steps_seen.fill_(step)
+
+
+def test_after_step_is_called_once_per_optimizer_step_with_the_step_count(tmp_path):
+    model = _Regression()
+    res = train(model, Windows(), _cfg(tmp_path, steps=6, weight_decay=0.5))
+    assert res.step == 6 and [step for step, _ in model.calls] == [1, 2, 3, 4, 5, 6]
+    # each call sees the weights after that step's optimizer update
+    assert torch.equal(model.calls[-1][1], model.lin.weight.detach())
+    assert all(not torch.equal(a, b) for (_, a), (_, b) in zip(model.calls, model.calls[1:]))
+    # no_weight_decay() kept `scale` out of the decay that moves the other weights
+    assert torch.equal(model.scale.detach(), torch.ones(2, 2))
+    weights, config, _ = load_checkpoint(res.checkpoint)
+    assert config["policy"] == {"name": "test_regression", "config": {"width": H * A}}
+    assert int(weights["steps_seen"]) == 6 and torch.equal(weights["average"], model.average)
+
+
+def test_a_module_with_after_step_resumes_bit_for_bit(tmp_path):
+    straight = _Regression()
+    train(straight, Windows(), _cfg(tmp_path / "a", steps=8, save_every=2))
+    first = _Regression()
+    part = train(first, Windows(), _cfg(tmp_path / "b", steps=8, save_every=2, max_steps_per_run=3))
+    assert (part.start_step, part.step) == (0, 3)
+    resumed = _Regression(seed=99)  # other initial weights: the checkpoint replaces them
+    final = train(resumed, Windows(), _cfg(tmp_path / "b", steps=8, save_every=2))
+    assert (final.start_step, final.step) == (3, 8)
+    assert [step for step, _ in resumed.calls] == [4, 5, 6, 7, 8]
+    assert _same(straight.state_dict(), resumed.state_dict())
+
+
+def test_param_groups_honour_no_weight_decay():
+    from wamlab.optim import param_groups
+
+    model = _Regression()
+    decay, rest = param_groups(model, 0.1)
+    assert decay["weight_decay"] == 0.1 and rest["weight_decay"] == 0.0
+    assert {id(p) for p in decay["params"]} == {id(model.lin.weight)}
+    assert {id(p) for p in rest["params"]} == {id(model.lin.bias), id(model.scale)}
+    model.no_weight_decay = lambda: ["scale", "nope"]
+    with pytest.raises(ValueError, match="names no parameter \\['nope'\\]"):
+        param_groups(model, 0.1)
+
+
+def test_train_names_what_a_module_lacks():
+    with pytest.raises(TypeError, match="lacks a string `name` and a `config` with to_dict"):
+        train(nn.Linear(S, 2), Windows(), _cfg(steps=1))
+    with pytest.raises(TypeError, match="nn.Module"):
+        train(object(), Windows(), _cfg(steps=1))
+
+
+def test_distributed_false_trains_alone_under_torchrun_env(tmp_path, monkeypatch):
+    # what torchrun sets: with distributed=True train() would wait for a second process here
+    for name, value in {"WORLD_SIZE": "2", "RANK": "1", "LOCAL_RANK": "1", "MASTER_ADDR": "127.0.0.1",
+                        "MASTER_PORT": "1"}.items():
+        monkeypatch.setenv(name, value)
+    res = train(_Regression(), Windows(), _cfg(tmp_path, steps=2, distributed=False))
+    assert res.world_size == 1 and res.step == 2 and latest_checkpoint(tmp_path) is not None  # rank 1 wrote
+    assert not torch.distributed.is_initialized()
+    with pytest.raises(ValueError, match="TrainConfig.distributed"):
+        TrainConfig(distributed="no")
+
+
+def test_mixture_sampler_fixes_the_share_of_each_source():
+    from wamlab.sampling import MixtureSampler
+
+    sampler = MixtureSampler([10, 3], [0.75, 0.25], seed=1)
+    assert sampler.counts(8) == [6, 2] and sampler.counts(4) == [3, 1]
+    batches = [sampler.batch_indices(step, 8) for step in range(6)]
+    for batch in batches:
+        assert len(batch) == 8 and all(0 <= i < 10 for i in batch[:6]) and all(10 <= i < 13 for i in batch[6:])
+    # each source is a stream of shuffled epochs: 5 steps x 6 = 30 = three epochs of the 10 frames,
+    # and the 3-sample source (smaller than two batches' worth) is read across epoch ends
+    stream = [i for batch in batches[:5] for i in batch[:6]]
+    assert all(sorted(stream[e * 10:(e + 1) * 10]) == list(range(10)) for e in range(3))
+    flow = [i for batch in batches for i in batch[6:]]
+    assert all(sorted(flow[e * 3:(e + 1) * 3]) == [10, 11, 12] for e in range(4))
+    # a function of (seed, step): a fresh sampler gives the same batch mid-stream
+    assert MixtureSampler([10, 3], [0.75, 0.25], seed=1).batch_indices(4, 8) == batches[4]
+    assert MixtureSampler([10, 3], [0.75, 0.25], seed=2).batch_indices(4, 8) != batches[4]
+    with pytest.raises(ValueError, match="one share per source"):
+        MixtureSampler([10], [0.5, 0.5])
+
+
 # ---------------------------------------------------------------------------- validation, plateau, best checkpoint
 
 

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor, nn
 
-from wamlab.errors import CheckpointError
+from wamlab.errors import CheckpointError, ConfigError
 
 if TYPE_CHECKING:
     from wamlab.train import TrainConfig
@@ -34,10 +34,19 @@ def lr_factor(step: int, config: TrainConfig) -> float:
 
 
 def param_groups(policy: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """AdamW groups of the trainable parameters of ``policy``: ``weight_decay`` on those
+    with ``ndim >= 2``, none on biases, norms and scalars, nor on the parameters that
+    ``policy.no_weight_decay()`` names, when the module has that method (an iterable of
+    names as ``named_parameters`` gives them, e.g. positional embeddings)."""
+    hook = getattr(policy, "no_weight_decay", None)
+    skip = set(hook()) if callable(hook) else set()
+    unknown = sorted(skip - {name for name, _ in policy.named_parameters()})
+    if unknown:
+        raise ConfigError(f"{type(policy).__name__}.no_weight_decay() names no parameter {unknown}")
     decay, no_decay = [], []
-    for p in policy.parameters():
+    for name, p in policy.named_parameters():
         if p.requires_grad:
-            (decay if p.ndim >= 2 else no_decay).append(p)
+            (decay if p.ndim >= 2 and name not in skip else no_decay).append(p)
     groups = [{"params": decay, "weight_decay": weight_decay}]
     if no_decay:
         groups.append({"params": no_decay, "weight_decay": 0.0})

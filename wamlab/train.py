@@ -1,11 +1,25 @@
-"""The one training loop of wamlab: every policy trains through :func:`train`.
+"""The one training loop of wamlab: every policy trains through :func:`train`, and so do
+the objectives of the frozen encoders (:mod:`wamlab.encoders.registry`).
 
 ``train(policy, dataset, config, val_dataset=...)`` runs at most ``config.steps``
 optimizer steps of AdamW on ``policy.forward(batch) -> (loss, metrics)``, stopping
 earlier when the held-out loss has reached a plateau:
 
+* **What it trains**: a :class:`wamlab.policy.Policy`, or any ``nn.Module`` with the same
+  training contract: ``forward(batch) -> (loss, metrics)`` (``metrics`` maps names to
+  floats), a string ``name`` and a ``config`` whose ``to_dict()`` gives a JSON-able dict
+  (both recorded in, and checked against, every checkpoint). Optional methods the loop
+  calls when the module has them: ``check_batch(batch, training=True)`` on the first
+  batch, ``prepare(dataset, normalizer=...)`` before the first step of a fresh run,
+  ``no_weight_decay()`` (parameter names kept out of weight decay, see below) and
+  ``after_step(step)`` after every optimizer step (``step`` = the optimizer steps done so
+  far, 1 after the first; before the EMA update, the metric row and the checkpoint of
+  that step), for updates that are not gradient steps: an EMA teacher, a running
+  center, a step counter that schedules live on. State that ``after_step`` changes
+  must live in parameters or buffers, so that checkpoints hold it and resume restores it.
 * **Optimizer and schedule**: AdamW (weight decay on weights with ``ndim >= 2`` only, not
-  on biases / norms / scalars); linear warm-up over ``warmup_steps`` from
+  on biases / norms / scalars, nor on the parameters named by the module's
+  ``no_weight_decay()``); linear warm-up over ``warmup_steps`` from
   ``lr / warmup_steps`` to ``lr``, then ``"cosine"`` (to ``min_lr_ratio * lr`` at the
   last step), ``"linear"`` (same end point) or ``"constant"``; gradient clipping by
   global norm (``grad_clip``); optional EMA of the weights (``ema_decay``); mixed
@@ -66,7 +80,8 @@ earlier when the held-out loss has reached a plateau:
   uninterrupted run.
 * **DDP**: launched by ``torchrun`` (env ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``),
   :func:`train` initialises the process group itself (gloo on CPU, nccl on CUDA,
-  device ``cuda:LOCAL_RANK``) unless one exists, wraps the policy in
+  device ``cuda:LOCAL_RANK``) unless one exists (``distributed=False``: the call trains
+  in its own process alone, as if launched without ``torchrun``), wraps the policy in
   ``DistributedDataParallel``, shards each global batch over ranks, averages the logged
   metrics over ranks, and writes files from rank 0 only. ``batch_size`` is per process.
   Models with batch-dependent layers (BatchNorm) are not equivalent to one process.
@@ -182,6 +197,10 @@ class TrainConfig:
             e.g. for time-limited jobs; calling :func:`train` again resumes.
         ddp_find_unused_parameters: passed to DistributedDataParallel (needed by models
             whose forward leaves some parameters unused on some batches).
+        distributed: under ``torchrun`` (``WORLD_SIZE > 1`` or a process group that
+            exists), train with every process (DDP). False: this process trains alone,
+            writes its own files and joins no process group, e.g. for a model that each
+            process builds for itself before the distributed run starts.
         eval_every: steps between held-out evaluations (0 = no validation); the last
             step (``steps``) is always evaluated. Needs ``train(..., val_dataset=...)``.
         val_batches: the held-out loss uses at most this many batches of ``batch_size``.
@@ -220,6 +239,7 @@ class TrainConfig:
     progress: bool = True
     max_steps_per_run: int | None = None
     ddp_find_unused_parameters: bool = False
+    distributed: bool = True
     eval_every: int = 100
     val_batches: int = 8
     patience: int | None = 10
@@ -279,6 +299,8 @@ class TrainConfig:
             raise bad("out_dir", "must be a path or None")
         if not isinstance(self.tensorboard, bool):
             raise bad("tensorboard", "must be true or false")
+        if not isinstance(self.distributed, bool):
+            raise bad("distributed", "must be true or false")
         if self.tensorboard and self.out_dir is None:
             raise bad("tensorboard", "needs an out_dir to write to (out_dir is None)")
         if self.device is not None:
@@ -490,7 +512,7 @@ def _collate(samples: list[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def train(
-    policy: Policy,
+    policy: Policy | nn.Module,
     dataset: torch.utils.data.Dataset,
     config: TrainConfig | None = None,
     normalizer: Any = None,
@@ -504,7 +526,8 @@ def train(
     """Train ``policy`` on ``dataset`` (see the module docstring).
 
     Args:
-        policy: any :class:`wamlab.policy.Policy`; moved to the training device.
+        policy: any :class:`wamlab.policy.Policy`, or a module with the training contract
+            of the module docstring; moved to the training device.
         dataset: map-style dataset of dicts of tensors with LeRobot keys (``task``
             strings are batched into lists).
         config: :class:`TrainConfig` (default: ``TrainConfig()``).
@@ -528,12 +551,12 @@ def train(
     """
     t_call = time.perf_counter()
     config = config or TrainConfig()
-    if not isinstance(policy, Policy):
-        raise TypeError(f"train() needs a wamlab Policy, got {type(policy).__name__}")
+    _check_trainable(policy)
     if normalizer is not None and not callable(getattr(normalizer, "state_dict", None)):
         raise TypeError("normalizer must have a state_dict() method")
-    device = resolve_device(config.device if config.device is not None else policy.config.device)
-    d, device = setup_distributed(device)
+    device = resolve_device(config.device if config.device is not None
+                            else getattr(policy.config, "device", None))
+    d, device = setup_distributed(device) if config.distributed else (Dist(), device)
     try:
         with run_folder_lock(config.out_dir, main=d.main):
             if config.out_dir and d.main:
@@ -543,6 +566,23 @@ def train(
     finally:
         if d.created:
             dist.destroy_process_group()
+
+
+def _check_trainable(policy: Any) -> None:
+    """TypeError naming what ``policy`` lacks of the training contract (module docstring)."""
+    if isinstance(policy, Policy):
+        return
+    if not isinstance(policy, nn.Module):
+        raise TypeError(f"train() needs a wamlab Policy or an nn.Module with its training contract, "
+                        f"got {type(policy).__name__}")
+    missing = []
+    if not isinstance(getattr(policy, "name", None), str) or not policy.name:
+        missing.append("a string `name`")
+    if not callable(getattr(getattr(policy, "config", None), "to_dict", None)):
+        missing.append("a `config` with to_dict()")
+    if missing:
+        raise TypeError(f"train() cannot train {type(policy).__name__}: it is not a wamlab Policy and lacks "
+                        f"{' and '.join(missing)} (its checkpoints record both)")
 
 
 def _batch_source(dataset: Any, batch: Any) -> str:
@@ -648,6 +688,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
              if (config.tensorboard and out is not None and d.main) else None)
     bar = tqdm(total=config.steps, initial=start, desc=f"train {policy.name}", dynamic_ncols=True,
                disable=not (config.progress and d.main))
+    check_batch = getattr(policy, "check_batch", None)
+    after_step = getattr(policy, "after_step", None)
     history: list[dict[str, float]] = []
     sums: dict[str, float] = {}
     window, grad_norm_sum = 0, None
@@ -661,8 +703,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
     cpu_loop = time.process_time()
     try:
         for batch in loader:
-            if step == start:
-                policy.check_batch(batch, training=True)
+            if step == start and callable(check_batch):
+                check_batch(batch, training=True)
             if norm_fn is not None:
                 batch = norm_fn(batch)
             batch = to_device(batch, device)
@@ -684,9 +726,11 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
                 optimizer.step()
             lr_now = scheduler.get_last_lr()[0]
             scheduler.step()
+            step += 1
+            if callable(after_step):
+                after_step(step)
             if ema is not None:
                 ema.update()
-            step += 1
             window += 1
             for k, v in metrics.items():
                 v = float(v)

@@ -74,16 +74,24 @@ def test_point_map_back_projects_the_predicted_depth():
     torch.testing.assert_close(pts[0, i, j, 1], (i + 0.5 - 16.0) / 20.0 * d[0, i, j])
 
 
+def _fit(objective, tensors, **settings):
+    """Train ``objective`` on ``tensors`` through the one training loop (CPU, no bar)."""
+    return objective.fit(tensors, progress=False, device="cpu", **settings)
+
+
 def test_depth_of_a_synthetic_plane_beats_the_mean_after_a_short_fit():
     cfg = dataclasses.replace(G.PRESETS["test"], steps=100, batch_size=16)
-    tr = G.GeometryTrainer(cfg)
-    train = dict(zip(("images", "depth"), _planes(64, cfg.image_size, 0)))
+    objective = G.GeometryObjective(cfg)
+    assert objective.no_weight_decay() == ["model.pos_embed", "model.queries", "model.registers"]
+    planes = dict(zip(("images", "depth"), _planes(64, cfg.image_size, 0)))
     held = dict(zip(("images", "depth"), _planes(32, cfg.image_size, 1)))
-    for i in range(cfg.steps):
-        tr.train_step(train, i)
-    m = tr.finalize(train, held)
+    res = _fit(objective, planes)
+    assert res.step == cfg.steps and res.history[-1]["loss"] < 0.2 * res.history[0]["loss"]
+    m = objective.finalize(planes, held)
     # the baseline predicts the per-pixel median training depth for every held-out plane;
     # both the dense head and the depth decoded from the registers alone beat it
     for head in ("", "_registers"):
         assert m[f"eval_rmse_m{head}"] < 0.7 * m["eval_rmse_m_baseline"], m
         assert m[f"eval_log_l1{head}"] < 0.7 * m["eval_log_l1_baseline"], m
+    # the dense head is far better than the baseline (about 0.15 of its error after 100 steps)
+    assert m["eval_rmse_m"] < 0.3 * m["eval_rmse_m_baseline"], m

@@ -67,34 +67,45 @@ def test_encode_is_deterministic_mean_and_plain_ae_option():
     assert plain.encode(x).shape == (2, 4, 8, 8)
 
 
+def _fit(objective, tensors, **settings):
+    """Train ``objective`` on ``tensors`` through the one training loop (CPU, no bar)."""
+    return objective.fit(tensors, progress=False, device="cpu", **settings)
+
+
 def test_reconstruction_error_drops_below_0p025_after_a_short_fit():
-    """A handful (8) of 32-px frames, 80 steps: pixel MSE (images in [0, 1]) from ~0.09 to < 0.025."""
+    """A handful (8) of 32-px frames, 80 steps: pixel MSE (images in [0, 1]) from ~0.1 to < 0.025."""
     cfg = dataclasses.replace(R.PRESETS["test"], steps=80, batch_size=8)
-    tr = R.AutoencoderTrainer(cfg)
+    objective = R.AutoencoderObjective(cfg)
     images = _shapes(8, 32)
-    before = tr.finalize({"images": images})["train_mse_images"]
-    for i in range(cfg.steps):
-        tr.train_step({"images": images}, i)
-    after = tr.finalize({"images": images})["train_mse_images"]
+    before = objective.finalize({"images": images})["train_mse_images"]
+    res = _fit(objective, {"images": images})
+    assert res.step == cfg.steps and res.history[-1]["loss"] < res.history[0]["loss"]
+    after = objective.finalize({"images": images})["train_mse_images"]
     assert after < 0.025 and after < before / 3, (before, after)
     # finalize normalised the latents: ~zero mean, unit std per channel over the data
     with torch.no_grad():
-        z = tr.model.encode(images)
+        z = objective.model.encode(images)
         assert z.mean(dim=(0, 2, 3)).abs().max() < 1e-3
         torch.testing.assert_close(
             z.std(dim=(0, 2, 3)), torch.ones(cfg.latent_channels), atol=1e-3, rtol=0
         )
         # decode undoes the normalisation: same image as decoding the raw mean latent
-        mu, _ = tr.model.moments(images.float() / 255)
-        raw = ((tr.model.decode_raw(mu) + 1) / 2).clamp(0, 1)
-        torch.testing.assert_close(tr.model.decode(z), raw, atol=1e-5, rtol=0)
+        mu, _ = objective.model.moments(images.float() / 255)
+        raw = ((objective.model.decode_raw(mu) + 1) / 2).clamp(0, 1)
+        torch.testing.assert_close(objective.model.decode(z), raw, atol=1e-5, rtol=0)
 
 
-def test_flow_images_enter_the_batches():
+def test_flow_images_enter_every_batch_at_their_share():
     cfg = dataclasses.replace(R.PRESETS["test"], batch_size=8, flow_fraction=0.25)
-    tr = R.AutoencoderTrainer(cfg)
-    images = torch.zeros(4, 3, 32, 32, dtype=torch.uint8)
-    flow = torch.full((4, 3, 32, 32), 255, dtype=torch.uint8)
-    x = tr._batch({"images": images, "flow": flow})
-    assert x.shape == (8, 3, 32, 32)
-    assert int((x.flatten(1).mean(1) == 1.0).sum()) == 2  # 25 % flow
+    objective = R.AutoencoderObjective(cfg)
+    images = torch.zeros(12, 3, 32, 32, dtype=torch.uint8)
+    flow = torch.full((3, 3, 32, 32), 255, dtype=torch.uint8)
+    dataset, sampler = objective.training_data({"images": images, "flow": flow})
+    assert len(dataset) == 15
+    for step in range(4):  # fewer flow images than two batches take: read across epochs
+        batch = torch.stack([dataset[i]["images"] for i in sampler.batch_indices(step, cfg.batch_size)])
+        assert batch.shape == (8, 3, 32, 32)
+        assert int((batch.flatten(1).float().mean(1) == 255).sum()) == 2  # 25 % flow
+    # without flow images: the loop's default shuffled epochs over the frames
+    assert objective.training_data({"images": images})[1] is None
+    assert _fit(objective, {"images": images, "flow": flow}, steps=2).step == 2

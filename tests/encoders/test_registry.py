@@ -149,34 +149,48 @@ def test_a_missing_encoder_is_never_trained_on_request_and_the_error_names_the_b
     assert not (cache / "encoders").exists()
 
 
-def test_interrupted_training_resumes_to_the_same_weights(cache, monkeypatch, tmp_path):
+@pytest.mark.parametrize("name", ["semantic", "reconstruction", "geometry"])
+def test_interrupted_training_resumes_to_the_same_weights(cache, monkeypatch, tmp_path, name):
     corpus = _corpus()
     kw = dict(steps=6, corpus=corpus, progress=False, checkpoint_every=2)
-    original = S.DinoTrainer.train_step
+    objective_cls = registry.ENCODERS[name].objective_cls
+    original = objective_cls.forward
+    calls = []
 
-    def interrupted(self, data, step):
-        if step == 3:
+    def interrupted(self, batch):
+        calls.append(len(calls))
+        if len(calls) == 4:  # during step 4, after the checkpoint of step 2
             raise KeyboardInterrupt
-        return original(self, data, step)
+        return original(self, batch)
 
-    monkeypatch.setattr(S.DinoTrainer, "train_step", interrupted)
+    monkeypatch.setattr(objective_cls, "forward", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        registry.train_encoder("semantic", "test", **kw)
-    path = registry.checkpoint_path("semantic", "test", {"steps": 6}, corpus)
-    partial = path.with_name(path.name + ".partial")
-    assert (partial / "trainer.pt").is_file() and not path.exists()
-    monkeypatch.setattr(S.DinoTrainer, "train_step", original)
-    resumed = registry.train_encoder("semantic", "test", **kw)
-    assert resumed.info["resumed_from"] == 2 and not partial.exists()
-    assert [h["step"] for h in resumed.info["history"]] == [6]  # log_every 10: one entry
-    # an uninterrupted run in another cache gives the same weights
+        registry.train_encoder(name, "test", **kw)
+    path = registry.checkpoint_path(name, "test", {"steps": 6}, corpus)
+    run = path.with_name(path.name + ".partial")
+    assert (run / "checkpoints" / "step_00000002" / "training_state.pt").is_file() and not path.exists()
+    assert registry.encoder_info(name, "test", {"steps": 6}, corpus)["partial"] is True
+    monkeypatch.setattr(objective_cls, "forward", original)
+    resumed = registry.train_encoder(name, "test", **kw)
+    assert resumed.info["resumed_from"] == 2 and not run.exists()
+    assert [h["step"] for h in resumed.info["history"]] == [6]  # log_every 10: one row
+    assert resumed.info["wall_s"] > 0 and "loss" in resumed.info["final_train"]
+    # an uninterrupted run in another cache gives the same weights, bit for bit
     monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "other"))
-    straight = registry.train_encoder("semantic", "test", **kw)
+    straight = registry.train_encoder(name, "test", **kw)
     assert straight.info["resumed_from"] == 0
-    for (ka, va), (kb, vb) in zip(
-        resumed.encoder.state_dict().items(), straight.encoder.state_dict().items()
-    ):
-        assert ka == kb and torch.equal(va, vb), ka
+    a, b = resumed.encoder.state_dict(), straight.encoder.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # resume=False discards an interrupted run and starts over
+    monkeypatch.setattr(objective_cls, "forward", interrupted)
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        registry.train_encoder(name, "test", force=True, **kw)
+    monkeypatch.setattr(objective_cls, "forward", original)
+    fresh = registry.train_encoder(name, "test", force=True, resume=False, **kw)
+    assert fresh.info["resumed_from"] == 0
+    c = fresh.encoder.state_dict()
+    assert all(torch.equal(b[k], c[k]) for k in b)
 
 
 class _FakeVGGT(nn.Module):

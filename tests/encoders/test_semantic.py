@@ -1,7 +1,6 @@
 """Tests for wamlab.encoders.semantic: the DINO-trained ViT (Being-M0.7's latent space)."""
 
 import dataclasses
-import io
 
 import numpy as np
 import pytest
@@ -123,49 +122,64 @@ def test_ema_momentum_schedule():
     assert mid == pytest.approx(0.998)
 
 
-def test_teacher_is_ema_of_student_and_center_follows_teacher():
+def _fit(objective, tensors, **settings):
+    """Train ``objective`` on ``tensors`` through the one training loop (CPU, no bar)."""
+    return objective.fit(tensors, progress=False, device="cpu", **settings)
+
+
+def test_after_step_moves_the_teacher_to_the_student_and_the_center_to_the_teacher():
     cfg = dataclasses.replace(TEST, steps=10)
-    tr = S.DinoTrainer(cfg)
-    data = {"images": _shapes(8, cfg.image_size)}
-    # teacher starts as a copy of the student
-    for pt, ps in zip(tr.teacher.parameters(), tr.student.parameters()):
+    objective = S.DinoObjective(cfg)
+    images = _shapes(8, cfg.image_size)
+    # the teacher starts as a copy of the student and gets no gradients
+    for pt, ps in zip(objective.teacher.parameters(), objective.student.parameters()):
         assert torch.equal(pt, ps) and not pt.requires_grad
-    tr.train_step(data, 0)  # the teacher moves off the student
-    for step in (1, 2):
-        t0 = [p.clone() for p in tr.teacher.parameters()]
-        c0 = tr.loss_fn.center.clone()
-        metrics = tr.train_step(data, step)
-        m = S.ema_momentum(step, cfg.steps, cfg.ema_momentum, cfg.ema_momentum_end)
-        assert metrics["ema"] == m
+    torch.manual_seed(0)
+    objective.train()
+    for step in (1, 2, 3):
+        loss, metrics = objective({"images": images})
+        loss.backward()
+        with torch.no_grad():  # a plain gradient step of the student
+            for p in objective.student.parameters():
+                p.sub_(0.01 * p.grad)
+                p.grad = None
+        t0 = [p.clone() for p in objective.teacher.parameters()]
+        c0 = objective.loss_fn.center.clone()
+        objective.after_step(step)
+        m = S.ema_momentum(step - 1, cfg.steps, cfg.ema_momentum, cfg.ema_momentum_end)
+        assert metrics["teacher_momentum"] == m and int(objective.steps_done) == step
         moved = 0
-        for p_t, old, p_s in zip(tr.teacher.parameters(), t0, tr.student.parameters()):
+        for p_t, old, p_s in zip(objective.teacher.parameters(), t0, objective.student.parameters()):
             assert torch.equal(p_t, old * m + p_s * (1 - m))
             moved += int(not torch.equal(p_t, p_s))
         assert moved > 0
-        assert not torch.equal(tr.loss_fn.center, c0)
+        assert not torch.equal(objective.loss_fn.center, c0)
+
+
+def test_the_loop_freezes_the_last_layer_for_the_first_steps_and_counts_steps_across_a_resume(tmp_path):
+    cfg = dataclasses.replace(TEST, steps=4, freeze_last_layer_steps=2, warmup_frac=0.5)
+    objective = S.DinoObjective(cfg)
+    last0 = objective.student.head.last.detach().clone()
+    assert objective.train_config().warmup_steps == 2
+    # no weight decay on the positional embeddings (nor on biases, norms)
+    assert objective.no_weight_decay() == ["student.backbone.pos_embed"]
+    images = {"images": _shapes(8, cfg.image_size)}
+    part = _fit(objective, images, out_dir=str(tmp_path), max_steps_per_run=2)
+    assert part.step == 2 and int(objective.steps_done) == 2
+    assert torch.equal(objective.student.head.last, last0)  # frozen for the first two steps
+    assert {"loss", "teacher_momentum", "teacher_temp", "teacher_entropy", "lr"} <= set(part.metrics)
+    _fit(objective, images, out_dir=str(tmp_path))
+    assert int(objective.steps_done) == 4 and not torch.equal(objective.student.head.last, last0)
 
 
 def test_dino_loss_decreases_on_a_tiny_corpus():
     cfg = dataclasses.replace(TEST, steps=30, batch_size=8)
-    tr = S.DinoTrainer(cfg)
+    objective = S.DinoObjective(cfg)
     images = _shapes(16, cfg.image_size)
-    tr.init_center(images)  # start from a settled center (see DinoTrainer.init_center)
-    losses = [tr.train_step({"images": images}, i)["loss"] for i in range(cfg.steps)]
-    assert np.isfinite(losses).all()
+    torch.manual_seed(0)
+    objective.init_center(images)  # start from a settled center (see DinoObjective.init_center)
+    res = _fit(objective, {"images": images}, log_every=1)
+    losses = [row["loss"] for row in res.history]
+    assert len(losses) == cfg.steps and np.isfinite(losses).all()
     assert np.mean(losses[-10:]) < np.mean(losses[:3]) - 0.5, losses
-
-
-def test_trainer_state_round_trip_continues_identically():
-    cfg = dataclasses.replace(TEST, steps=6)
-    data = {"images": _shapes(8, cfg.image_size)}
-    a = S.DinoTrainer(cfg)
-    for i in range(2):
-        a.train_step(data, i)
-    buf = io.BytesIO()  # as the registry's partial checkpoints do
-    torch.save(a.state_dict(), buf)
-    buf.seek(0)
-    b = S.DinoTrainer(cfg)
-    b.load_state_dict(torch.load(buf, weights_only=True))
-    assert a.train_step(data, 2)["loss"] == b.train_step(data, 2)["loss"]
-    for pa, pb in zip(a.teacher.parameters(), b.teacher.parameters()):
-        assert torch.equal(pa, pb)
+    assert objective.finalize({"images": images})["feature_std"] > 0.01  # the teacher did not collapse

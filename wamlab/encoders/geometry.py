@@ -41,7 +41,13 @@ jointly): encode ``[B, F, 3, H, W]`` to get ``[B, F, R, D]``, then flatten to La
 ``R * F`` tokens per arm.
 
 At the cpu scale the register path is clearly weaker than the dense head (see the
-``eval_*_registers`` metrics that ``GeometryTrainer.finalize`` saves with the checkpoint).
+``eval_*_registers`` metrics that ``GeometryObjective.finalize`` saves with the checkpoint).
+
+**Training** runs through the one training loop, :func:`wamlab.train.train`, which drives
+:class:`GeometryObjective` (see :mod:`wamlab.encoders.objective`): AdamW (weight decay
+``weight_decay``, none on biases, norms, positional embeddings, decoder queries and
+registers), linear warm-up over ``warmup_steps``, then cosine from ``lr`` to ``min_lr`` at
+step ``steps``, gradient clipping at ``grad_clip``, shuffled epochs over the pairs.
 
 **Plugging in the real VGGT-Omega**: ``wamlab.encoders.registry.register_weights_loader(
 "geometry", loader)`` with ``loader(path, device) -> module`` whose ``forward(images)``
@@ -53,6 +59,7 @@ attributes), then ``get_encoder("geometry", weights=path)`` or
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -60,6 +67,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from wamlab.encoders.frames import FrameCorpus, to_float_images
+from wamlab.encoders.objective import EncoderObjective, config_to_dict
 from wamlab.nn.embed import sinusoidal_positions_2d
 from wamlab.nn.transformer import TransformerBlock
 
@@ -68,7 +76,7 @@ __all__ = [
     "VERSION",
     "GeometryConfig",
     "GeometryEncoder",
-    "GeometryTrainer",
+    "GeometryObjective",
     "depth_loss",
 ]
 
@@ -115,6 +123,10 @@ class GeometryConfig:
             raise ValueError("GeometryConfig: num_registers must be >= 1")
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError("GeometryConfig: need 0 < min_depth < max_depth")
+
+    def to_dict(self) -> dict:
+        """JSON-able fields (tuples as lists), as training checkpoints record them."""
+        return config_to_dict(self)
 
 
 PRESETS: dict[str, GeometryConfig] = {
@@ -257,54 +269,35 @@ def depth_loss(
     return loss, {"log_l1": l1.item(), "rmse_m": rmse.item()}
 
 
-def _lr(step: int, c: GeometryConfig) -> float:
-    if step < c.warmup_steps:
-        return c.lr * (step + 1) / c.warmup_steps
-    total = max(c.steps - c.warmup_steps, 1)
-    t = min(step - c.warmup_steps, total) / total
-    return c.min_lr + (c.lr - c.min_lr) * 0.5 * (1 + math.cos(math.pi * t))
+class GeometryObjective(EncoderObjective):
+    """Trains a :class:`GeometryEncoder` on (wrist image, depth) pairs through
+    :func:`wamlab.train.train` (``encoder``: the model to export).
 
-
-class GeometryTrainer:
-    """Trains a :class:`GeometryEncoder` on (wrist image, depth) pairs.
-
-    ``data`` = ``{"images": uint8 [N, 3, H, W], "depth": float [N, H, W]}``; each step
-    samples ``batch_size`` pairs, flips them horizontally with probability ``flip_p``,
-    and minimises ``dense_weight`` x :func:`depth_loss` of the dense head +
-    ``register_weight`` x that of the register decoder (metrics ``reg_*``).
+    A sample is ``{"images": uint8 [3, H, W], "depth": float [H, W]}``. ``forward(batch)``
+    flips each pair horizontally with probability ``flip_p`` (torch's global RNG) and
+    minimises ``dense_weight`` x :func:`depth_loss` of the dense head +
+    ``register_weight`` x that of the register decoder (metrics ``reg_*``). No weight
+    decay on the positional embeddings, the decoder queries and the register tokens.
     """
 
-    def __init__(self, config: GeometryConfig, device: str | torch.device = "cpu"):
-        self.config = c = config
-        self.device = torch.device(device)
+    name = "geometry"
+    sample_keys = ("images", "depth")
+
+    def __init__(self, config: GeometryConfig):
+        super().__init__(config)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(c.seed)
-            self.model = GeometryEncoder(c).to(self.device)
-        decay = [
-            p
-            for n, p in self.model.named_parameters()
-            if p.ndim > 1 and n not in ("pos_embed", "queries", "registers")
-        ]
-        rest = [
-            p
-            for n, p in self.model.named_parameters()
-            if not (p.ndim > 1 and n not in ("pos_embed", "queries", "registers"))
-        ]
-        self.opt = torch.optim.AdamW(
-            [
-                {"params": decay, "weight_decay": c.weight_decay},
-                {"params": rest, "weight_decay": 0.0},
-            ],
-            lr=c.lr,
-        )
-        self.gen = torch.Generator().manual_seed(c.seed)
+            torch.manual_seed(config.seed)
+            self.model = GeometryEncoder(config)
 
     @property
     def encoder(self) -> GeometryEncoder:
         return self.model
 
+    def no_weight_decay(self) -> list[str]:
+        return [f"model.{name}" for name in ("pos_embed", "queries", "registers")]
+
     @staticmethod
-    def prepare(corpus: FrameCorpus, config: GeometryConfig) -> dict[str, Tensor]:
+    def corpus_tensors(corpus: FrameCorpus, config: GeometryConfig) -> dict[str, Tensor]:
         """Frames of ``config.cameras`` (all frames if the corpus has none of them) + depth."""
         if corpus.depth is None:
             raise ValueError(
@@ -318,35 +311,20 @@ class GeometryTrainer:
             data["K"] = torch.from_numpy(corpus.K[idx[0]].astype("float32"))
         return data
 
-    def _batch(self, data: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         c = self.config
-        idx = torch.randint(0, data["images"].shape[0], (c.batch_size,), generator=self.gen)
-        x, _ = to_float_images(data["images"][idx].to(self.device), c.image_size)
-        d = data["depth"][idx].to(self.device).float()
+        x, _ = to_float_images(batch["images"], c.image_size)
+        d = batch["depth"].float()
         if d.shape[-1] != c.image_size:
             d = F.interpolate(d[:, None], size=(c.image_size, c.image_size), mode="nearest")[:, 0]
-        flip = (torch.rand(c.batch_size, generator=self.gen) < c.flip_p).to(self.device)
+        flip = (torch.rand(x.shape[0]) < c.flip_p).to(x.device)
         x = torch.where(flip.view(-1, 1, 1, 1), x.flip(-1), x)
         d = torch.where(flip.view(-1, 1, 1), d.flip(-1), d)
-        return x, d
-
-    def train_step(self, data: dict[str, Tensor], step: int) -> dict[str, float]:
-        c = self.config
-        self.model.train()
-        x, d = self._batch(data)
-        lr = _lr(step, c)
-        for g in self.opt.param_groups:
-            g["lr"] = lr
         z, patches = self.model.encode_tokens(x)
         dense, m_dense = depth_loss(self.model.dense_log_depth(patches), d, c)
         reg, m_reg = depth_loss(self.model.decode_log_depth(z), d, c)
         loss = c.dense_weight * dense + c.register_weight * reg
-        metrics = {**m_dense, **{f"reg_{k}": v for k, v in m_reg.items()}}
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
-        self.opt.step()
-        return {"loss": loss.item(), "lr": lr, **metrics}
+        return loss, {"loss": loss.item(), **m_dense, **{f"reg_{k}": v for k, v in m_reg.items()}}
 
     def _clipped_depth(self, depth: Tensor) -> Tensor:
         c = self.config
@@ -402,15 +380,3 @@ class GeometryTrainer:
             f"eval_{k}": v
             for k, v in self.evaluate(eval_data, baseline_depth=data["depth"]).items()
         }
-
-    def state_dict(self) -> dict:
-        return {
-            "model": self.model.state_dict(),
-            "opt": self.opt.state_dict(),
-            "gen": self.gen.get_state(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["opt"])
-        self.gen.set_state(state["gen"])

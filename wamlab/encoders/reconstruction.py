@@ -32,6 +32,13 @@ latents over the corpus are stored (buffers ``latent_shift`` / ``latent_scale``)
 ``encode`` returns ``(mu - shift) / scale`` (about zero mean, unit variance per channel,
 what a flow-matching backbone wants as its target) and ``decode`` undoes it.
 
+**Training** runs through the one training loop, :func:`wamlab.train.train`, which drives
+:class:`AutoencoderObjective` (see :mod:`wamlab.encoders.objective`): AdamW (weight
+decay ``weight_decay``, none on biases and norms), linear warm-up over ``warmup_steps``,
+then cosine from ``lr`` to ``min_lr`` at step ``steps``, gradient clipping at
+``grad_clip``; each batch takes its flow share from the flow images and the rest from
+the frames, each in shuffled epochs.
+
 **Shapes**: ``encode(images [..., 3, H, W]) -> z [..., C, h, w]`` (uint8 or float in [0,
 1], resized to ``image_size``); ``decode(z) -> images [..., 3, S, S]`` float in [0, 1];
 ``forward(images) = decode(encode(images))``. cpu preset: 64x64 -> ``z [16, 8, 8]``
@@ -48,7 +55,7 @@ or ``$WAMLAB_RECONSTRUCTION_WEIGHTS``. Nothing is ever downloaded.
 
 from __future__ import annotations
 
-import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -56,11 +63,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from wamlab.encoders.frames import FrameCorpus, to_float_images
+from wamlab.encoders.objective import EncoderObjective, FrameDataset, config_to_dict
+from wamlab.sampling import MixtureSampler
 
 __all__ = [
     "PRESETS",
     "VERSION",
-    "AutoencoderTrainer",
+    "AutoencoderObjective",
     "ConvAutoencoder",
     "ReconstructionConfig",
     "kl_divergence",
@@ -101,6 +110,10 @@ class ReconstructionConfig:
             )
         if not 0.0 <= self.flow_fraction < 1.0:
             raise ValueError("ReconstructionConfig: flow_fraction must be in [0, 1)")
+
+    def to_dict(self) -> dict:
+        """JSON-able fields (tuples as lists), as training checkpoints record them."""
+        return config_to_dict(self)
 
 
 PRESETS: dict[str, ReconstructionConfig] = {
@@ -220,61 +233,53 @@ class ConvAutoencoder(nn.Module):
         return self.decode(self.encode(images))
 
 
-def _lr(step: int, c: ReconstructionConfig) -> float:
-    if step < c.warmup_steps:
-        return c.lr * (step + 1) / c.warmup_steps
-    total = max(c.steps - c.warmup_steps, 1)
-    t = min(step - c.warmup_steps, total) / total
-    return c.min_lr + (c.lr - c.min_lr) * 0.5 * (1 + math.cos(math.pi * t))
+class AutoencoderObjective(EncoderObjective):
+    """Trains a :class:`ConvAutoencoder` through :func:`wamlab.train.train` (``encoder``:
+    the model to export).
 
-
-class AutoencoderTrainer:
-    """Trains a :class:`ConvAutoencoder` (``encoder`` property: the model to export).
-
-    ``train_step(data, step)`` samples ``batch_size`` images, a ``flow_fraction`` share
-    of them from ``data["flow"]`` when present, and minimises ``l1_weight * |x - y| +
-    (x - y)^2 (+ kl_weight * KL)`` on [-1, 1] images; ``metrics["mse"]`` is the mean
-    squared error in [0, 1] pixel units of that batch.
+    The samples are the RGB frames followed by the RGB-rendered scene flow (when the
+    corpus has it and ``include_flow`` is set); every batch holds ``round(flow_fraction *
+    batch_size)`` flow images and frames for the rest (:class:`wamlab.sampling.MixtureSampler`).
+    ``forward(batch)`` minimises ``l1_weight * |x - y| + (x - y)^2 (+ kl_weight * KL)`` on
+    [-1, 1] images, the latent noise drawn from torch's global RNG; ``metrics["mse"]`` is
+    the mean squared error in [0, 1] pixel units of that batch.
     """
 
-    def __init__(self, config: ReconstructionConfig, device: str | torch.device = "cpu"):
-        self.config = c = config
-        self.device = torch.device(device)
+    name = "reconstruction"
+
+    def __init__(self, config: ReconstructionConfig):
+        super().__init__(config)
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(c.seed)
-            self.model = ConvAutoencoder(c).to(self.device)
-        self.opt = torch.optim.AdamW(self.model.parameters(), lr=c.lr, weight_decay=c.weight_decay)
-        self.gen = torch.Generator().manual_seed(c.seed)
+            torch.manual_seed(config.seed)
+            self.model = ConvAutoencoder(config)
 
     @property
     def encoder(self) -> ConvAutoencoder:
         return self.model
 
     @staticmethod
-    def prepare(corpus: FrameCorpus, config: ReconstructionConfig) -> dict[str, Tensor]:
+    def corpus_tensors(corpus: FrameCorpus, config: ReconstructionConfig) -> dict[str, Tensor]:
         """RGB frames, plus the RGB-rendered scene flow if ``include_flow`` and present."""
         data = {"images": corpus.image_tensor()}
         if config.include_flow and corpus.num_flow:
             data["flow"] = torch.from_numpy(corpus.flow_rgb()).permute(0, 3, 1, 2).contiguous()
         return data
 
-    def _batch(self, data: dict[str, Tensor]) -> Tensor:
-        c = self.config
-        n_flow = int(round(c.flow_fraction * c.batch_size)) if "flow" in data else 0
-        parts = []
-        for key, n in (("images", c.batch_size - n_flow), ("flow", n_flow)):
-            if n:
-                idx = torch.randint(0, data[key].shape[0], (n,), generator=self.gen)
-                parts.append(data[key][idx])
-        x, _ = to_float_images(torch.cat(parts).to(self.device), c.image_size)
-        return x
+    def training_data(self, tensors: Mapping[str, Tensor]) -> tuple[FrameDataset, MixtureSampler | None]:
+        """Frames and flow images as one dataset, with the flow share of every batch fixed."""
+        images, flow = tensors["images"], tensors.get("flow")
+        if flow is None or not len(flow) or self.config.flow_fraction == 0:
+            return FrameDataset({"images": images}), None
+        sampler = MixtureSampler([len(images), len(flow)], [1.0 - self.config.flow_fraction,
+                                                            self.config.flow_fraction], seed=self.config.seed)
+        return FrameDataset({"images": torch.cat([images, flow])}), sampler
 
     def loss(self, x: Tensor) -> tuple[Tensor, dict[str, float]]:
         """Training loss of float images in [0, 1] ``[B, 3, S, S]`` (reparameterised)."""
         c = self.config
         mu, logvar = self.model.moments(x)
         if logvar is not None:
-            eps = torch.randn(mu.shape, generator=self.gen).to(mu.device)
+            eps = torch.randn(mu.shape).to(mu.device)  # drawn on the CPU: the same on every device
             z = mu + torch.exp(0.5 * logvar) * eps
         else:
             z = mu
@@ -289,19 +294,10 @@ class AutoencoderTrainer:
             metrics["kl"] = kl.item()
         return loss, metrics
 
-    def train_step(self, data: dict[str, Tensor], step: int) -> dict[str, float]:
-        c = self.config
-        self.model.train()
-        x = self._batch(data)
-        lr = _lr(step, c)
-        for g in self.opt.param_groups:
-            g["lr"] = lr
+    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        x, _ = to_float_images(batch["images"], self.config.image_size)
         loss, metrics = self.loss(x)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.grad_clip)
-        self.opt.step()
-        return {"loss": loss.item(), "lr": lr, **metrics}
+        return loss, {"loss": loss.item(), **metrics}
 
     @torch.no_grad()
     def _moments_and_mse(self, images: Tensor, max_images: int) -> tuple[Tensor, float]:
@@ -343,15 +339,3 @@ class AutoencoderTrainer:
         m.latent_shift.copy_(allmu.mean(dim=(0, 2, 3), keepdim=True))
         m.latent_scale.copy_(allmu.std(dim=(0, 2, 3), keepdim=True).clamp_min(1e-4))
         return out
-
-    def state_dict(self) -> dict:
-        return {
-            "model": self.model.state_dict(),
-            "opt": self.opt.state_dict(),
-            "gen": self.gen.get_state(),
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        self.model.load_state_dict(state["model"])
-        self.opt.load_state_dict(state["opt"])
-        self.gen.set_state(state["gen"])

@@ -31,12 +31,20 @@ API:
   ``wamlab figures --fresh`` marked stale, and loads nothing.
   ``get_encoder(name, preset, train_if_missing=True)`` is the build followed by the load.
 * ``train_encoder(name, preset="cpu", steps=None, resume=True, ...) -> TrainResult``:
-  collects (or loads) the preset's frame corpus (``frames.collect_frames``), trains with
-  a tqdm bar, writes a resumable partial checkpoint every ``checkpoint_every`` steps
-  (``<key>.partial/``: weights + the full trainer state: optimiser, EMA teacher, DINO
-  center, random generator) and the final one atomically; an interrupted run resumes
-  from its last partial checkpoint. Frames of the preset's ``holdout_seeds`` episodes are
-  kept out of training and give the ``eval_*`` metrics.
+  collects (or loads) the preset's frame corpus (``frames.collect_frames``) and trains the
+  encoder's objective (:mod:`wamlab.encoders.objective`: ``semantic.DinoObjective``,
+  ``reconstruction.AutoencoderObjective``, ``geometry.GeometryObjective``) with the one
+  training loop, :func:`wamlab.train.train` (its optimiser, schedule, gradient clipping,
+  data order, RNG handling and tqdm bar), in the run folder ``<key>.partial/`` beside the
+  final checkpoint: the loop's ``metrics.jsonl`` and its resumable checkpoints
+  (``checkpoints/step_*``, every ``checkpoint_every`` steps and at the end; only the newest
+  is kept) hold everything a resume needs (weights, EMA teacher and DINO center, which
+  are parameters and buffers of the objective, optimiser, RNG states). An interrupted
+  run resumes from the newest of them, bit for bit on CPU. After training, the
+  objective's ``finalize`` runs, the final checkpoint is written atomically (temp folder,
+  then rename) and the run folder is removed. Frames of the preset's ``holdout_seeds``
+  episodes are kept out of training and give the ``eval_*`` metrics. A process that
+  finds another one training the same key waits for it and loads its result.
 * ``cache_key(name, preset, overrides, corpus)``: the first 16 hex digits of SHA-256 over
   the encoder config (model *and* training hyper-parameters, after ``overrides``), the
   corpus key (``frames.corpus_key``: its config and code version, or the hash of the
@@ -90,7 +98,6 @@ import argparse
 import contextlib
 import dataclasses
 import hashlib
-import io
 import json
 import os
 import random
@@ -105,7 +112,6 @@ from types import ModuleType
 import numpy as np
 import torch
 from torch import nn
-from tqdm.auto import tqdm
 
 import wamlab
 from wamlab.cache import is_stale
@@ -116,8 +122,11 @@ from wamlab.encoders import reconstruction as _reconstruction
 from wamlab.encoders import semantic as _semantic
 from wamlab.encoders.frames import FrameCorpus, FrameCorpusConfig, collect_frames, corpus_key
 from wamlab.errors import WamlabError
+from wamlab.io import load_json, save_json
+from wamlab.lock import OutputLock
 from wamlab.policy import resolve_device
 from wamlab.sim.assets import cache_dir
+from wamlab.train import METRICS_JSONL
 
 __all__ = [
     "CORPUS_PRESETS",
@@ -141,8 +150,9 @@ __all__ = [
     "train_encoder",
 ]
 
-REGISTRY_VERSION = "1"
-"""Part of every encoder cache key: bump when the training loop here changes."""
+REGISTRY_VERSION = "2"
+"""Part of every encoder cache key: bump when :func:`train_encoder` trains differently (the
+objectives' mapping onto :func:`wamlab.train.train`, the corpus split, the finalisation)."""
 
 
 @dataclass(frozen=True)
@@ -151,18 +161,18 @@ class _Spec:
     module: ModuleType
     config_cls: type
     model_cls: type
-    trainer_cls: type
+    objective_cls: type
     stands_in_for: str
 
 
 ENCODERS: dict[str, _Spec] = {
     "semantic": _Spec("semantic", _semantic, _semantic.SemanticConfig, _semantic.SemanticEncoder,
-                      _semantic.DinoTrainer, "DINO (Being-M0.7 latent visual tokens)"),
+                      _semantic.DinoObjective, "DINO (Being-M0.7 latent visual tokens)"),
     "reconstruction": _Spec("reconstruction", _reconstruction, _reconstruction.ReconstructionConfig,
-                            _reconstruction.ConvAutoencoder, _reconstruction.AutoencoderTrainer,
+                            _reconstruction.ConvAutoencoder, _reconstruction.AutoencoderObjective,
                             "Wan 2.2 video VAE (FLOMO video + scene-flow latents)"),
     "geometry": _Spec("geometry", _geometry, _geometry.GeometryConfig, _geometry.GeometryEncoder,
-                      _geometry.GeometryTrainer, "VGGT-Omega register tokens (LaST geometry latents)"),
+                      _geometry.GeometryObjective, "VGGT-Omega register tokens (LaST geometry latents)"),
 }  # fmt: skip
 
 # (corpus config, held-out seeds) per preset
@@ -298,7 +308,12 @@ def checkpoint_path(
 
 
 def _partial_path(path: Path) -> Path:
+    """The run folder of the training of checkpoint ``path`` (removed once it is written)."""
     return path.with_name(path.name + ".partial")
+
+
+def _lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
 
 
 # ----------------------------------------------------------------------------- freezing and loading
@@ -404,33 +419,33 @@ def _resolve_corpus(preset: str, corpus, progress: bool) -> FrameCorpus:
     )
 
 
-def _mean_metrics(rows: list[dict[str, float]]) -> dict[str, float]:
-    keys = rows[0].keys() if rows else ()
-    return {k: sum(r[k] for r in rows) / len(rows) for k in keys}
+WALL_FILE = "train_wall.json"
+"""In the run folder: the wall seconds of the training calls so far."""
+
+_FINAL_TRAIN_STEPS = 50
+"""``final_train`` averages the metric rows of the last this many steps."""
+
+_ROW_BOOKKEEPING = ("step", "epoch", "samples_per_s")
 
 
-def _save_partial(path: Path, trainer, config_dict: dict, extra: dict) -> None:
-    buf = io.BytesIO()
-    torch.save(trainer.state_dict(), buf)
-    save_checkpoint(_partial_path(path), trainer.encoder.state_dict(), config_dict, extra,
-                    extra_files={"trainer.pt": buf.getvalue()})  # fmt: skip
+def _metric_rows(run: Path) -> list[dict]:
+    """The loop's metric rows of a run folder (every call's, up to its last step)."""
+    rows = []
+    metrics_file = run / METRICS_JSONL
+    if metrics_file.is_file():
+        for line in metrics_file.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):  # a partial last line from a kill
+                rows.append(json.loads(line))
+    return rows
 
 
-def _load_partial(path: Path, trainer) -> dict | None:
-    part = _partial_path(path)
-    if not (part / "trainer.pt").is_file():
-        return None
-    try:
-        _, _, extra = load_checkpoint(part)
-        state = torch.load(part / "trainer.pt", map_location=trainer.device, weights_only=True)
-        trainer.load_state_dict(state)
-    except Exception as exc:  # an unreadable partial checkpoint only costs a restart
-        print(
-            f"[wamlab.encoders] ignoring unreadable partial checkpoint {part}: {exc}",
-            file=sys.stderr,
-        )
-        return None
-    return extra
+def _final_train(rows: list[dict]) -> dict[str, float]:
+    """The mean of every metric over the rows of the last ``_FINAL_TRAIN_STEPS`` steps."""
+    if not rows:
+        return {}
+    recent = [r for r in rows if r["step"] > rows[-1]["step"] - _FINAL_TRAIN_STEPS]
+    names = [k for k in recent[-1] if k not in _ROW_BOOKKEEPING]
+    return {k: sum(r[k] for r in recent if k in r) / sum(k in r for r in recent) for k in names}
 
 
 def train_encoder(
@@ -454,11 +469,14 @@ def train_encoder(
         overrides: config fields to change (part of the cache key).
         corpus: a ``FrameCorpus``, a ``FrameCorpusConfig`` to collect, or None for the
             preset's corpus (``CORPUS_PRESETS``).
-        resume: continue from a partial checkpoint of the same key if there is one.
+        resume: continue from the newest checkpoint in the run folder of the same key if
+            there is one (False: discard the run folder and start over).
         force: retrain even if a final checkpoint exists (else it is loaded and returned).
         device: default CUDA if available, else CPU.
-        checkpoint_every: steps between partial checkpoints (0: none).
-        log_every: steps averaged into one entry of the saved loss history.
+        checkpoint_every: steps between the run folder's checkpoints (0: only at the end).
+        log_every: steps averaged into one metric row (one entry of the saved history).
+
+    The caller's global RNG streams are left as they were (the loop seeds its own).
     """
     spec = _spec(name)
     overrides = dict(overrides or {})
@@ -467,62 +485,60 @@ def train_encoder(
     cfg = encoder_config(name, preset, overrides)
     path = checkpoint_path(name, preset, overrides, corpus)
     if (path / "model.safetensors").is_file() and not force:
-        _, _, extra = load_checkpoint(path)
-        return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
+        return _load_result(path, device)
+    with OutputLock(path.parent, what="wamlab encoders build", wait=True, lock_file=_lock_path(path)):
+        if (path / "model.safetensors").is_file() and not force:  # built while this process waited
+            return _load_result(path, device)
+        device = str(device or resolve_device(None))
+        # the loop seeds torch's generators, the CUDA ones included: keep the caller's
+        cuda = list(range(torch.cuda.device_count())) if torch.device(device).type == "cuda" else []
+        with _caller_rng_kept(), torch.random.fork_rng(devices=cuda):
+            return _train_locked(spec, cfg, preset, path, corpus, resume=resume, progress=progress,
+                                 device=device, checkpoint_every=checkpoint_every, log_every=log_every)
 
-    device = device or str(resolve_device(None))
+
+def _load_result(path: Path, device: str | torch.device | None) -> TrainResult:
+    _, _, extra = load_checkpoint(path)
+    return TrainResult(load_encoder_checkpoint(path, device or "cpu"), path, extra)
+
+
+def _train_locked(spec: _Spec, cfg, preset: str, path: Path, corpus, *, resume: bool, progress: bool,
+                  device: str, checkpoint_every: int, log_every: int) -> TrainResult:
+    """:func:`train_encoder` once it holds the build lock of ``path``."""
     corpus_obj = _resolve_corpus(preset, corpus, progress)
     _, holdout = _corpus_id(preset, corpus_obj if corpus is not None else None)
     train_c, eval_c = corpus_obj.split_by_seed(holdout) if holdout else (corpus_obj, None)
     if len(train_c) == 0:
-        raise ValueError(f"{name}: no training frames left after holding out seeds {holdout}")
-    trainer = spec.trainer_cls(cfg, device)
-    data = trainer.prepare(train_c, cfg)
-    eval_data = trainer.prepare(eval_c, cfg) if eval_c is not None and len(eval_c) else None
-    config_dict = {"encoder": name, "preset": preset, "config": dataclasses.asdict(cfg),
-                   "key": path.name, "stands_in_for": spec.stands_in_for}  # fmt: skip
-
-    start, history, prev_wall = 0, [], 0.0
-    if resume:
-        extra = _load_partial(path, trainer)
-        if extra is not None:
-            start, history, prev_wall = (
-                int(extra["step"]),
-                list(extra.get("history", [])),
-                float(extra.get("wall_s", 0.0)),
-            )
-    elif _partial_path(path).exists():
-        shutil.rmtree(_partial_path(path), ignore_errors=True)
-
+        raise ValueError(f"{spec.name}: no training frames left after holding out seeds {holdout}")
+    objective = spec.objective_cls(cfg)
+    data = objective.corpus_tensors(train_c, cfg)
+    eval_data = objective.corpus_tensors(eval_c, cfg) if eval_c is not None and len(eval_c) else None
+    run = _partial_path(path)
+    if not resume and run.exists():
+        shutil.rmtree(run)
+    run.mkdir(parents=True, exist_ok=True)
+    wall_file = run / WALL_FILE
+    prev_wall = float(load_json(wall_file)["wall_s"]) if wall_file.is_file() else 0.0
     t0 = time.perf_counter()
-    window: list[dict[str, float]] = []
-    recent: list[dict[str, float]] = []
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"{name}/{preset}",
-               disable=not progress, dynamic_ncols=True)  # fmt: skip
-    for step in bar:
-        m = trainer.train_step(data, step)
-        window.append(m)
-        recent = (recent + [m])[-50:]
-        if len(window) >= log_every or step + 1 == cfg.steps:
-            history.append({"step": step + 1, **_mean_metrics(window)})
-            window = []
-            bar.set_postfix(loss=f"{history[-1]['loss']:.4f}")
-        if checkpoint_every and (step + 1) % checkpoint_every == 0 and step + 1 < cfg.steps:
-            _save_partial(path, trainer, config_dict, {
-                "step": step + 1, "history": history, "wall_s": prev_wall + time.perf_counter() - t0,
-            })  # fmt: skip
-    bar.close()
+    try:
+        result = objective.fit(data, out_dir=str(run), device=device, progress=progress, log_every=log_every,
+                               save_every=checkpoint_every, keep_checkpoints=1)
+    finally:
+        save_json(wall_file, {"wall_s": prev_wall + time.perf_counter() - t0})
     train_wall = prev_wall + time.perf_counter() - t0
-    final = trainer.finalize(data, eval_data)
+    history = _metric_rows(run)
+    final = objective.finalize(data, eval_data)
+    config_dict = {"encoder": spec.name, "preset": preset, "config": dataclasses.asdict(cfg),
+                   "key": path.name, "stands_in_for": spec.stands_in_for}  # fmt: skip
     extra = {
-        "steps": cfg.steps, "wall_s": train_wall, "resumed_from": start, "device": str(device),
-        "final_train": _mean_metrics(recent) if recent else {}, "final": final, "history": history,
+        "steps": cfg.steps, "wall_s": train_wall, "resumed_from": result.start_step, "device": device,
+        "final_train": _final_train(history), "final": final, "history": history,
         "corpus": corpus_obj.key, "train_frames": len(train_c),
         "eval_frames": 0 if eval_c is None else len(eval_c), "holdout_seeds": list(holdout),
     }  # fmt: skip
-    save_checkpoint(path, trainer.encoder.state_dict(), config_dict, extra)
-    shutil.rmtree(_partial_path(path), ignore_errors=True)
-    return TrainResult(freeze(trainer.encoder), path, extra)
+    save_checkpoint(path, objective.encoder.state_dict(), config_dict, extra)
+    shutil.rmtree(run, ignore_errors=True)
+    return TrainResult(freeze(objective.encoder), path, extra)
 
 
 # ----------------------------------------------------------------------------- get
@@ -674,7 +690,8 @@ def main(argv: list[str] | None = None) -> int:
     p_train.add_argument("name", choices=names)
     p_train.add_argument("--preset", default="cpu")
     p_train.add_argument("--steps", type=int, default=None)
-    p_train.add_argument("--no-resume", action="store_true", help="discard a partial checkpoint")
+    p_train.add_argument("--no-resume", action="store_true",
+                         help="discard the run folder of an interrupted training and start over")
     p_train.add_argument("--force", action="store_true", help="retrain even if cached")
     p_train.add_argument("--device", default=None)
     p_train.add_argument("--threads", type=int, default=None, help="torch intra-op threads")

@@ -11,7 +11,7 @@ corpus (``wamlab.encoders.frames``) with the DINO recipe (Caron et al., 2021):
   and is an exponential moving average of the student,
   ``theta_t <- m * theta_t + (1 - m) * theta_s`` after every optimiser step, with ``m``
   following a cosine schedule from ``ema_momentum`` (0.996) to ``ema_momentum_end`` (1.0)
-  over training (:func:`ema_momentum`, :meth:`DinoTrainer.update_teacher`);
+  over training (:func:`ema_momentum`, :meth:`DinoObjective.update_teacher`);
 * **multi-crop**: ``global_crops`` (2) random resized crops of scale ``global_scale`` at
   ``image_size`` and ``local_crops`` smaller ones of scale ``local_scale`` at
   ``local_size``; colour jitter (brightness, contrast, saturation, hue, applied with
@@ -28,18 +28,26 @@ corpus (``wamlab.encoders.frames``) with the DINO recipe (Caron et al., 2021):
   and the batch (:class:`DinoLoss`);
 * head: 3-layer MLP -> L2-normalised bottleneck -> weight-normalised linear layer (unit
   norm rows, DINO's ``norm_last_layer``) to ``out_dim`` prototypes; the last layer is
-  frozen for the first ``freeze_last_layer_steps`` steps, as in DINO.
+  frozen for the first ``freeze_last_layer_steps`` steps, as in DINO (it gets no
+  gradient, so the gradient norm that is clipped leaves it out).
+
+Training runs through the one training loop, :func:`wamlab.train.train`, which drives
+:class:`DinoObjective` (see :mod:`wamlab.encoders.objective`): AdamW on the student (no
+weight decay on biases, norms and the positional embeddings), linear warm-up over
+``warmup_frac * steps`` steps, then cosine from ``lr`` to ``min_lr`` at step ``steps``,
+gradient clipping at ``grad_clip``, shuffled epochs over the frames; the teacher, center
+and schedule updates run in the objective's ``after_step`` hook.
 
 Left out of the DINO recipe: Gaussian blur and solarisation (64-px frames), the
 weight-decay schedule (constant ``weight_decay``), and DINO's per-epoch schedules (here
-per step). :meth:`DinoTrainer.init_center` optionally starts the center at the teacher's
+per step). :meth:`DinoObjective.init_center` optionally starts the center at the teacher's
 mean output instead of zeros.
 
 **Limits of the cpu preset.** A few hundred steps at batch 32 on ~3.6k sim frames is
 far from DINO's regime. The loss falls and the teacher does not collapse, but the
 features mostly encode each frame's colour scheme (the per-seed object / background /
 lighting draw). On held-out seeds, a 1-nearest-neighbour task probe
-(:meth:`DinoTrainer.finalize`) scores below chance with the CLS token. The patch tokens
+(:meth:`DinoObjective.finalize`) scores below chance with the CLS token. The patch tokens
 keep the scene layout about as well as raw pixels do. DINO's full colour jitter would
 remove the colour shortcut, but at this scale it made the teacher collapse to a
 near-uniform output, so the cpu preset uses milder crops and jitter. For semantic
@@ -64,6 +72,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
@@ -71,6 +80,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from wamlab.encoders.frames import FrameCorpus, to_float_images
+from wamlab.encoders.objective import EncoderObjective, config_to_dict
 from wamlab.nn.embed import sinusoidal_positions_2d
 from wamlab.nn.transformer import TransformerBlock
 
@@ -79,7 +89,7 @@ __all__ = [
     "VERSION",
     "DinoHead",
     "DinoLoss",
-    "DinoTrainer",
+    "DinoObjective",
     "HFDinoV2Encoder",
     "SemanticConfig",
     "SemanticEncoder",
@@ -157,6 +167,10 @@ class SemanticConfig:
             raise ValueError("SemanticConfig: global_crops must be >= 1")
         if self.global_crops + self.local_crops < 2:
             raise ValueError("SemanticConfig: DINO needs at least two crops per image")
+
+    def to_dict(self) -> dict:
+        """JSON-able fields (tuples as lists), as training checkpoints record them."""
+        return config_to_dict(self)
 
 
 PRESETS: dict[str, SemanticConfig] = {
@@ -266,9 +280,11 @@ class DinoHead(nn.Module):
         self.last = nn.Parameter(torch.empty(out_dim, bottleneck))
         nn.init.trunc_normal_(self.last, std=0.02)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, freeze_last: bool = False) -> Tensor:
+        """Logits ``[B, out_dim]``; ``freeze_last``: no gradient flows into the last layer."""
         z = F.normalize(self.mlp(x), dim=-1, eps=1e-6)
-        return F.linear(z, F.normalize(self.last, dim=-1))
+        last = self.last.detach() if freeze_last else self.last
+        return F.linear(z, F.normalize(last, dim=-1))
 
 
 class _DinoNet(nn.Module):
@@ -280,15 +296,16 @@ class _DinoNet(nn.Module):
         self.backbone = SemanticEncoder(c)
         self.head = DinoHead(c.embed_dim, c.head_hidden, c.head_bottleneck, c.out_dim)
 
-    def forward(self, crops: list[Tensor]) -> Tensor:
-        """Normalised crops (same-size crops batched together) -> logits ``[len(crops) * B, K]``."""
+    def forward(self, crops: list[Tensor], freeze_last: bool = False) -> Tensor:
+        """Normalised crops (same-size crops batched together) -> logits ``[len(crops) * B, K]``
+        (``freeze_last``: see :meth:`DinoHead.forward`)."""
         outs, i = [], 0
         while i < len(crops):
             j = i
             while j < len(crops) and crops[j].shape == crops[i].shape:
                 j += 1
             cls = self.backbone.forward_normalized(torch.cat(crops[i:j]))[:, 0]
-            outs.append(self.head(cls))
+            outs.append(self.head(cls, freeze_last))
             i = j
         return torch.cat(outs)
 
@@ -296,7 +313,7 @@ class _DinoNet(nn.Module):
 # ----------------------------------------------------------------------------- augmentation
 
 
-def _uniform(n: int, lo: float, hi: float, gen: torch.Generator, device) -> Tensor:
+def _uniform(n: int, lo: float, hi: float, gen: torch.Generator | None, device) -> Tensor:
     return lo + (hi - lo) * torch.rand(n, generator=gen, device="cpu").to(device)
 
 
@@ -304,14 +321,15 @@ def random_resized_crop(
     x: Tensor,
     size: int,
     scale: tuple[float, float],
-    gen: torch.Generator,
+    gen: torch.Generator | None = None,
     ratio: tuple[float, float] = (3 / 4, 4 / 3),
     flip_p: float = 0.5,
 ) -> Tensor:
     """Per-sample random resized crops (area fraction in ``scale``, aspect ratio in
     ``ratio`` log-uniform, random position) resampled bilinearly to ``size``, each
     flipped horizontally with probability ``flip_p``. ``x [B, C, H, W] -> [B, C, size, size]``.
-    Random numbers come from ``gen`` (CPU generator), so crops are reproducible."""
+    Random numbers come from ``gen`` (a CPU generator; None: torch's global RNG), so crops
+    are reproducible."""
     b, dev = x.shape[0], x.device
     area = _uniform(b, scale[0], scale[1], gen, dev)
     log_r = _uniform(b, math.log(ratio[0]), math.log(ratio[1]), gen, dev)
@@ -354,7 +372,7 @@ def _rotate_hue(x: Tensor, angle: Tensor) -> Tensor:
 
 def color_jitter(
     x: Tensor,
-    gen: torch.Generator,
+    gen: torch.Generator | None = None,
     p: float = 0.8,
     brightness: float = 0.4,
     contrast: float = 0.4,
@@ -365,7 +383,8 @@ def color_jitter(
     """Colour jitter on float images in [0, 1] ``[B, 3, H, W]``: with probability ``p``,
     brightness (scale by U(1-b, 1+b)), contrast (blend with the mean grey), saturation
     (blend with the greyscale image), hue (chroma rotation by U(-h, h) turns), in this
-    order; then greyscale with probability ``grayscale_p``; clamped to [0, 1]."""
+    order; then greyscale with probability ``grayscale_p``; clamped to [0, 1]. Random
+    numbers come from ``gen`` (None: torch's global RNG)."""
     b, dev = x.shape[0], x.device
     view = (b, 1, 1, 1)
     on = (_uniform(b, 0, 1, gen, dev) < p).to(x.dtype)
@@ -383,10 +402,11 @@ def color_jitter(
     return torch.where(gs, _gray(x).expand_as(x), x)
 
 
-def multi_crop(x: Tensor, config: SemanticConfig, gen: torch.Generator) -> list[Tensor]:
+def multi_crop(x: Tensor, config: SemanticConfig, gen: torch.Generator | None = None) -> list[Tensor]:
     """Float images in [0, 1] ``[B, 3, H, W]`` -> ``global_crops`` crops ``[B, 3, S, S]``
     followed by ``local_crops`` crops ``[B, 3, s, s]`` (S = image_size, s = local_size),
-    each independently cropped, flipped and colour-jittered (not yet normalised)."""
+    each independently cropped, flipped and colour-jittered (not yet normalised); random
+    numbers from ``gen`` (None: torch's global RNG)."""
     c = config
     out = []
     for i in range(c.global_crops + c.local_crops):
@@ -464,13 +484,6 @@ def ema_momentum(step: int, total: int, start: float = 0.996, end: float = 1.0) 
     return _cosine(step, total, start, end)
 
 
-def _lr(step: int, c: SemanticConfig) -> float:
-    warm = int(c.warmup_frac * c.steps)
-    if step < warm:
-        return c.lr * (step + 1) / warm
-    return _cosine(step - warm, c.steps - warm, c.lr, c.min_lr)
-
-
 def _teacher_temp(step: int, c: SemanticConfig) -> float:
     warm = int(c.teacher_temp_warmup_frac * c.steps)
     if step >= warm:
@@ -478,50 +491,54 @@ def _teacher_temp(step: int, c: SemanticConfig) -> float:
     return c.warmup_teacher_temp + (c.teacher_temp - c.warmup_teacher_temp) * step / warm
 
 
-# ----------------------------------------------------------------------------- trainer
+# ----------------------------------------------------------------------------- objective
 
 
-class DinoTrainer:
-    """DINO training state: student, EMA teacher, center, optimiser, random generator.
+class DinoObjective(EncoderObjective):
+    """DINO as a module for :func:`wamlab.train.train`: student, EMA teacher, center.
 
-    ``train_step(data, step) -> metrics`` samples a batch of ``batch_size`` frames from
-    ``data["images"]`` (uint8 ``[N, 3, H, W]``), makes the crops, and does one optimiser
-    step of the student followed by the teacher EMA and center updates. ``encoder``
-    is the teacher backbone (what the registry exports).
+    ``forward(batch)`` takes ``batch["images"]`` (uint8 / float ``[B, 3, H, W]``), makes
+    the crops (torch's global RNG) and returns the DINO loss of the student against the
+    teacher at this step's teacher temperature; the last layer of the student's head gets
+    no gradient during the first ``freeze_last_layer_steps`` steps. ``after_step(step)``
+    moves the teacher towards the student (:meth:`update_teacher`, momentum
+    :func:`ema_momentum` of the step just taken), updates the center with the teacher
+    logits of that step's forward (:meth:`DinoLoss.update_center`) and counts the step
+    in the buffer ``steps_done``, which the schedules read (a checkpoint holds it with
+    the weights). The loop optimises the student only: the teacher has no gradients. No
+    weight decay on the positional embeddings. ``encoder`` is the teacher backbone (what
+    the registry exports). The center is the batch mean of one process: train it with one
+    process (DINO all-reduces it across processes).
     """
 
-    def __init__(self, config: SemanticConfig, device: str | torch.device = "cpu"):
-        self.config = c = config
-        self.device = torch.device(device)
+    name = "semantic"
+
+    def __init__(self, config: SemanticConfig):
+        super().__init__(config)
+        c = config
         with torch.random.fork_rng(devices=[]):  # reproducible init, caller's RNG untouched
             torch.manual_seed(c.seed)
-            self.student = _DinoNet(c).to(self.device)
-            self.teacher = _DinoNet(c).to(self.device)
+            self.student = _DinoNet(c)
+            self.teacher = _DinoNet(c)
         self.teacher.load_state_dict(self.student.state_dict())
         self.teacher.requires_grad_(False)
-        self.loss_fn = DinoLoss(c.out_dim, c.global_crops, c.student_temp, c.center_momentum).to(
-            self.device
-        )
-        decay = [
-            p for n, p in self.student.named_parameters() if p.ndim > 1 and "pos_embed" not in n
-        ]
-        no_decay = [
-            p
-            for n, p in self.student.named_parameters()
-            if not (p.ndim > 1 and "pos_embed" not in n)
-        ]
-        self.opt = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": c.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=c.lr, betas=(0.9, 0.999),
-        )  # fmt: skip
-        self.gen = torch.Generator().manual_seed(c.seed)
+        self.loss_fn = DinoLoss(c.out_dim, c.global_crops, c.student_temp, c.center_momentum)
+        self.register_buffer("steps_done", torch.zeros((), dtype=torch.long))
+        self._teacher_logits: Tensor | None = None  # of the last training forward, for the center
 
     @property
     def encoder(self) -> SemanticEncoder:
         return self.teacher.backbone
 
+    def warmup_steps(self) -> int:
+        """``warmup_frac`` of ``steps``."""
+        return int(self.config.warmup_frac * self.config.steps)
+
+    def no_weight_decay(self) -> list[str]:
+        return [f"student.{n}" for n, _ in self.student.named_parameters() if "pos_embed" in n]
+
     @staticmethod
-    def prepare(corpus: FrameCorpus, config: SemanticConfig) -> dict[str, Tensor]:
+    def corpus_tensors(corpus: FrameCorpus, config: SemanticConfig) -> dict[str, Tensor]:
         """All RGB frames of the corpus (every camera), with task and camera labels."""
         return {
             "images": corpus.image_tensor(),
@@ -533,9 +550,10 @@ class DinoTrainer:
     def init_center(self, images: Tensor) -> None:
         """Set the center to the teacher's mean logits over global crops of ``images``
         (uint8 / float ``[N, 3, H, W]``) instead of DINO's zeros: skips the start-up
-        transient during which the center catches up (an option; the presets keep zeros)."""
+        transient during which the center catches up (an option; the presets keep zeros).
+        The crops draw from torch's global RNG."""
         x, _ = to_float_images(images.to(self.device))
-        crops = [self.student.backbone.normalize(v) for v in multi_crop(x, self.config, self.gen)]
+        crops = [self.student.backbone.normalize(v) for v in multi_crop(x, self.config)]
         self.loss_fn.center.copy_(
             self.teacher(crops[: self.config.global_crops]).mean(0, keepdim=True)
         )
@@ -547,12 +565,13 @@ class DinoTrainer:
             pt.mul_(momentum).add_(ps.detach() * (1 - momentum))
 
     def losses(self, images: Tensor, step: int) -> tuple[Tensor, Tensor, dict[str, float]]:
-        """Crops -> (loss, teacher logits, metrics) for a float batch in [0, 1] (no update)."""
+        """Crops -> (loss, teacher logits, metrics) for a float batch in [0, 1] at 0-based
+        step ``step`` (no update)."""
         c = self.config
-        crops = [self.student.backbone.normalize(v) for v in multi_crop(images, c, self.gen)]
+        crops = [self.student.backbone.normalize(v) for v in multi_crop(images, c)]
         with torch.no_grad():
             t_out = self.teacher(crops[: c.global_crops])
-        s_out = self.student(crops)
+        s_out = self.student(crops, freeze_last=step < c.freeze_last_layer_steps)
         temp = _teacher_temp(step, c)
         loss = self.loss_fn(s_out, t_out, temp)
         with torch.no_grad():
@@ -560,25 +579,25 @@ class DinoTrainer:
             entropy = -(q * q.clamp_min(1e-12).log()).sum(-1).mean().item()
         return loss, t_out, {"teacher_entropy": entropy, "teacher_temp": temp}
 
-    def train_step(self, data: dict[str, Tensor], step: int) -> dict[str, float]:
+    def forward(self, batch: Mapping[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         c = self.config
-        self.student.train()
-        idx = torch.randint(0, data["images"].shape[0], (c.batch_size,), generator=self.gen)
-        x, _ = to_float_images(data["images"][idx].to(self.device))
-        lr = _lr(step, c)
-        for g in self.opt.param_groups:
-            g["lr"] = lr
+        step = int(self.steps_done)
+        x, _ = to_float_images(batch["images"])
         loss, t_out, metrics = self.losses(x, step)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.student.parameters(), c.grad_clip)
-        if step < c.freeze_last_layer_steps:
-            self.student.head.last.grad = None
-        self.opt.step()
-        m = ema_momentum(step, c.steps, c.ema_momentum, c.ema_momentum_end)
-        self.update_teacher(m)
-        self.loss_fn.update_center(t_out)
-        return {"loss": loss.item(), "lr": lr, "ema": m, "grad_norm": float(gnorm), **metrics}
+        if self.training:
+            self._teacher_logits = t_out
+        momentum = ema_momentum(step, c.steps, c.ema_momentum, c.ema_momentum_end)
+        return loss, {"loss": loss.item(), "teacher_momentum": momentum, **metrics}
+
+    @torch.no_grad()
+    def after_step(self, step: int) -> None:
+        """The teacher and center updates of optimizer step ``step`` (1-based), see the class."""
+        c = self.config
+        self.update_teacher(ema_momentum(step - 1, c.steps, c.ema_momentum, c.ema_momentum_end))
+        if self._teacher_logits is not None:
+            self.loss_fn.update_center(self._teacher_logits)
+            self._teacher_logits = None
+        self.steps_done.fill_(step)
 
     @torch.no_grad()
     def features(self, images: Tensor, batch: int = 256) -> tuple[Tensor, Tensor]:
@@ -634,20 +653,6 @@ class DinoTrainer:
             pixels(data["images"][i_tr]), pixels(eval_data["images"][i_ev])
         )
         return out
-
-    def state_dict(self) -> dict:
-        return {
-            "student": self.student.state_dict(), "teacher": self.teacher.state_dict(),
-            "center": self.loss_fn.center.clone(), "opt": self.opt.state_dict(),
-            "gen": self.gen.get_state(),
-        }  # fmt: skip
-
-    def load_state_dict(self, state: dict) -> None:
-        self.student.load_state_dict(state["student"])
-        self.teacher.load_state_dict(state["teacher"])
-        self.loss_fn.center.copy_(state["center"])
-        self.opt.load_state_dict(state["opt"])
-        self.gen.set_state(state["gen"])
 
 
 # ----------------------------------------------------------------------------- real DINOv2
