@@ -25,7 +25,7 @@ torch thread count.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -123,8 +123,8 @@ def _dim_names(mode: str, dim: int) -> list[str]:
     return names
 
 
-def _load(run: str | os.PathLike, device: str):
-    return load_for_eval(run, device=device)
+def _load(run: str | os.PathLike, device: str, config_overrides: Mapping[str, Any] | None = None):
+    return load_for_eval(run, device=device, config_overrides=config_overrides)
 
 
 def expert_replay_error(run: str | os.PathLike, task: str, seeds: Sequence[int], *, max_steps: int | None = None,
@@ -182,12 +182,15 @@ class _Trace(RolloutHooks):
 
 
 def rollout_trace(run: str | os.PathLike, task: str, seed: int, *, max_steps: int, autopilot: bool = False,
-                  image_size: int = 64, device: str = "cpu") -> dict[str, Any]:
+                  image_size: int = 64, device: str = "cpu",
+                  config_overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """One episode of ``task`` at ``seed``: ``{"success", "steps", "error", "rows": [{step,
     ee_pos [[left xyz], [right xyz]], base_pose [x, y, yaw], objects {name: xyz},
     subtask_index, action}]}``, driven by the policy of ``run`` (or by the expert,
-    ``autopilot``)."""
-    policy, normalizer, _ = _load(run, device)
+    ``autopilot``). ``config_overrides`` change the loaded policy's config for the rollout
+    (how its chunks are executed: ``n_action_steps``, ``temporal_ensemble_m``), as
+    :func:`wamlab.evaluate.evaluate`'s do."""
+    policy, normalizer, _ = _load(run, device, config_overrides)
     actor = (_ReplayActor if autopilot else _TracedActor)(policy, normalizer)
     rc = _RunConfig(task=task, embodiment="robot", randomize=_task_axes(task, None), max_steps=int(max_steps),
                     image_size=int(image_size), seed=int(seed))
