@@ -50,13 +50,25 @@ def _detection_row(method, mode, boundaries, detections, matched):
             "recall": matched / boundaries if boundaries else None, "mean_lag_steps": 1.0 if matched else None}
 
 
-def write_run(folder, *, success, curve, rise_gate, detection, trials=TRIALS):
+def training_record(converged, stop_step=2000, step_cap=4000):
+    """A training record as wamlab.studies.gating.training_record builds it (``converged``:
+    True after a plateau stop, False at the cap while improving, None without validation)."""
+    reason = {True: "plateau", False: "max_steps", None: "max_steps"}[converged]
+    curve = [] if converged is None else [{"step": s, "train_loss": 1.0 / s, "val_loss": 1.1 / s}
+                                          for s in range(100, stop_step + 1, 100)]
+    return {"step_cap": step_cap, "stop_step": stop_step, "best_step": stop_step if curve else None,
+            "best_val_loss": curve[-1]["val_loss"] if curve else None, "stop_reason": reason,
+            "converged": converged, "tested_checkpoint": f"best_{stop_step:08d}", "curve": curve}
+
+
+def write_run(folder, *, success, curve, rise_gate, detection, trials=TRIALS, training=None):
     """The numbers files of a run, saved with ``save_numbers`` like the notebook does.
 
     ``success``: ``{method: (SR % at 2, 3, 4 subtasks)}``; ``curve``: ``{method: SR % per
     step of CURVE_STEPS}``; ``rise_gate``: RISE's mean manipulation gate per training segment;
     ``detection``: transition_detection rows (empty: the notebook's placeholder row); ``trials``:
-    rollouts per (method, horizon) and per (method, checkpoint)."""
+    rollouts per (method, horizon) and per (method, checkpoint); ``training``: ``{method:
+    training record}`` (None: no ``training.json``, as in a run that saved no records)."""
     study = {"data": {"episodes": 8, "per_subtask": {str(k): 2 for k in range(4)}, "instructions": []},
              "config": {"seed": 0, "train_steps": 30, "trials": trials, "tolerance": TOLERANCE},
              "delta": 0.7, "window": 5}
@@ -80,6 +92,8 @@ def write_run(folder, *, success, curve, rise_gate, detection, trials=TRIALS):
                 for method in ("RISE w/o warm-up", "RISE") for k, (name, gate) in enumerate(zip(SEGMENTS, rise_gate))]
     save_numbers(segments, "gate_by_training_segment", folder)
     save_numbers(detection or [{"method": "-"}], "transition_detection", folder)
+    if training is not None:
+        save_numbers(training, "training", folder)
     return folder
 
 
@@ -187,6 +201,32 @@ def test_no_boundary_reached_is_not_comparable(tmp_path):
     assert [(c.ours, c.verdict) for c in claims[5:]] == [("no true boundary reached", NOT_COMPARABLE)] * 2
     claims = verdicts.claims(verdicts.load(write_run(tmp_path / "empty", **{**PAPER_LIKE, "detection": []})))
     assert [c.verdict for c in claims[5:]] == [NOT_COMPARABLE] * 2
+
+
+def test_a_method_stopped_by_its_cap_while_improving_is_named(tmp_path):
+    training = {"GR00T": training_record(True, 2300), "RISE w/o warm-up": training_record(True, 1800),
+                "RISE (energy-guided only)": training_record(False, 4000), "RISE": training_record(True, 2900)}
+    claims = verdicts.claims(verdicts.load(write_run(tmp_path, **PAPER_LIKE, training=training)))
+    assert [c.verdict for c in claims[:7]] == [AGREES] * 7  # the other claims do not read the records
+    last = claims[-1]
+    assert len(claims) == 8 and last.what == verdicts.NOT_CONVERGED and last.source == "study protocol"
+    assert (last.ours, last.paper, last.verdict) == ("1 of 4: RISE (energy-guided only) (stopped at 4000 of 4000)",
+                                                     "0", DISAGREES)
+
+
+def test_every_training_converged_agrees(tmp_path):
+    training = {m: training_record(True, 1000 + 500 * i) for i, m in enumerate(PAPER_LIKE["success"])}
+    claims = verdicts.claims(verdicts.load(write_run(tmp_path, **PAPER_LIKE, training=training)))
+    assert (claims[-1].what, claims[-1].ours, claims[-1].verdict) == (verdicts.NOT_CONVERGED, "0 of 4", AGREES)
+
+
+def test_convergence_claim_without_records_or_without_validation(tmp_path):
+    without = verdicts.load(write_run(tmp_path / "none", **PAPER_LIKE))
+    assert without.training is None
+    assert verdicts.NOT_CONVERGED not in [c.what for c in verdicts.claims(without)]  # left out, not failed
+    unvalidated = {m: training_record(None, 900, 900) for m in PAPER_LIKE["success"]}
+    claims = verdicts.claims(verdicts.load(write_run(tmp_path / "unvalidated", **PAPER_LIKE, training=unvalidated)))
+    assert (claims[-1].ours, claims[-1].verdict) == ("training reports no convergence", NOT_COMPARABLE)
 
 
 def test_no_study_module_imports_the_verdicts():

@@ -1,5 +1,6 @@
 """The gating study's numbers: success by horizon (Table I), success vs training steps
-(Fig. 5), transition-detection precision / recall and the gate per training segment."""
+(Fig. 5), transition-detection precision / recall, the gate per training segment and each
+method's training record (learning curve, stop)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,13 @@ from wamlab.models.rise.transitions import match_transitions, transition_events
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, METHODS, PAPER_TABLE_I_AVERAGE, paper_by_horizon
 from wamlab.studies.gating.rollouts import load_run
-from wamlab.studies.gating.training import build_frozen_encoder, policy_config, training_data
+from wamlab.studies.gating.training import (
+    build_frozen_encoder,
+    policy_config,
+    tested_checkpoint,
+    training_data,
+    training_record,
+)
 
 
 def summarize_cells(traces: Sequence[Mapping[str, Any]], by: Sequence[str]) -> list[dict[str, Any]]:
@@ -65,7 +72,8 @@ def success_table(traces: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def training_curve(traces: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Fig. 5 analogue: SR / TP (%) per (method, checkpoint step)."""
+    """Fig. 5 analogue: SR / TP (%) per (method, checkpoint step), from the rollouts of the
+    kept step checkpoints."""
     return sorted(summarize_cells(traces, ("method", "step", "task")), key=lambda r: (r["method"], r["step"]))
 
 
@@ -106,10 +114,11 @@ def detection_scores(traces: Sequence[Mapping[str, Any]], tolerance: int, delta:
 
 def specialization(cfg: GatingConfig, run: str | os.PathLike, root: str | os.PathLike,
                    per_segment: int = 24) -> list[dict[str, Any]]:
-    """Mean manipulation gate ``g^(1)`` and energy pseudo-responsibility ``r~^(1)`` per
-    training segment (walk / pick / carry / place) on up to ``per_segment`` frames each."""
+    """Mean manipulation gate ``g^(1)`` and energy pseudo-responsibility ``r~^(1)`` of the tested
+    checkpoint per training segment (walk / pick / carry / place) on up to ``per_segment``
+    frames each (of every episode, held-out ones included)."""
     build_frozen_encoder(policy_config(cfg, "RISE"))  # the methods differ in experts and training only
-    policy, norm = load_run(str(run), cfg.train_steps)
+    policy, norm = load_run(str(run), tested_checkpoint(run))
     win, _ = training_data(root, policy.config)
     by: dict[int, list[int]] = {}
     for i in range(len(win)):
@@ -131,3 +140,31 @@ def specialization(cfg: GatingConfig, run: str | os.PathLike, root: str | os.Pat
         rows.append({"segment": k, "name": names[k] if k < 4 else str(k), "frames": len(idx),
                      "gate_manip": float(1.0 - g[:, loco].mean()), "pseudo_manip": float(pseudo[:, 1].mean())})
     return rows
+
+
+TRAINING_COLUMNS = ("step_cap", "stop_step", "best_step", "best_val_loss", "stop_reason", "converged",
+                    "tested_checkpoint", "best_in_warmup", "warmup_steps", "train_episodes", "evaluated_windows", "held_out_windows",
+                    "steps_per_s", "wall_s")
+
+
+def training_rows(training: Mapping[str, Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per method of :func:`training_records` (its stop, best step, convergence and
+    tested checkpoint; the learning curve left out): the notebook's training table."""
+    return [{"method": m, **{k: r.get(k) for k in TRAINING_COLUMNS}} for m, r in training.items()]
+
+
+def training_records(cfg: GatingConfig, runs: Mapping[str, str | os.PathLike]) -> dict[str, dict[str, Any]]:
+    """``{method: record}``: each trained method's :func:`~wamlab.studies.gating.training.training_record`
+    (the held-out learning curve, stop step, best step, stop reason, ``converged``, the
+    tested checkpoint), in :data:`METHODS` order. ``best_in_warmup``: for full RISE, whether
+    its best held-out-loss checkpoint (the tested one) is from the energy-guided warm-up
+    (``best_step <= warmup_steps``: no step of the main objective, Eq. 22); None for the
+    methods without a warm-up."""
+    out = {}
+    for method in (m for m in METHODS if m in runs):
+        record = training_record(cfg, runs[method])
+        warms = METHODS[method][0].get("training_mode") == "rise"
+        best = record["best_step"]
+        record["best_in_warmup"] = (best is not None and best <= cfg.warmup_steps) if warms else None
+        out[method] = record
+    return out

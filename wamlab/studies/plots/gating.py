@@ -1,6 +1,6 @@
 """Figures of the RISE gating study (``notebooks/05_gating_transitions.ipynb``): the gate
-trace with its frames (Fig. 7), success by horizon beside Table I, and the training curve
-(Fig. 5)."""
+trace with its frames (Fig. 7), success by horizon beside Table I, the training curve
+(Fig. 5) and the held-out learning curves with each training's stop."""
 
 from __future__ import annotations
 
@@ -17,7 +17,11 @@ from wamlab.viz.save import set_caption
 EMBODIMENT = "Unitree G1 robot"
 """The RISE study trains and evaluates on the robot only (segmented robot demonstrations)."""
 
-__all__ = ["plot_gate_trace", "plot_gate_trace_plotly", "plot_success_table", "plot_training_curve"]
+__all__ = ["plot_gate_trace", "plot_gate_trace_plotly", "plot_learning_curves", "plot_success_table",
+           "plot_training_curve"]
+
+#: one colour per method, in the order of :data:`METHODS` (the success table's bars too)
+METHOD_COLOURS = dict(zip(METHODS, ("tab:gray", "tab:blue", "tab:purple", "tab:red")))
 
 
 def plot_gate_trace(trace: Mapping[str, Any], delta: float, n_frames: int = 6):
@@ -160,3 +164,53 @@ def plot_training_curve(curve: Sequence[Mapping[str, Any]], histories: Mapping[s
                             "against training steps, the single-expert GR00T baseline vs RISE (RISE Fig. 5 analogue); right: "
                             f"the flow-matching loss of each method's gated mixture ({', '.join(histories)}) during "
                             "training.")
+
+
+def plot_learning_curves(training: Mapping[str, Mapping[str, Any]]):
+    """Held-out loss against optimizer step per method (``training``: ``{method: record}`` of
+    :func:`wamlab.studies.gating.training_records`), each training's stop step marked by a
+    vertical line of its colour and its best step (the tested checkpoint) by a ring; dashed:
+    a training that hit its step cap while still improving (not converged); grey band: RISE's
+    energy-guided warm-up. The objectives differ between methods (and for RISE before and
+    after the warm-up), so each curve is compared with itself only."""
+    import matplotlib.pyplot as plt  # lazy: matplotlib only when a figure is drawn
+
+    fig, ax = plt.subplots(figsize=(8, 4))
+    drawn = []
+    warmup = max((int(r.get("warmup_steps") or 0) for r in training.values()), default=0)
+    if warmup and "RISE" in training:
+        ax.axvspan(0, warmup, color="0.85", alpha=0.5, lw=0, label=f"RISE warm-up ({warmup} steps)")
+    for method, record in training.items():
+        points = [c for c in record.get("curve") or [] if c.get("val_loss") is not None]
+        colour = METHOD_COLOURS.get(method, "k")
+        if not points:
+            continue
+        drawn.append(method)
+        style = "--" if record.get("converged") is False else "-"
+        ax.plot([c["step"] for c in points], [float(c["val_loss"]) for c in points], style, marker=".", ms=4,
+                lw=1.2, color=colour, label=f"{method}: {record.get('stop_reason')} at {record.get('stop_step')}")
+        if record.get("stop_step") is not None:
+            ax.axvline(record["stop_step"], color=colour, ls=":", lw=1)
+        best = [c for c in points if c["step"] == record.get("best_step")]
+        if best:
+            ax.plot([best[0]["step"]], [float(best[0]["val_loss"])], "o", mfc="none", ms=9, color=colour)
+    if not drawn:
+        ax.text(0.5, 0.5, "no held-out evaluation (no held-out split)", ha="center", va="center",
+                transform=ax.transAxes)
+    else:
+        ax.set_yscale("log")
+    caps = sorted({int(r["step_cap"]) for r in training.values() if r.get("step_cap")})
+    for cap in caps:
+        ax.axvline(cap, color="k", lw=0.8, alpha=0.5)
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("held-out loss (each method's own objective)")
+    ax.set_title("Held-out learning curves (dotted: stop step; ring: best step, the tested checkpoint)",
+                 fontsize=10)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
+    fig.tight_layout()
+    cap_text = f", step cap {'/'.join(map(str, caps))}" if caps else ""
+    return set_caption(fig, f"Held-out loss of each method ({', '.join(drawn) or 'none evaluated'}) against "
+                            f"optimizer steps, trained on segmented demonstrations of the {EMBODIMENT}{cap_text}: "
+                            "the stop step of each training (dotted), its best held-out-loss step (ring: the "
+                            "checkpoint rolled out for Table I), dashed when the training hit its cap while still "
+                            "improving; RISE's energy-guided warm-up shaded.")

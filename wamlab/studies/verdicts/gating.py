@@ -55,11 +55,11 @@ from wamlab.studies.findings import (
 )
 from wamlab.studies.gating.paper import HORIZONS, PAPER_TABLE_I_AVERAGE
 
-__all__ = ["AVERAGE_ROW", "GATE_MARGIN", "LOCOMOTION_SEGMENTS", "MANIPULATION_SEGMENTS", "PAPER_CURVE",
-           "PAPER_NO_WARMUP_GATE", "PAPER_NO_WARMUP_GATE_UNMEASURED", "PAPER_RANKING", "PAPER_SETUP",
+__all__ = ["AVERAGE_ROW", "GATE_MARGIN", "LOCOMOTION_SEGMENTS", "MANIPULATION_SEGMENTS", "NOT_CONVERGED",
+           "PAPER_CURVE", "PAPER_NO_WARMUP_GATE", "PAPER_NO_WARMUP_GATE_UNMEASURED", "PAPER_RANKING", "PAPER_SETUP",
            "PAPER_SPECIALISATION", "PAPER_TRANSITIONS", "PAPER_TRANSITIONS_UNMEASURED", "PARTLY_RECALL",
-           "RELIABLE_RATE", "SUCCESS_METHODS", "UNRELIABLE_RECALL", "GatingNumbers", "average_rate", "claims", "curve_claim",
-           "horizon_rate", "load",
+           "RELIABLE_RATE", "SUCCESS_METHODS", "UNRELIABLE_RECALL", "GatingNumbers", "average_rate", "claims",
+           "convergence_claim", "curve_claim", "horizon_rate", "load",
            "specialisation_claims", "success_claims", "transition_claims"]
 
 # --- the paper's side --------------------------------------------------------------------
@@ -97,6 +97,8 @@ UNRELIABLE_RECALL = 0.5
 MANIPULATION_SEGMENTS = ("pick", "put in the goal")
 LOCOMOTION_SEGMENTS = ("walk to the table", "carry to the goal")
 AVERAGE_ROW = "Average"
+#: the convergence claim's description (the benchmark's, per method instead of per cell)
+NOT_CONVERGED = "methods whose training hit its step cap while still improving (not converged)"
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,8 @@ class GatingNumbers:
     success_vs_steps: Sequence[Mapping[str, Any]]
     transition_detection: Sequence[Mapping[str, Any]]
     gate_by_training_segment: Sequence[Mapping[str, Any]]
+    #: ``{method: training record}`` (``training.json``); None when the run saved none
+    training: Mapping[str, Mapping[str, Any]] | None = None
 
 
 def _read_numbers(figure_dir: Path, name: str) -> Any:
@@ -117,13 +121,15 @@ def _read_numbers(figure_dir: Path, name: str) -> Any:
 
 
 def load(figure_dir: str | os.PathLike) -> GatingNumbers:
-    """The numbers the notebook saved in ``figure_dir``."""
+    """The numbers the notebook saved in ``figure_dir`` (``training.json`` only if it is there)."""
     folder = Path(figure_dir)
+    training = _read_numbers(folder, "training") if (folder / "training.json").is_file() else None
     return GatingNumbers(study=_read_numbers(folder, "study_config"),
                          success_by_horizon=_read_numbers(folder, "success_by_horizon"),
                          success_vs_steps=_read_numbers(folder, "success_vs_steps"),
                          transition_detection=_read_numbers(folder, "transition_detection"),
-                         gate_by_training_segment=_read_numbers(folder, "gate_by_training_segment"))
+                         gate_by_training_segment=_read_numbers(folder, "gate_by_training_segment"),
+                         training=training)
 
 
 def _percent(value: float | None) -> str:
@@ -239,10 +245,27 @@ def transition_claims(transition_detection: Sequence[Mapping[str, Any]], toleran
     return out
 
 
+def convergence_claim(training: Mapping[str, Mapping[str, Any]]) -> Claim:
+    """The methods whose training reached its step cap while its held-out loss was still
+    improving (``converged`` False), by name: agrees when none did, disagrees when one did;
+    not comparable when no training reports convergence (no held-out evaluation)."""
+    known = {method: record for method, record in training.items() if record.get("converged") is not None}
+    capped = [f"{method} (stopped at {record.get('stop_step')} of {record.get('step_cap')})"
+              for method, record in known.items() if record["converged"] is False]
+    if not known:
+        return Claim(NOT_CONVERGED, "training reports no convergence", "0", NOT_COMPARABLE, "study protocol")
+    text = f"{len(capped)} of {len(known)}" + (f": {', '.join(capped)}" if capped else "")
+    return Claim(NOT_CONVERGED, text, "0", AGREES if not capped else DISAGREES, "study protocol")
+
+
 def claims(numbers: GatingNumbers) -> list[Claim]:
     """The notebook's measured-vs-paper claims, in table order: Table I, Fig. 5, the
-    specialisation, the transitions."""
-    return [*success_claims(numbers.success_by_horizon),
-            curve_claim(numbers.success_vs_steps),
-            *specialisation_claims(numbers.gate_by_training_segment),
-            *transition_claims(numbers.transition_detection, numbers.study["config"]["tolerance"])]
+    specialisation, the transitions, and (for a run that saved its training records) the
+    methods whose training did not converge."""
+    out = [*success_claims(numbers.success_by_horizon),
+           curve_claim(numbers.success_vs_steps),
+           *specialisation_claims(numbers.gate_by_training_segment),
+           *transition_claims(numbers.transition_detection, numbers.study["config"]["tolerance"])]
+    if numbers.training is not None:
+        out.append(convergence_claim(numbers.training))
+    return out
