@@ -8,7 +8,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
-from wamlab.studies.findings import AGREES, DISAGREES, FINDING_JSON, PARTLY
+from wamlab.studies.findings import AGREES, DISAGREES, FINDING_JSON, PARTLY, WITHIN_NOISE
 from wamlab.studies.verdicts import attention_share
 from wamlab.viz.save import save_numbers
 
@@ -90,3 +90,58 @@ def test_no_attention_to_video_gives_no_ratio(tmp_path):
     claims = _claims(tmp_path, [[(0.5, 0.5, 0.0), (0.4, 0.6, 0.0)]])
     assert (claims[0].ours, claims[0].verdict) == ("n/a", DISAGREES)
     assert (claims[1].ours, claims[1].verdict) == ("n/a", DISAGREES)
+
+
+# runs whose summary names its interval over seeds, with their training records
+
+def _write_interval_run(folder: Path, shares_by_seed, converged=None) -> Path:
+    """:func:`_write_run`, with the summary's ``interval`` (the claims then read the spread over
+    seeds) and, with ``converged`` (one bool per seed and stage), the training records."""
+    _write_run(folder, shares_by_seed)
+    summary = json.loads((folder / "summary.json").read_text())
+    summary["interval"] = {"level": 0.95, "method": "student-t over seeds"}
+    save_numbers(summary, "summary", folder)
+    if converged is not None:
+        save_numbers([{"seed": seed, "stage": stage, "step_cap": 4000 if stage == "mid" else 2000,
+                       "stop_step": 1200 if done else (4000 if stage == "mid" else 2000), "best_step": 700,
+                       "stop_reason": "plateau" if done else "max_steps", "converged": done, "best_val_loss": 0.5}
+                      for (seed, stage), done in converged.items()], "attention_share_training", folder)
+    return folder
+
+
+def _interval_claims(folder: Path, shares_by_seed, converged=None):
+    return attention_share.claims(attention_share.load(_write_interval_run(folder, shares_by_seed, converged)))
+
+
+THREE_PAPER_LIKE = [PAPER_LIKE, _nudged(PAPER_LIKE, 0.01), _nudged(PAPER_LIKE, -0.01)]
+
+
+def test_paper_like_seeds_agree_through_their_intervals(tmp_path):
+    converged = {(seed, stage): True for seed in range(3) for stage in ("mid", "ft")}
+    claims = _interval_claims(tmp_path, THREE_PAPER_LIKE, converged)
+    assert [claim.verdict for claim in claims] == [AGREES] * 8
+    assert claims[0].ours.startswith("2.41x [") and claims[0].ours.endswith("] over 3 seeds")
+    assert claims[-1].ours == "0/6 stages not converged"
+
+
+def test_a_ratio_whose_interval_includes_parity_is_within_noise(tmp_path):
+    # one seed attends more to motion, one more to video: the layer-averaged ratio straddles 1
+    motion_heavy = [(0.15, 0.55, 0.30)] * 4
+    video_heavy = [(0.15, 0.30, 0.55)] * 4
+    even = [(0.15, 0.43, 0.42)] * 4
+    claims = _interval_claims(tmp_path, [motion_heavy, video_heavy, even])
+    assert claims[0].verdict == WITHIN_NOISE
+    assert claims[2].verdict == WITHIN_NOISE  # motion vs video ranks differently by seed
+    assert len(claims) == 7  # no training records: no convergence claim
+
+
+def test_a_stage_that_reached_its_cap_still_improving_disagrees(tmp_path):
+    converged = {(seed, stage): (seed, stage) != (1, "ft") for seed in range(3) for stage in ("mid", "ft")}
+    claim = _interval_claims(tmp_path, THREE_PAPER_LIKE, converged)[-1]
+    assert claim.what.endswith("(not converged)")
+    assert (claim.ours, claim.verdict) == ("1/6 stages not converged (seed 1 ft)", DISAGREES)
+
+
+def test_interval_claims_of_ours_like_shares_disagree(tmp_path):
+    claims = _interval_claims(tmp_path, [OURS_LIKE, _nudged(OURS_LIKE, 0.01), _nudged(OURS_LIKE, -0.01)])
+    assert [claim.verdict for claim in claims] == [DISAGREES] * 7

@@ -16,6 +16,7 @@ markdown table (:func:`format_table`).
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -26,7 +27,7 @@ import numpy as np
 from wamlab.errors import ConfigError
 from wamlab.io import load_json, save_json
 
-__all__ = ["EpisodeRecord", "EvalResult", "format_table", "subtask_success", "task_progress",
+__all__ = ["SEED_INTERVAL", "seed_interval", "EpisodeRecord", "EvalResult", "format_table", "subtask_success", "task_progress",
            "wilson_interval", "within_noise"]
 
 
@@ -337,3 +338,32 @@ def format_table(results: Sequence[EvalResult] | EvalResult, *, digits: int = 2)
     out = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     out += ["| " + " | ".join(cell(r.get(c)) if c in r else "" for c in cols) + " |" for r in rows]
     return "\n".join(out)
+
+
+SEED_INTERVAL = {"level": 0.95, "method": "student-t over seeds"}
+"""The interval of a mean over training seeds: a two-sided 95 % Student-t interval,
+``mean +- t(0.975, n - 1) * s / sqrt(n)`` with ``s`` the sample standard deviation (ddof 1)."""
+
+
+def seed_interval(values: Sequence[float], level: float = SEED_INTERVAL["level"]) -> dict[str, Any]:
+    """The mean of ``values`` (one per seed) with its two-sided Student-t interval at ``level``.
+
+    Returns ``{"mean", "std", "n", "lo", "hi"}``: ``std`` is the seeds' spread (ddof 0, as the
+    study tables print it), ``lo`` / ``hi`` the interval of the mean (sample standard
+    deviation, ddof 1); with fewer than two values there is no spread to read and ``lo`` /
+    ``hi`` are None. Identical values give an interval of zero width."""
+    from scipy import stats  # lazy: scipy only for the t quantile
+
+    vals = np.asarray([float(v) for v in values], dtype=np.float64)
+    if vals.size == 0:
+        raise ValueError("seed_interval: no values")
+    if not np.isfinite(vals).all():
+        raise ValueError(f"seed_interval: values must be finite, got {vals.tolist()}")
+    if not 0 < level < 1:
+        raise ValueError(f"seed_interval: level must be in (0, 1), got {level}")
+    mean = float(vals.mean())
+    out: dict[str, Any] = {"mean": mean, "std": float(vals.std()), "n": int(vals.size), "lo": None, "hi": None}
+    if vals.size >= 2:
+        half = float(stats.t.ppf(0.5 + level / 2, vals.size - 1)) * float(vals.std(ddof=1)) / math.sqrt(vals.size)
+        out["lo"], out["hi"] = mean - half, mean + half
+    return out

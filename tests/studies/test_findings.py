@@ -156,3 +156,21 @@ def test_all_of_combines_the_parts_it_can_compare():
     assert F.all_of([F.AGREES, F.DISAGREES]) == F.PARTLY
     assert F.all_of([F.WITHIN_NOISE, F.DISAGREES]) == F.DISAGREES
     assert F.all_of([F.WITHIN_NOISE, F.WITHIN_NOISE]) == F.WITHIN_NOISE
+
+
+def test_interval_verdicts_over_seeds():
+    from wamlab.metrics import seed_interval
+
+    spread = seed_interval([0.2, 0.3, 0.4])  # mean 0.3, t(0.975, 2) * 0.1 / sqrt(3) = 0.248
+    assert spread["lo"] == pytest.approx(0.3 - 0.2484, abs=1e-3) and spread["hi"] == pytest.approx(0.5484, abs=1e-3)
+    assert F.interval_above(spread) == F.AGREES  # the whole interval above 0
+    assert F.interval_above(spread, 0.1) == F.WITHIN_NOISE  # 0.1 inside [0.05, 0.55]
+    assert F.interval_below(spread, 0.6) == F.AGREES and F.interval_below(spread, 0.0) == F.DISAGREES
+    assert F.interval_within(spread, (0.0, 1.0)) == F.AGREES
+    assert F.interval_within(spread, (0.6, 1.0)) == F.DISAGREES
+    assert F.interval_within(spread, (0.4, 1.0)) == F.WITHIN_NOISE
+    one_seed = seed_interval([0.3])  # no spread: its value decides
+    assert one_seed["lo"] is None and F.interval_above(one_seed, 0.2) == F.AGREES
+    assert F.interval_text(spread, ".2f") == "0.30 [0.05, 0.55]" and F.interval_text(one_seed, ".1f") == "0.3 (1 seed)"
+    same = seed_interval([0.5, 0.5, 0.5])
+    assert same["lo"] == same["hi"] == 0.5

@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from wamlab.io import atomic_write, save_json
-from wamlab.metrics import wilson_interval
+from wamlab.metrics import wilson_interval, within_noise
 
 AGREES, PARTLY, DISAGREES, NOT_COMPARABLE = "agrees", "partly", "disagrees", "not comparable"
 #: a comparison of rates whose Wilson intervals overlap (or straddle a threshold): the trials
@@ -179,11 +179,9 @@ ABOVE, BELOW = "above", "below"
 def compare_intervals(a: Sequence[float], b: Sequence[float]) -> str:
     """:data:`ABOVE` when interval ``a = (lo, hi)`` lies wholly above ``b``, :data:`BELOW` when
     wholly below, else :data:`WITHIN_NOISE` (they overlap: the trials cannot order them)."""
-    if float(a[0]) > float(b[1]):
-        return ABOVE
-    if float(a[1]) < float(b[0]):
-        return BELOW
-    return WITHIN_NOISE
+    if within_noise(a, b):
+        return WITHIN_NOISE
+    return ABOVE if float(a[0]) > float(b[1]) else BELOW
 
 
 def threshold_verdict(interval: Sequence[float], threshold: float) -> str:
@@ -240,6 +238,64 @@ def rate_reproduced(ours: Rate, paper: float, *, floor: float = 0.0, fraction: f
     return PARTLY if ours.interval[0] > floor else DISAGREES
 
 
+# Verdicts of a number measured over training seeds, read off its Student-t interval
+# (:func:`wamlab.metrics.seed_interval`: ``{"mean", "lo", "hi", "n"}``, no bounds with one seed).
+
+
+def interval_text(iv: Mapping[str, Any], fmt: str = ".3f", scale: float = 1.0, unit: str = "") -> str:
+    """``mean [lo, hi]`` of a :func:`~wamlab.metrics.seed_interval` (each times ``scale``, then ``unit``); one
+    seed: ``mean (1 seed)``."""
+    if iv["lo"] is None:
+        return f"{format(scale * iv['mean'], fmt)}{unit} ({iv['n']} seed)"
+    lo, hi = format(scale * iv["lo"], fmt), format(scale * iv["hi"], fmt)
+    return f"{format(scale * iv['mean'], fmt)}{unit} [{lo}, {hi}]"
+
+
+def interval_above(iv: Mapping[str, Any], threshold: float = 0.0) -> str:
+    """Does the quantity lie above ``threshold``? ``agrees`` when its whole interval does,
+    ``disagrees`` when it lies wholly below, else within noise; one seed: its value decides."""
+    if iv["lo"] is None:
+        return holds(iv["mean"] > threshold)
+    return threshold_verdict((iv["lo"], iv["hi"]), threshold) if iv["lo"] != threshold else WITHIN_NOISE
+
+
+def interval_below(iv: Mapping[str, Any], threshold: float = 0.0) -> str:
+    """Does the quantity lie below ``threshold``? (:func:`interval_above` of its negative)."""
+    flipped = {**iv, "mean": -iv["mean"], "lo": None if iv["hi"] is None else -iv["hi"],
+               "hi": None if iv["lo"] is None else -iv["lo"]}
+    return interval_above(flipped, -threshold)
+
+
+def interval_within(iv: Mapping[str, Any], band: Sequence[float]) -> str:
+    """``agrees`` when the whole interval lies inside ``band = (low, high)``, ``disagrees`` when
+    it lies wholly outside, else within noise (it straddles an edge); one seed: its value decides."""
+    low, high = band
+    if iv["lo"] is None:
+        return holds(low <= iv["mean"] <= high)
+    if low <= iv["lo"] and iv["hi"] <= high:
+        return AGREES
+    if iv["hi"] < low or iv["lo"] > high:
+        return DISAGREES
+    return WITHIN_NOISE
+
+
+def interval_reproduced(iv: Mapping[str, Any], paper: float, *, floor: float, fraction: float) -> str:
+    """:func:`reproduced` read off an interval over seeds, as
+    :func:`rate_reproduced` reads a Wilson interval: ``agrees`` when
+    the whole interval reaches ``fraction`` of the paper's gain over ``floor``, within noise
+    when it straddles that mark, below it ``partly`` when the interval lies above the floor and
+    ``disagrees`` otherwise; an interval that includes 0 is within noise. One seed: its value."""
+    if iv["lo"] is None:
+        return reproduced(iv["mean"], paper, floor=floor, fraction=fraction)
+    if iv["lo"] <= 0 <= iv["hi"]:
+        return WITHIN_NOISE
+    mark = floor + fraction * (paper - floor)
+    verdict = threshold_verdict((iv["lo"], iv["hi"]), mark)
+    if verdict != DISAGREES:
+        return verdict
+    return PARTLY if iv["lo"] > floor else DISAGREES
+
+
 def all_of(verdicts: Sequence[str]) -> str:
     """One verdict for a claim made of several parts ("on every axis", "under every condition"),
     over the parts that could be compared: not comparable without any, the common verdict when they share one, partly when some
@@ -294,5 +350,6 @@ def report(claims: Sequence[Claim], figure_dir: str | os.PathLike | None = None,
 
 __all__ = ["Claim", "VERDICTS", "AGREES", "PARTLY", "DISAGREES", "WITHIN_NOISE", "NOT_COMPARABLE", "FINDING_MD",
            "FINDING_JSON", "ABOVE", "BELOW", "Rate", "compare_intervals", "threshold_verdict", "rate_above",
-           "rate_ordering", "rate_reproduced", "all_of", "format_value", "holds", "ordering", "reproduced", "to_markdown",
+           "rate_ordering", "rate_reproduced", "all_of", "interval_text",
+           "interval_above", "interval_below", "interval_within", "interval_reproduced", "format_value", "holds", "ordering", "reproduced", "to_markdown",
            "report"]

@@ -10,10 +10,18 @@
   percentile, §3.5 "normalized via 2nd/98th percentile clipping"), outside the model.
 * :func:`train_policy` -- one :func:`wamlab.train.train` run, cached by (config, data,
   stage) through ``wamlab.cache.cached`` (a second notebook run reuses the checkpoint;
-  an interrupted one resumes from the checkpoints in the work folder).
+  an interrupted one resumes from the checkpoints in the work folder). With held-out
+  windows it trains to the training loop's held-out plateau (a step cap, an evaluation
+  every ``eval_every`` steps, a stop after ``patience`` evaluations without improvement),
+  records the learning curve, stop step, best step and convergence verdict, keeps a
+  checkpoint every ``save_every`` steps and returns the best held-out checkpoint.
 * :func:`train_two_stage` -- §3.6: mid-training on the mixture with per-source sampling
   weights (human video supervises flow only: its ``mask.action`` is False) and
-  ``lambda_action = 0.1``, then fine-tuning on robot windows only with ``lambda_action = 1``.
+  ``lambda_action = 0.1``, then fine-tuning on robot windows only with ``lambda_action = 1``
+  (each stage to its own plateau when held-out windows are given).
+
+The studies' numbers over training seeds carry a Student-t 95 % interval
+(:func:`wamlab.metrics.seed_interval`).
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -41,6 +50,7 @@ from wamlab.cache import (
     is_cached,
     manifest,
 )
+from wamlab.checkpoint import CHECKPOINTS
 from wamlab.data.collect import CollectConfig
 from wamlab.data.normalize import Normalizer
 from wamlab.encoders.registry import effective_preset, get_encoder
@@ -54,11 +64,11 @@ from wamlab.models.flomo.data import (
 )
 from wamlab.models.flomo.model import FlomoPolicy
 from wamlab.models.flomo.tokenize import FlowTokenizer
-from wamlab.train import TrainConfig, latest_checkpoint, load_policy, train
+from wamlab.train import TrainConfig, best_checkpoint, latest_checkpoint, load_policy, train
 
-__all__ = ["APPEARANCE", "DataConfig", "Source", "action_normalizer", "collect_sources", "latent_shape",
-           "latent_windows",
-           "load_trained", "train_policy", "train_two_stage"]
+__all__ = ["APPEARANCE", "DataConfig", "Source", "action_normalizer", "collect_sources",
+           "kept_checkpoints", "latent_shape", "latent_windows", "load_trained", "train_policy",
+           "train_two_stage"]
 
 APPEARANCE = ("position", "object", "background", "camera")
 """Randomisation of the studies' data: textures, lighting and colours vary like real video."""
@@ -184,22 +194,57 @@ def _subset_key(idx: Sequence[int]) -> str:
     return hashlib.sha256(",".join(map(str, idx)).encode()).hexdigest()[:16]
 
 
+def kept_checkpoints(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The step checkpoints a training run kept (``{"step", "checkpoint"}``, by step; the
+    checkpoint folder relative to ``run_dir``)."""
+    root = Path(run_dir) / CHECKPOINTS
+    found = []
+    for path in root.iterdir() if root.is_dir() else ():
+        name = path.name
+        if name.startswith("step_") and name[5:].isdigit() and (path / "model.safetensors").is_file():
+            found.append({"step": int(name[5:]), "checkpoint": str(path.relative_to(Path(run_dir)))})
+    return sorted(found, key=lambda entry: entry["step"])
+
+
 def train_policy(config: FlomoConfig, windows: LatentWindows, *, steps: int, seed: int, data_key: Mapping,
                  lr: float = 1e-3, batch_size: int = 32, weights: Mapping[str, float] | None = None,
                  init: FlomoPolicy | None = None, init_key: str | None = None, normalizer=None,
-                 tag: str = "run", progress: bool = False, eval_fn=None, eval_every: int = 0
-                 ) -> tuple[FlomoPolicy, dict[str, Any]]:
+                 tag: str = "run", progress: bool = False, eval_fn=None, eval_every: int = 0,
+                 val_windows: torch.utils.data.Dataset | None = None, patience: int | None = None,
+                 min_delta: float = 0.01, save_every: int = 0) -> tuple[FlomoPolicy, dict[str, Any]]:
     """Train (or load the cached) policy; returns it with its run record.
 
     ``weights``: per-source sampling weights (else uniform over windows); ``init``: start
-    from these weights (stage 2). ``eval_fn(policy) -> float`` runs every ``eval_every``
-    steps (its values are stored in the record, e.g. held-out error curves).
+    from these weights (stage 2).
+
+    Held-out evaluation, one of two kinds:
+
+    * ``val_windows`` (with ``eval_every > 0``): the training loop's own (:func:`wamlab.train.train`):
+      the held-out loss (the policy's training loss, fixed noise draws) on every window of
+      ``val_windows`` every ``eval_every`` steps and at the cap, a stop after ``patience``
+      evaluations without a ``min_delta`` relative improvement (None: no early stop),
+      ``steps`` the step cap. A checkpoint every ``save_every`` steps is kept (0: only the
+      last). The record gains ``training`` (``TrainResult.summary_dict()``: ``stop_step``,
+      ``best_step``, ``best_val_loss``, ``max_steps``, ``stop_reason``, ``converged`` and the
+      ``curve`` of ``{"step", "train_loss", "val_loss"}``), ``kept`` (:func:`kept_checkpoints`)
+      and ``samples_per_s``; ``checkpoint`` and the returned policy are the best held-out
+      checkpoint's. ``data_key`` must name the held-out split (it keys the cache).
+    * ``eval_fn(policy) -> float`` every ``eval_every`` steps, the run going to ``steps``;
+      its values are the record's ``curve`` (``{"step", "value"}``), ``checkpoint`` the last.
     """
+    if val_windows is not None and eval_fn is not None:
+        raise ValueError("train_policy: give val_windows (the training loop's plateau stop) or eval_fn, not both")
+    plateau = val_windows is not None and eval_every > 0
     tcfg = dict(steps=steps, batch_size=batch_size, lr=lr, weight_decay=1e-6, betas=(0.95, 0.999),
                 warmup_steps=min(50, steps // 10), schedule="cosine", grad_clip=1.0, seed=seed,
                 log_every=max(1, min(50, steps)), progress=progress, device="cpu")
+    if plateau:
+        tcfg.update(eval_every=eval_every, val_batches=max(1, math.ceil(len(val_windows) / batch_size)),
+                    patience=patience, min_delta=min_delta, save_every=save_every, keep_checkpoints=0)
     key = {"policy": config.to_dict(), "train": tcfg, "data": dict(data_key), "weights": dict(weights or {}),
            "init": init_key, "eval_every": eval_every, "tag": tag}
+    if plateau:
+        key["val_windows"] = len(val_windows)
 
     def build(work: Path) -> dict[str, Any]:
         torch.manual_seed(seed)
@@ -208,13 +253,22 @@ def train_policy(config: FlomoConfig, windows: LatentWindows, *, steps: int, see
             policy.load_state_dict(init.state_dict())
         sampler = (WeightedStepSampler(windows.strings[keys.SOURCE], weights, seed=seed)
                    if weights else None)
+        data = windows if len(windows) >= batch_size else Repeat(windows, batch_size)
+        if plateau:
+            cfg = TrainConfig(**{**tcfg, "out_dir": str(work / "train")})
+            res = train(policy, data, cfg, normalizer=normalizer, sampler=sampler, resume=True,
+                        val_dataset=val_windows)
+            best = best_checkpoint(work / "train") or latest_checkpoint(work / "train")
+            return {"checkpoint": str(best.relative_to(work)), "training": res.summary_dict(),
+                    "kept": [{"step": k["step"], "checkpoint": f"train/{k['checkpoint']}"}
+                             for k in kept_checkpoints(work / "train")],
+                    "final": res.metrics, "wall_s": res.wall_s, "samples_per_s": res.samples_per_s}
         curve: list[dict[str, float]] = []
         done = 0
         chunk = eval_every if eval_fn is not None and eval_every else steps
         while done < steps:
             stop = min(steps, done + chunk)
             cfg = TrainConfig(**{**tcfg, "out_dir": str(work / "train"), "max_steps_per_run": stop - done})
-            data = windows if len(windows) >= batch_size else Repeat(windows, batch_size)
             res = train(policy, data, cfg, normalizer=normalizer, sampler=sampler, resume=True)
             done = res.step
             if eval_fn is not None and eval_every:
@@ -228,24 +282,32 @@ def train_policy(config: FlomoConfig, windows: LatentWindows, *, steps: int, see
     rec = manifest(path)["result"]
     policy, _ = load_policy(path / rec["checkpoint"], use_ema=False, device="cpu")
     policy.eval()
-    return policy, {**rec, "key": path.name, "path": str(path / rec["checkpoint"])}
+    return policy, {**rec, "key": path.name, "path": str(path / rec["checkpoint"]), "run_dir": str(path)}
 
 
 def train_two_stage(config: FlomoConfig, windows: LatentWindows, *, mid_steps: int, ft_steps: int, seed: int,
                     data_key: Mapping, mid_weights: Mapping[str, float], ft_weights: Mapping[str, float],
                     normalizer=None, lr_mid: float = 1e-3, lr_ft: float = 5e-4, batch_size: int = 32,
-                    progress: bool = False) -> tuple[FlomoPolicy, dict[str, Any]]:
+                    progress: bool = False, val_windows: torch.utils.data.Dataset | None = None,
+                    eval_every: int = 0, patience: int | None = None, min_delta: float = 0.01,
+                    save_every: int = 0) -> tuple[FlomoPolicy, dict[str, Any]]:
     """§3.6: stage 1 on the mixture (``lambda_action`` of the config, paper 0.1), stage 2 on
-    ``ft_weights`` sources (robot only) with ``lambda_action = 1`` (App. A.2 Table 2)."""
+    ``ft_weights`` sources (robot only) with ``lambda_action = 1`` (App. A.2 Table 2).
+
+    With ``val_windows`` (and ``eval_every > 0``) each stage trains to its own held-out plateau
+    (:func:`train_policy`; ``mid_steps`` / ``ft_steps`` are the caps) and stage 2 starts from
+    stage 1's best held-out checkpoint."""
+    held_out = dict(val_windows=val_windows, eval_every=eval_every, patience=patience, min_delta=min_delta,
+                    save_every=save_every) if val_windows is not None else {}
     mid, rec1 = train_policy(config, windows, steps=mid_steps, seed=seed, data_key=data_key, lr=lr_mid,
                              batch_size=batch_size, weights=mid_weights, normalizer=normalizer, tag="mid",
-                             progress=progress)
+                             progress=progress, **held_out)
     if ft_steps <= 0:
         return mid, {"mid": rec1}
     ft_cfg = config.replace(lambda_action=1.0)
     ft, rec2 = train_policy(ft_cfg, windows, steps=ft_steps, seed=seed, data_key=data_key, lr=lr_ft,
                             batch_size=batch_size, weights=ft_weights, init=mid, init_key=rec1["key"],
-                            normalizer=normalizer, tag="ft", progress=progress)
+                            normalizer=normalizer, tag="ft", progress=progress, **held_out)
     return ft, {"mid": rec1, "ft": rec2}
 
 
