@@ -17,7 +17,7 @@ import dataclasses
 import json
 import os
 import secrets
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -122,6 +122,19 @@ def _json_default(obj: Any) -> Any:
     if type(obj).__module__ == "numpy":  # numpy scalars and arrays, without importing numpy
         return obj.tolist()
     raise TypeError(f"object of type {type(obj).__name__} is not JSON serializable")
+
+
+def plain(obj: Any) -> Any:
+    """``obj`` as JSON-ready data: mappings with string keys, lists and tuples as lists, and
+    every other value a plain JSON value or converted as :func:`save_json` converts it (paths
+    as strings, numpy and tensor values as numbers or lists, dataclasses as dicts)."""
+    if isinstance(obj, Mapping):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain(v) for v in obj]
+    if obj is None or isinstance(obj, str | int | float | bool):
+        return obj
+    return plain(_json_default(obj))
 
 
 def dumps_json(obj: Any, what: str, allow_nan: bool = False, sort_keys: bool = False) -> str:

@@ -135,7 +135,7 @@ from wamlab.checkpoint import (
 )
 from wamlab.distributed import Dist, barrier, gather, setup_distributed, to_device
 from wamlab.errors import CheckpointError, ConfigError, TrainingError
-from wamlab.io import atomic_write, save_json
+from wamlab.io import atomic_write, plain, save_json
 from wamlab.lock import OutputLock
 from wamlab.optim import EMA, lr_factor, param_groups
 from wamlab.policy import Policy, resolve_device
@@ -389,6 +389,14 @@ class TrainResult:
         elif self.converged is False:
             parts.append("not converged")
         return "; ".join(parts)
+
+    #: the fields a cached build records about its training (:meth:`record`)
+    RECORD_FIELDS = ("step", "start_step", "max_steps", "stop_reason", "converged", "best_step", "best_val_loss",
+                     "wall_s", "loop_s", "val_s", "samples_per_s", "curve", "metrics")
+
+    def record(self) -> dict[str, Any]:
+        """:data:`RECORD_FIELDS` as JSON-ready data: what a cached run's manifest keeps."""
+        return {name: plain(getattr(self, name)) for name in self.RECORD_FIELDS}
 
     def summary_dict(self) -> dict[str, Any]:
         """What ``training_summary.json`` holds."""

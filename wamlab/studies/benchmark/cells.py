@@ -70,22 +70,6 @@ def _cell_code(policy: str) -> tuple[str, ...]:
     return (__name__, policy_module(policy))
 
 
-_RESULT_FIELDS = ("step", "start_step", "max_steps", "stop_reason", "converged", "best_step", "best_val_loss",
-                  "wall_s", "loop_s", "val_s", "samples_per_s", "curve")
-
-
-def _plain(v: Any) -> Any:
-    """``v`` as JSON-ready data (paths as strings, tuples as lists, numpy scalars as numbers)."""
-    if isinstance(v, Mapping):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_plain(x) for x in v]
-    if isinstance(v, Path):
-        return str(v)
-    if hasattr(v, "item") and callable(v.item):
-        return v.item()
-    return v
-
 
 def trained_policy(policy: str, data: str | os.PathLike, *, steps: int, preset: str = "cpu",
                    overrides: Sequence[str] = (), seed: int = 0, progress: bool = False) -> Path:
@@ -103,9 +87,7 @@ def trained_policy(policy: str, data: str | os.PathLike, *, steps: int, preset: 
     def build(work: Path) -> dict[str, Any]:
         items = [*config["overrides"], f"train.seed={int(seed)}", f"train.progress={'true' if progress else 'false'}"]
         res = train_cli(policy, data, preset=preset, steps=int(steps), out_dir=work, overrides=items)
-        out = {k: _plain(getattr(res, k)) for k in _RESULT_FIELDS if hasattr(res, k)}
-        out["metrics"] = _plain(getattr(res, "metrics", {}) or {})
-        return out
+        return res.record()
 
     return cached(f"{KIND_RUN}/{policy}", config, build, code=_cell_code(policy))
 

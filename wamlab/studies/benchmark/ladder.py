@@ -15,11 +15,11 @@ import torch
 from tqdm.auto import tqdm
 
 from wamlab.cache import STATS
+from wamlab.io import plain
 from wamlab.policy import policy_class
 from wamlab.sim.tasks import get_task
 from wamlab.studies.benchmark.cells import (
     _error_row,
-    _plain,
     dataset,
     eval_seeds,
     expert_mean_length,
@@ -70,7 +70,7 @@ class BenchmarkResults:
         return [r for r in self.rows if r.get("status") != "ok"]
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
+        return plain(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> BenchmarkResults:

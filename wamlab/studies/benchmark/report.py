@@ -10,8 +10,7 @@ from typing import Any
 
 from wamlab.bench import suite
 from wamlab.info import environment_report
-from wamlab.io import save_json
-from wamlab.studies.benchmark.cells import _plain
+from wamlab.io import plain, save_json
 from wamlab.studies.benchmark.config import BENCH_FILE, BenchmarkConfig
 from wamlab.studies.benchmark.ladder import BenchmarkResults, run
 from wamlab.studies.plots.benchmark import (
@@ -76,7 +75,7 @@ def summary(results: BenchmarkResults) -> dict[str, Any]:
     (:data:`DETAILS`), wall time and cache use."""
     details = {f"{r['policy']}/{r['task']}": {k: r[k] for k in DETAILS if r.get(k) is not None}
                for r in _ordered_rows(results)}
-    return _plain({"config": results.config, "ranking": results.ranking, "promoted": results.promoted,
+    return plain({"config": results.config, "ranking": results.ranking, "promoted": results.promoted,
                    "cells": table(results),
                    "curves": {f"{r['policy']}/{r['task']}": r.get("curve") for r in results.rows if r.get("curve")},
                    "details": {cell: d for cell, d in details.items() if d},

@@ -162,9 +162,6 @@ def train_identity(cfg: GatingConfig, method: str) -> dict[str, Any]:
     return ident
 
 
-_RESULT_FIELDS = ("step", "start_step", "max_steps", "stop_reason", "converged", "best_step", "best_val_loss",
-                  "wall_s", "loop_s", "val_s", "samples_per_s", "curve")
-
 
 def train_method(cfg: GatingConfig, method: str, root: str | os.PathLike | None = None) -> Path:
     """The trained run folder of ``method`` (cached): ``checkpoints/step_*`` every
@@ -187,8 +184,7 @@ def train_method(cfg: GatingConfig, method: str, root: str | os.PathLike | None 
         policy = make_policy("rise", pcfg)
         res = train(policy, win, dataclasses.replace(_train_config(cfg), out_dir=str(work)), normalizer=norm,
                     val_dataset=val)
-        out = {k: _plain(getattr(res, k)) for k in _RESULT_FIELDS}
-        return {**out, "steps": res.step, "metrics": _plain(res.metrics), "train_episodes": len(train_eps),
+        return {**res.record(), "steps": res.step, "train_episodes": len(train_eps),
                 "held_out_episodes": val_eps, "train_windows": len(win), "held_out_windows": len(val or [])}
 
     return cached(f"studies/gating/train/{SLUGS[method]}", train_identity(cfg, method), build,
@@ -260,19 +256,6 @@ def training_record(cfg: GatingConfig, run: str | os.PathLike) -> dict[str, Any]
         "steps_per_s": stop_step / loop_s if stop_step and loop_s else None,
         "curve": [dict(point) for point in summary.get("curve", [])],
     }
-
-
-def _plain(v: Any) -> Any:
-    """``v`` as JSON-ready data (paths as strings, tuples as lists, numpy scalars as numbers)."""
-    if isinstance(v, dict):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_plain(x) for x in v]
-    if isinstance(v, Path):
-        return str(v)
-    if hasattr(v, "item") and callable(v.item):
-        return v.item()
-    return v
 
 
 def build_frozen_encoder(policy_config) -> None:
