@@ -198,7 +198,8 @@ def test_tensorboard_curves_read_back(tensorboard_run):
 def test_tensorboard_missing_is_a_one_line_error(monkeypatch, capsys, tmp_path):
     import sys
 
-    from wamlab.train import TrainConfig, tensorboard_writer_class
+    from wamlab.runlog import tensorboard_writer_class
+    from wamlab.train import TrainConfig
 
     monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import raises ImportError
     with pytest.raises(ValueError, match=r"pip install 'tensorboard"):

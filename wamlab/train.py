@@ -95,16 +95,15 @@ callable, before the forward.
 The loop's parts have their own modules: data order (:mod:`wamlab.sampling`), AdamW
 groups, schedule and EMA (:mod:`wamlab.optim`), held-out evaluation and early stopping
 (:mod:`wamlab.validation`), processes (:mod:`wamlab.distributed`), RNG state
-(:mod:`wamlab.rng`), checkpoints (:mod:`wamlab.checkpoint`); ``wamlab train`` is
+(:mod:`wamlab.rng`), checkpoints (:mod:`wamlab.checkpoint`), the metric files
+(:mod:`wamlab.runlog`); ``wamlab train`` is
 :func:`wamlab.cli.train_cli`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
-import json
 import logging
 import math
 import os
@@ -135,11 +134,12 @@ from wamlab.checkpoint import (
 )
 from wamlab.distributed import Dist, barrier, gather, setup_distributed, to_device
 from wamlab.errors import CheckpointError, ConfigError, TrainingError
-from wamlab.io import atomic_write, plain, save_json
+from wamlab.io import plain, save_json
 from wamlab.lock import OutputLock
 from wamlab.optim import EMA, lr_factor, param_groups
 from wamlab.policy import Policy, resolve_device
 from wamlab.rng import mix_seed, seed_all
+from wamlab.runlog import MetricsLog, TensorBoardLog
 from wamlab.sampling import EpochSampler, RankBatches, StepSampler
 from wamlab.validation import HeldOut, Plateau
 
@@ -160,8 +160,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-METRICS_JSONL = "metrics.jsonl"
-METRICS_CSV = "metrics.csv"
 SUMMARY = "training_summary.json"
 
 
@@ -406,101 +404,6 @@ class TrainResult:
 
 
 # ----------------------------------------------------------------------------------
-# metrics
-
-
-class _MetricsLog:
-    """Append rows to metrics.jsonl / metrics.csv (rank 0).
-
-    Rows are appended and flushed as they come (a crash loses at most a partial last
-    line). The CSV header is the union of the keys seen: when a new key appears the CSV
-    is rewritten atomically. On resume both files are rewritten (atomically) without
-    the rows logged after the checkpoint's step.
-    """
-
-    def __init__(self, out_dir: Path, resume_step: int | None) -> None:
-        self.jsonl, self.csv = out_dir / METRICS_JSONL, out_dir / METRICS_CSV
-        self.rows: list[dict[str, Any]] = []
-        self.fields: list[str] = []
-        if resume_step is not None and self.jsonl.is_file():
-            for line in self.jsonl.read_text().splitlines():
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a partial last line from a crash
-                if row.get("step", 0) <= resume_step:
-                    self.rows.append(row)
-        for row in self.rows:
-            self._add_fields(row)
-        self._rewrite()
-
-    def _add_fields(self, row: Mapping[str, Any]) -> bool:
-        new = [k for k in row if k not in self.fields]
-        self.fields += new
-        return bool(new)
-
-    def _rewrite(self) -> None:
-        with atomic_write(self.jsonl, "w") as f:
-            for row in self.rows:
-                f.write(json.dumps(row) + "\n")
-        self._rewrite_csv()
-
-    def _rewrite_csv(self) -> None:
-        with atomic_write(self.csv, "w") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields, lineterminator="\n")
-            w.writeheader()
-            w.writerows(self.rows)
-
-    def write(self, row: dict[str, Any]) -> None:
-        self.rows.append(row)
-        with open(self.jsonl, "a", encoding="utf-8") as f:
-            f.write(json.dumps(row) + "\n")
-        if self._add_fields(row):
-            self._rewrite_csv()
-        else:
-            with open(self.csv, "a", encoding="utf-8", newline="") as f:
-                csv.DictWriter(f, fieldnames=self.fields, lineterminator="\n").writerow(row)
-
-
-TENSORBOARD_DIR = "tensorboard"
-TENSORBOARD_INSTALL = "pip install 'tensorboard>=2.17,<3'"
-_TENSORBOARD_TAGS = {"loss": "train/loss", "lr": "train/lr", "val_loss": "held_out/loss",
-                     "train_loss": "held_out/train_loss"}
-
-
-def tensorboard_writer_class() -> type:
-    """``torch.utils.tensorboard.SummaryWriter``; a one-line ConfigError saying how to install
-    ``tensorboard`` when it is not importable."""
-    try:
-        # lazy: tensorboard is optional (--tensorboard)
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError as exc:
-        raise ConfigError(f"TrainConfig.tensorboard (--tensorboard) needs the tensorboard package, which is "
-                          f"not importable ({exc}); install it with `{TENSORBOARD_INSTALL}`") from None
-    return SummaryWriter
-
-
-class _TensorBoardLog:
-    """Metric rows as TensorBoard scalars under ``<out_dir>/tensorboard/`` (rank 0)."""
-
-    def __init__(self, out_dir: Path, resume_step: int | None) -> None:
-        writer_class = tensorboard_writer_class()
-        # purge_step: events of an earlier call past the resumed checkpoint are discarded
-        self.writer = writer_class(log_dir=os.fspath(out_dir / TENSORBOARD_DIR),
-                                   purge_step=None if resume_step is None else resume_step + 1)
-
-    def write(self, row: Mapping[str, Any]) -> None:
-        step = int(row["step"])
-        for key, value in row.items():
-            if key in ("step", "epoch") or not isinstance(value, int | float) or isinstance(value, bool):
-                continue
-            self.writer.add_scalar(_TENSORBOARD_TAGS.get(key, f"train/{key}"), float(value), step)
-
-    def close(self) -> None:
-        self.writer.close()
-
-
-# ----------------------------------------------------------------------------------
 # the loop
 
 
@@ -691,8 +594,8 @@ def _train(policy, dataset, config, normalizer, sampler, resume, device, d: Dist
         # the loader draws its worker base seed from this generator, not the global RNG
         generator=torch.Generator().manual_seed(mix_seed(config.seed, d.rank, start)),
     )
-    logger = _MetricsLog(out, start if ckpt is not None else None) if (out is not None and d.main) else None
-    board = (_TensorBoardLog(out, start if ckpt is not None else None)
+    logger = MetricsLog(out, start if ckpt is not None else None) if (out is not None and d.main) else None
+    board = (TensorBoardLog(out, start if ckpt is not None else None)
              if (config.tensorboard and out is not None and d.main) else None)
     bar = tqdm(total=config.steps, initial=start, desc=f"train {policy.name}", dynamic_ncols=True,
                disable=not (config.progress and d.main))

@@ -137,7 +137,8 @@ def train_cli(model: str, data: str | os.PathLike, *, preset: str = "cpu", steps
 
     # lazy: the training stack (torch) is not needed for `wamlab --help`
     from wamlab.policy import policy_class
-    from wamlab.train import TrainConfig, run_folder_lock, tensorboard_writer_class
+    from wamlab.runlog import tensorboard_writer_class
+    from wamlab.train import TrainConfig, run_folder_lock
 
     data = Path(data)
     if not data.exists():

@@ -125,8 +125,8 @@ from wamlab.errors import WamlabError
 from wamlab.io import load_json, save_json
 from wamlab.lock import OutputLock
 from wamlab.policy import resolve_device
+from wamlab.runlog import METRICS_JSONL
 from wamlab.sim.assets import cache_dir
-from wamlab.train import METRICS_JSONL
 
 __all__ = [
     "CORPUS_PRESETS",
