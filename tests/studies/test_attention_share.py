@@ -136,29 +136,12 @@ def test_a_bad_field_is_named_in_one_line(field, value):
     assert "\n" not in str(err.value)
 
 
-def _episode_windows(n_robot=16, n_human=4, per_episode=4):
-    c = FlomoConfig.from_preset("test")
-    n = n_robot + n_human
-    g = torch.Generator().manual_seed(0)
-    f, ch, s = len(c.flow_frames), c.latent_channels, c.latent_size
-    t = {obs_latent_key("head"): torch.randn(n, ch, s, s, generator=g),
-         FUTURE_FLOW_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         FUTURE_VIDEO_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         keys.ACTION: torch.randn(n, c.chunk_size, c.action_dim, generator=g),
-         keys.pad_key(keys.ACTION): torch.zeros(n, c.chunk_size, dtype=torch.bool),
-         keys.MASK_ACTION: torch.tensor([True] * n_robot + [False] * n_human),
-         keys.EPISODE_INDEX: torch.cat([torch.arange(n_robot) // per_episode, torch.arange(n_human) // per_episode])}
-    strings = {keys.TASK: ["t"] * n, keys.EMBODIMENT: ["robot"] * n_robot + ["human"] * n_human,
-               keys.SOURCE: ["robot"] * n_robot + ["human"] * n_human}
-    return LatentWindows(t, strings)
-
-
-def test_the_quick_path_records_curves_stop_steps_and_shares_over_training(tmp_path, monkeypatch):
+def test_the_quick_path_records_curves_stop_steps_and_shares_over_training(tmp_path, monkeypatch, latent_windows):
     monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path))
     data = DataConfig(sources=(Source("robot", "PutInBowl", 4), Source("human", "PutInBowl", 1, "human")),
                       flow_frames=(5, 15))
     cfg = dataclasses.replace(A.StudyConfig.quick(), data=data, preset="test", batch_size=4, held_out=0.25)
-    out = A.run_on_windows(cfg, _episode_windows())
+    out = A.run_on_windows(cfg, latent_windows(16, 4))
     n_layers = FlomoConfig.from_preset("test").n_layers
     assert out["shares"].shape == (2, n_layers, len(GROUPS))
     assert out["n_held_out"] == 4 and out["n_test"] == 4

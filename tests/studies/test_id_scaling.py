@@ -8,32 +8,13 @@ import torch
 
 from wamlab import keys
 from wamlab.models.flomo.config import (
-    FUTURE_FLOW_LATENT,
-    FUTURE_VIDEO_LATENT,
     FlomoConfig,
-    obs_latent_key,
 )
-from wamlab.models.flomo.data import LatentWindows, WeightedStepSampler
+from wamlab.models.flomo.data import WeightedStepSampler
 from wamlab.studies import id_scaling as I
 from wamlab.studies.flomo_pipeline import action_normalizer, train_policy
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def _windows(n=12, c=None):
-    c = c or FlomoConfig.from_preset("test")
-    g = torch.Generator().manual_seed(0)
-    f, ch, s = len(c.flow_frames), c.latent_channels, c.latent_size
-    t = {obs_latent_key("head"): torch.randn(n, ch, s, s, generator=g),
-         FUTURE_FLOW_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         FUTURE_VIDEO_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         keys.ACTION: torch.randn(n, c.chunk_size, c.action_dim, generator=g),
-         keys.pad_key(keys.ACTION): torch.zeros(n, c.chunk_size, dtype=torch.bool),
-         keys.MASK_ACTION: torch.tensor([True] * (n - 4) + [False] * 4),
-         keys.EPISODE_INDEX: torch.arange(n) // 3}
-    strings = {keys.TASK: ["t"] * n, keys.EMBODIMENT: ["robot"] * (n - 4) + ["human"] * 4,
-               keys.SOURCE: ["robot"] * (n - 4) + ["human"] * 4}
-    return LatentWindows(t, strings)
 
 
 def test_subsets_are_nested_deterministic_and_sized():
@@ -52,11 +33,11 @@ def test_repeat_dataset():
     assert len(I.Repeat(list("abc"), 2)) == 3
 
 
-def test_heldout_error_is_fixed_by_its_seed():
+def test_heldout_error_is_fixed_by_its_seed(latent_windows):
     torch.manual_seed(0)
     p = I.FlomoPolicy(FlomoConfig.from_preset("test", id_probe="video", lambda_action=1.0, device="cpu"))
     torch.nn.init.normal_(p.net.action_out.weight, std=0.1)
-    batch = _windows().batch()
+    batch = latent_windows(8, 4, 3, episodes_apart=False).batch()
     e1 = I.heldout_action_error(p, batch, draws=3, seed=5)
     assert e1 == I.heldout_action_error(p, batch, draws=3, seed=5)
     assert e1 != I.heldout_action_error(p, batch, draws=3, seed=6)
@@ -86,11 +67,11 @@ def test_weighted_step_sampler_hits_source_weights_and_is_deterministic():
         WeightedStepSampler(sources, {"play": 1.0})
 
 
-def test_train_policy_is_cached_and_reuses_the_checkpoint(tmp_path, monkeypatch):
+def test_train_policy_is_cached_and_reuses_the_checkpoint(tmp_path, monkeypatch, latent_windows):
     monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path))
     from wamlab import cache
 
-    w = _windows()
+    w = latent_windows(8, 4, 3, episodes_apart=False)
     norm = action_normalizer(w)
     cfg = FlomoConfig.from_preset("test", variant="flomo", device="cpu")
     kw = dict(steps=4, seed=0, data_key={"synthetic": 1}, batch_size=4, weights={"robot": 0.5, "human": 0.5},
@@ -144,26 +125,12 @@ def test_a_bad_field_is_named_in_one_line(field, value):
     assert "\n" not in str(err.value)
 
 
-def _robot_windows(n=16, per_episode=4):
-    c = FlomoConfig.from_preset("test")
-    g = torch.Generator().manual_seed(0)
-    f, ch, s = len(c.flow_frames), c.latent_channels, c.latent_size
-    t = {obs_latent_key("head"): torch.randn(n, ch, s, s, generator=g),
-         FUTURE_FLOW_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         FUTURE_VIDEO_LATENT: torch.randn(n, f, ch, s, s, generator=g),
-         keys.ACTION: torch.randn(n, c.chunk_size, c.action_dim, generator=g),
-         keys.pad_key(keys.ACTION): torch.zeros(n, c.chunk_size, dtype=torch.bool),
-         keys.MASK_ACTION: torch.ones(n, dtype=torch.bool), keys.EPISODE_INDEX: torch.arange(n) // per_episode}
-    strings = {keys.TASK: ["t"] * n, keys.EMBODIMENT: ["robot"] * n, keys.SOURCE: ["robot"] * n}
-    return LatentWindows(t, strings)
-
-
-def test_the_quick_path_records_the_curve_and_the_stop_step(tmp_path, monkeypatch):
+def test_the_quick_path_records_the_curve_and_the_stop_step(tmp_path, monkeypatch, latent_windows):
     monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path))
     data = DataConfig(sources=(Source("robot", "PutInBowl", 4),), flow_frames=(5, 15))
     cfg = dataclasses.replace(I.StudyConfig.quick(), data=data, preset="test", seeds=(0, 1), held_out=0.25,
                               batch_size=4, draws=2)
-    rows = I.run_on_windows(cfg, _robot_windows())
+    rows = I.run_on_windows(cfg, latent_windows(16))
     assert [(r["condition"], r["fraction"], r["seed"]) for r in rows] == [
         (c, f, s) for c in ("flow", "video") for f in (0.1, 1.0) for s in (0, 1)]
     for r in rows:
@@ -174,7 +141,7 @@ def test_the_quick_path_records_the_curve_and_the_stop_step(tmp_path, monkeypatc
         assert r["best_step"] in [c["step"] for c in r["curve"]]
         assert r["stop_reason"] in ("plateau", "max_steps")
         assert r["converged"] is True if r["stop_reason"] == "plateau" else r["converged"] in (True, False)
-    again = I.run_on_windows(cfg, _robot_windows())  # every run comes from the cache
+    again = I.run_on_windows(cfg, latent_windows(16))  # every run comes from the cache
     assert [r["min_error"] for r in again] == [r["min_error"] for r in rows]
     summary = I.summarise(rows)
     assert set(summary["fit"]) == {"flow", "video", "video_minus_flow"}
