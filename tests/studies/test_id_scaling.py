@@ -148,6 +148,18 @@ def test_the_quick_path_records_the_curve_and_the_stop_step(tmp_path, monkeypatc
     assert summary["per_condition"]["flow"]["0.1"]["n"] == 2 and summary["interval"]["level"] == 0.95
 
 
+def test_probes_trained_in_two_workers_equal_probes_trained_here(tmp_path, monkeypatch, latent_windows):
+    data = DataConfig(sources=(Source("robot", "PutInBowl", 4),), flow_frames=(5, 15))
+    cfg = dataclasses.replace(I.StudyConfig.quick(), data=data, preset="test", seeds=(0, 1), held_out=0.25,
+                              batch_size=4, conditions=("flow",))
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "here"))
+    here = I.run_on_windows(cfg, latent_windows(16))
+    monkeypatch.setenv("WAMLAB_CACHE", str(tmp_path / "workers"))  # nothing cached: the workers train
+    in_workers = I.run_on_windows(dataclasses.replace(cfg, workers=2), latent_windows(16))
+    assert [(r["fraction"], r["seed"], r["stop_step"], r["min_error"]) for r in in_workers] == [
+        (r["fraction"], r["seed"], r["stop_step"], r["min_error"]) for r in here]
+
+
 def test_loglog_fit_recovers_the_exponent_of_an_exact_power_law():
     n = np.array([20, 60, 200, 600, 2000])
     err = 3.0 * n ** -0.35

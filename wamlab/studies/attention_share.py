@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
+from tqdm.auto import tqdm
 
 from wamlab import keys
 from wamlab.errors import ConfigError
@@ -48,6 +49,7 @@ from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.data import LatentWindows, Repeat
 from wamlab.models.flomo.model import GROUPS, FlomoPolicy
 from wamlab.nn.attention import capture_attention
+from wamlab.parallel import run_jobs
 from wamlab.studies.flomo_pipeline import (
     DataConfig,
     Source,
@@ -148,7 +150,8 @@ class StudyConfig:
         save_every: steps between the checkpoints kept in each stage (all kept): the points
             of the shares over training (0: only the last).
         draws: noise draws per held-out window in every evaluation.
-        workers: processes that collect the datasets (the data do not depend on it).
+        workers: processes that collect the datasets and train the seeds, one seed each at a time
+            (:func:`wamlab.parallel.run_jobs`; the data do not depend on it).
     """
 
     data: DataConfig
@@ -230,12 +233,11 @@ class StudyConfig:
         * **Shares**: on up to 128 held-out robot windows (all of them here), the N = 10
           denoising steps of a planning cycle, at the tested checkpoint and at every kept one.
 
-        Cost on the shared 2-core machine, one process (timed under the load of another
-        study): a training step of FLOMO w/ Video at batch 16 takes about 0.11 s and an
-        evaluation of the held-out set about 0.2 s, so a seed at both caps about 12 min and
-        the three seeds at most about 35 min, less as the stages stop on a plateau; the shares
-        about 5 s per checkpoint (at most 26 per seed, about 7 min in all); the collection of
-        the 100 episodes about 4 min with one worker (the config collects with two).
+        Cost on the 2-core machine: a training step of FLOMO w/ Video at batch 16 takes about
+        0.1 s on one torch thread and an evaluation of the held-out set about 0.2 s, so a seed
+        at both caps about 12 min; the seeds train two at a time (``workers = 2``), less as the
+        stages stop on a plateau; the shares about 5 s per checkpoint (at most 26 per seed).
+        The measured wall time of a cold run is in the README.
         """
         data = DataConfig(sources=(Source("robot", "PutInBowl", 60), Source("human", "PutInBowl", 40, "human")))
         return cls(data=data, workers=2)
@@ -303,14 +305,14 @@ def run_on_windows(cfg: StudyConfig, windows: LatentWindows, *, progress: bool =
                                      **dict(cfg.overrides))
     data_key = {"data": cfg.data, "train": len(train_idx), "held_out": cfg.held_out, "split_seed": cfg.split_seed,
                 "draws": cfg.draws}
+    two_stage = _TwoStage(train=train_w, held_out=held_out, normalizer=norm, config=config, data_key=data_key)
+    bar = tqdm(total=len(cfg.seeds), desc="seeds", unit="seed", disable=not progress or cfg.workers <= 1)
+    seed_records = run_jobs([(_train_seed, (cfg, seed, progress and cfg.workers <= 1)) for seed in cfg.seeds],
+                            workers=cfg.workers, shared=two_stage, done=lambda i, rec: bar.update())
+    bar.close()
     per_seed, records, trajectory, training, curves = [], [], [], [], []
-    for seed in cfg.seeds:
-        policy, rec = train_two_stage(config, train_w, mid_steps=cfg.mid_steps, ft_steps=cfg.ft_steps, seed=seed,
-                                      data_key=data_key, mid_weights=dict(cfg.mid_weights),
-                                      ft_weights={"robot": 1.0}, normalizer=norm, lr_mid=cfg.lr_mid,
-                                      lr_ft=cfg.lr_ft, batch_size=cfg.batch_size, progress=progress,
-                                      val_windows=held_out, eval_every=cfg.eval_every, patience=cfg.patience,
-                                      min_delta=cfg.min_delta, save_every=cfg.save_every)
+    for seed, rec in zip(cfg.seeds, seed_records):
+        policy = load_trained(rec["ft" if "ft" in rec else "mid"]["path"])  # the tested checkpoint
         per_seed.append(action_attention_shares(policy, test_batch, seed=seed))
         records.append(rec)
         with torch.random.fork_rng(devices=[]):
@@ -336,6 +338,28 @@ def run_on_windows(cfg: StudyConfig, windows: LatentWindows, *, progress: bool =
     return {"shares": shares, "records": records, "trajectory": trajectory, "training": training,
             "curves": curves, "n_train": len(train_idx), "n_test": len(test_batch[keys.TASK]),
             "n_held_out": len(test_idx), "config": config}
+
+
+@dataclasses.dataclass(frozen=True)
+class _TwoStage:
+    """What every seed's two-stage training shares (sent once to each worker)."""
+
+    train: LatentWindows
+    held_out: Repeat
+    normalizer: Any
+    config: FlomoConfig
+    data_key: dict[str, Any]
+
+
+def _train_seed(shared: _TwoStage, cfg: StudyConfig, seed: int, progress: bool) -> dict[str, Any]:
+    """One seed of FLOMO w/ Video, both stages to their plateau (cached): the stages' records."""
+    _, rec = train_two_stage(shared.config, shared.train, mid_steps=cfg.mid_steps, ft_steps=cfg.ft_steps, seed=seed,
+                             data_key=shared.data_key, mid_weights=dict(cfg.mid_weights), ft_weights={"robot": 1.0},
+                             normalizer=shared.normalizer, lr_mid=cfg.lr_mid, lr_ft=cfg.lr_ft,
+                             batch_size=cfg.batch_size, progress=progress, val_windows=shared.held_out,
+                             eval_every=cfg.eval_every, patience=cfg.patience, min_delta=cfg.min_delta,
+                             save_every=cfg.save_every)
+    return rec
 
 
 def layer_bands(shares: np.ndarray) -> dict[str, np.ndarray]:

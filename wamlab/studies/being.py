@@ -31,11 +31,9 @@ Paper's Table 1 (real G1, 5 trials per cell): GR00T-N1.6 2/15, Psi0 3/15, Being-
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -44,7 +42,7 @@ import torch
 from torch.utils.data import ConcatDataset
 
 from wamlab import keys
-from wamlab.cache import STATS, cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.cache import cached, cached_dataset, cached_json, manifest, policy_module
 from wamlab.data import WamDataset
 from wamlab.data.collect import CollectConfig
 from wamlab.data.normalize import Normalizer
@@ -54,6 +52,7 @@ from wamlab.evaluate import evaluate, load_for_eval
 from wamlab.models.being import data as bd
 from wamlab.models.being.inference import measure_latency
 from wamlab.models.being.prepare import dataset_episodes
+from wamlab.parallel import run_jobs
 from wamlab.policy import make_config, make_policy
 from wamlab.prepare import frame_features
 from wamlab.sim.motion import decode_head_position, decode_local_ee
@@ -179,32 +178,15 @@ def _collect_cfgs(cfg: BeingStudyConfig) -> dict[str, Any]:
     return out
 
 
-def _collect_one(cc) -> tuple[str, list[str], list[str]]:
-    torch.set_num_threads(1)
-    STATS.reset()
-    path = str(cached_dataset(cc, progress=False))
-    return path, list(STATS.hits), list(STATS.misses)
+def _collect_one(cc: CollectConfig) -> str:
+    return str(cached_dataset(cc, progress=False))
 
 
 def collect_data(cfg: BeingStudyConfig) -> dict[str, Path]:
     """Dataset folders: ``robot/<task>``, ``test/<task>``, ``human/<task>`` (cached)."""
-    cfgs = _collect_cfgs(cfg)
-    items = list(cfgs.items())
-    if cfg.workers > 1:
-        with ProcessPoolExecutor(cfg.workers, mp_context=_spawn()) as ex:
-            results = list(ex.map(_collect_one, [c for _, c in items]))
-        paths = []
-        for p, hits, misses in results:  # the workers' cache records, into this process's
-            STATS.hits.extend(hits)
-            STATS.misses.extend(misses)
-            paths.append(p)
-    else:
-        paths = [str(cached_dataset(c, progress=False)) for _, c in items]
+    items = list(_collect_cfgs(cfg).items())
+    paths = run_jobs([(_collect_one, (c,)) for _, c in items], workers=cfg.workers)
     return {name: Path(p) for (name, _), p in zip(items, paths)}
-
-
-def _spawn():
-    return multiprocessing.get_context("spawn")
 
 
 def load_episodes(path: str | os.PathLike, *, encoder: str = "semantic", encoder_preset: str = "cpu",
@@ -297,12 +279,9 @@ def _job_key(cfg: BeingStudyConfig, job: str) -> dict[str, Any]:
     return {"job": job, "study": d, "policy": cfg.policy_overrides()}
 
 
-def _run_job(cfg: BeingStudyConfig, job: str, paths: dict[str, str]) -> tuple[str, list[str], list[str]]:
-    """Build one training artifact (in a worker process); returns its path and cache stats."""
-    torch.set_num_threads(1)
-    STATS.reset()
-    path = _train_job(cfg, job, {k: Path(v) for k, v in paths.items()})
-    return str(path), list(STATS.hits), list(STATS.misses)
+def _run_job(cfg: BeingStudyConfig, job: str, paths: dict[str, str]) -> str:
+    """Build one training artifact; returns its path."""
+    return str(_train_job(cfg, job, {k: Path(v) for k, v in paths.items()}))
 
 
 def _train_job(cfg: BeingStudyConfig, job: str, paths: dict[str, Path]) -> Path:
@@ -356,17 +335,8 @@ def train_all(cfg: BeingStudyConfig, paths: dict[str, Path]) -> dict[str, Path]:
     sp = {k: str(v) for k, v in paths.items()}
     out: dict[str, Path] = {}
     for jobs in rounds:
-        if cfg.workers > 1:
-            with ProcessPoolExecutor(cfg.workers, mp_context=_spawn()) as ex:
-                futs = {j: ex.submit(_run_job, cfg, j, sp) for j in jobs}
-                for j, f in futs.items():
-                    p, hits, misses = f.result()
-                    STATS.misses.extend(misses)
-                    STATS.hits.extend(h for h in hits if h not in STATS.hits)
-                    out[j] = Path(p)
-        else:
-            for j in jobs:
-                out[j] = _train_job(cfg, j, paths)
+        built = run_jobs([(_run_job, (cfg, j, sp)) for j in jobs], workers=cfg.workers)
+        out.update({j: Path(p) for j, p in zip(jobs, built)})
     return out
 
 

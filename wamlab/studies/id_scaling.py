@@ -42,12 +42,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from wamlab.errors import ConfigError
 from wamlab.metrics import SEED_INTERVAL, seed_interval
 from wamlab.models.flomo.config import FlomoConfig
 from wamlab.models.flomo.data import LatentWindows, Repeat
 from wamlab.models.flomo.model import FlomoPolicy
+from wamlab.parallel import run_jobs
 from wamlab.studies.attention_share import split_episodes
 from wamlab.studies.flomo_pipeline import (
     DataConfig,
@@ -116,7 +118,8 @@ class StudyConfig:
         min_windows: the least training windows the smallest fraction must hold (checked on
             the data by :func:`run_on_windows`: "1 % of the data means at least about 20
             training windows").
-        workers: processes that collect the datasets (the data do not depend on it).
+        workers: processes that collect the datasets and train the probes, one run each at a
+            time (:func:`wamlab.parallel.run_jobs`; the data do not depend on it).
         preset, overrides: the FLOMO config preset and ``(field, value)`` changes to it.
     """
 
@@ -200,11 +203,11 @@ class StudyConfig:
           plateau stop (an evaluation every 100 steps, a stop after 5 without a 1 %
           improvement), batch 16, lr 1e-3 with a cosine decay over the cap.
 
-        Cost on the shared 2-core machine, one process (timed under the load of another
-        study): a probe step at batch 16 takes about 0.06 s and an evaluation of the held-out
-        set about 0.5 s, so a run to the cap about 4 min and the 50 runs at most about 3.5 h,
-        less as the small fractions stop on a plateau after some hundreds of steps; the
-        collection of the 480 episodes about 20 min with one worker (10 with two).
+        Cost on the 2-core machine: a probe step at batch 16 takes about 0.05 s on one torch
+        thread and an evaluation of the held-out set about 0.5 s, so a run to the cap about
+        4 min; the 50 runs go two at a time (``workers = 2``), the small fractions stopping on
+        a plateau after some hundreds of steps. The measured wall time of a cold run is in the
+        README.
         """
         data = DataConfig(sources=(Source("robot", "PutInBowl", 320), Source("robot", "PushToMark", 160)))
         return cls(data=data, workers=2)
@@ -240,40 +243,62 @@ def run(cfg: StudyConfig, *, progress: bool = False) -> list[dict[str, Any]]:
 
 def run_on_windows(cfg: StudyConfig, windows: LatentWindows, *, progress: bool = False) -> list[dict[str, Any]]:
     """One row per (condition, fraction, seed), each run trained to its held-out plateau
-    (cached): the minimum held-out error (``min_error``) and the last one, the stop step,
-    best step, step cap, stop reason and convergence verdict, the learning curve
-    (``curve``: ``{"step", "train_loss", "val_loss"}``), window counts and timings."""
+    (cached; ``cfg.workers`` runs at a time, :func:`wamlab.parallel.run_jobs`): the minimum
+    held-out error (``min_error``) and the last one, the stop step, best step, step cap, stop
+    reason and convergence verdict, the learning curve (``curve``: ``{"step", "train_loss",
+    "val_loss"}``), window counts and timings."""
     train_idx, test_idx = split_episodes(windows, cfg.held_out, seed=cfg.split_seed)
     counts = window_counts(cfg, len(train_idx))
-    train_all = windows.subset(train_idx)
     test = windows.subset(test_idx)
-    held_out = Repeat(test, cfg.draws * len(test))  # every window `draws` times, each with its own noise
-    norm = action_normalizer(windows)  # dataset stats over all episodes, as a LeRobot stats.json
+    probes = _Probes(train=windows.subset(train_idx),
+                     held_out=Repeat(test, cfg.draws * len(test)),  # every window `draws` times, own noise
+                     normalizer=action_normalizer(windows),  # stats over all episodes, as a LeRobot stats.json
+                     configs={cond: FlomoConfig.from_preset(cfg.preset, id_probe=cond, lambda_action=1.0,
+                                                            device="cpu", flow_frames=cfg.data.flow_frames,
+                                                            cameras=cfg.data.cameras, **latent_shape(windows),
+                                                            **dict(cfg.overrides))
+                              for cond in cfg.conditions})
+    runs = [(cond, frac, seed) for cond in cfg.conditions for frac in cfg.fractions for seed in cfg.seeds]
+    bar = tqdm(total=len(runs), desc="probes", unit="run", disable=not progress or cfg.workers <= 1)
+    records = run_jobs([(_train_probe, (cfg, *run, progress and cfg.workers <= 1)) for run in runs],
+                       workers=cfg.workers, shared=probes, done=lambda i, rec: bar.update())
+    bar.close()
     rows = []
-    for cond in cfg.conditions:
-        config = FlomoConfig.from_preset(cfg.preset, id_probe=cond, lambda_action=1.0, device="cpu",
-                                         flow_frames=cfg.data.flow_frames, cameras=cfg.data.cameras,
-                                         **latent_shape(windows), **dict(cfg.overrides))
-        for frac in cfg.fractions:
-            for seed in cfg.seeds:
-                idx = subset(len(train_idx), frac, seed)
-                data = Repeat(train_all.subset(idx), cfg.batch_size)
-                key = {"data": cfg.data, "held_out": cfg.held_out, "split_seed": cfg.split_seed,
-                       "draws": cfg.draws, "fraction": frac, "subset_seed": seed, "n": len(idx)}
-                _, rec = train_policy(config, data, steps=cfg.max_steps, seed=seed, data_key=key, lr=cfg.lr,
-                                      batch_size=cfg.batch_size, normalizer=norm, tag=f"id_{cond}",
-                                      progress=progress, val_windows=held_out, eval_every=cfg.eval_every,
-                                      patience=cfg.patience, min_delta=cfg.min_delta)
-                training = rec["training"]
-                curve = training["curve"]
-                rows.append({"condition": cond, "fraction": frac, "seed": seed, "n_train_windows": counts[frac],
-                             "n_test_windows": len(test_idx), "step_cap": training["max_steps"],
-                             "stop_step": training["stop_step"], "best_step": training["best_step"],
-                             "stop_reason": training["stop_reason"], "converged": training["converged"],
-                             "min_error": training["best_val_loss"], "final_error": curve[-1]["val_loss"],
-                             "train_wall_s": rec["wall_s"], "samples_per_s": rec["samples_per_s"],
-                             "curve": curve})
+    for (cond, frac, seed), rec in zip(runs, records):
+        training = rec["training"]
+        curve = training["curve"]
+        rows.append({"condition": cond, "fraction": frac, "seed": seed, "n_train_windows": counts[frac],
+                     "n_test_windows": len(test_idx), "step_cap": training["max_steps"],
+                     "stop_step": training["stop_step"], "best_step": training["best_step"],
+                     "stop_reason": training["stop_reason"], "converged": training["converged"],
+                     "min_error": training["best_val_loss"], "final_error": curve[-1]["val_loss"],
+                     "train_wall_s": rec["wall_s"], "samples_per_s": rec["samples_per_s"], "curve": curve})
     return rows
+
+
+@dataclasses.dataclass(frozen=True)
+class _Probes:
+    """What every probe run shares: the training windows, the held-out set, the action
+    normalizer and the FLOMO config of each condition (sent once to each worker)."""
+
+    train: LatentWindows
+    held_out: Repeat
+    normalizer: Any
+    configs: dict[str, FlomoConfig]
+
+
+def _train_probe(probes: _Probes, cfg: StudyConfig, cond: str, frac: float, seed: int,
+                 progress: bool) -> dict[str, Any]:
+    """One probe trained to its plateau (cached): :func:`~wamlab.studies.flomo_pipeline.train_policy`'s record."""
+    idx = subset(len(probes.train), frac, seed)
+    data = Repeat(probes.train.subset(idx), cfg.batch_size)
+    key = {"data": cfg.data, "held_out": cfg.held_out, "split_seed": cfg.split_seed,
+           "draws": cfg.draws, "fraction": frac, "subset_seed": seed, "n": len(idx)}
+    _, rec = train_policy(probes.configs[cond], data, steps=cfg.max_steps, seed=seed, data_key=key, lr=cfg.lr,
+                          batch_size=cfg.batch_size, normalizer=probes.normalizer, tag=f"id_{cond}",
+                          progress=progress, val_windows=probes.held_out, eval_every=cfg.eval_every,
+                          patience=cfg.patience, min_delta=cfg.min_delta)
+    return rec
 
 
 def loglog_fit(n_windows: Sequence[float], errors: Sequence[float]) -> tuple[float, float]:

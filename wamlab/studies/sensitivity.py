@@ -38,11 +38,9 @@ wherever a rate is.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +48,13 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import STATS, cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.cache import cached, cached_dataset, cached_json, manifest, policy_module
 from wamlab.data.collect import CollectConfig
 from wamlab.data.normalize import Normalizer
 from wamlab.data.reader import WamDataset
 from wamlab.data.windows import WindowDataset, collate
 from wamlab.evaluate import evaluate, load_for_eval
+from wamlab.parallel import run_jobs
 from wamlab.policy import make_config, make_policy
 from wamlab.seeds import HELD_OUT_SEED
 from wamlab.train import TrainConfig, train
@@ -234,12 +233,8 @@ def run_cell(c: Mapping[str, Any], *, dry: bool = False) -> dict[str, Any]:
     return cached_json(kind, dict(c), compute, code=[__name__] if dry else cell_code(c["policy"]))
 
 
-def _worker(c: Mapping[str, Any], dry: bool) -> tuple[dict[str, Any], list[str], list[str], float]:
-    if not dry:
-        torch.set_num_threads(1)
-    h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
-    res = run_cell(c, dry=dry)
-    return res, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
+def _cell_job(c: Mapping[str, Any], dry: bool) -> dict[str, Any]:
+    return run_cell(c, dry=dry)
 
 
 def run_cells(cells: Sequence[Mapping[str, Any]], *, workers: int = 2, dry: bool = False,
@@ -254,27 +249,15 @@ def run_cells(cells: Sequence[Mapping[str, Any]], *, workers: int = 2, dry: bool
     t0 = time.perf_counter()
     results: list[dict[str, Any] | None] = [None] * len(cells)
 
-    def done(i: int, out, here: bool) -> None:
-        res, hits, misses, build_s = out
-        if not here:  # a worker process: report its cache use here
-            STATS.hits.extend(hits)
-            STATS.misses.extend(misses)
-            STATS.build_s += build_s
+    def done(i: int, res: dict[str, Any]) -> None:
         results[i] = res
         if log is not None:
             sr = res.get("success_rate")
             sr_txt = "-" if sr is None else f"{sr:.2f}"
             log(f"[{time.perf_counter() - t0:6.0f} s] {res['label']}: SR {sr_txt} over {res['trials']} trial(s), "
-                f"held-out L1 {res.get('heldout_l1', float('nan')):.3f}" + (" (cached)" if not misses else ""))
+                f"held-out L1 {res.get('heldout_l1', float('nan')):.3f}")
 
-    if workers <= 1 or len(cells) <= 1:
-        for i, c in enumerate(cells):
-            done(i, _worker(c, dry), True)
-    else:
-        with ProcessPoolExecutor(min(workers, len(cells)), mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(_worker, dict(c), dry): i for i, c in enumerate(cells)}
-            for fut in as_completed(futures):
-                done(futures[fut], fut.result(), False)
+    run_jobs([(_cell_job, (dict(c), dry)) for c in cells], workers=workers, done=done)
     return results  # type: ignore[return-value]
 
 

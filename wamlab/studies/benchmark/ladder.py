@@ -4,18 +4,16 @@ the promoted ones, cells in spawn processes; and :class:`BenchmarkResults`."""
 from __future__ import annotations
 
 import dataclasses
-import multiprocessing as mp
 import time
-from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
 from tqdm.auto import tqdm
 
 from wamlab.cache import STATS
 from wamlab.io import plain
+from wamlab.parallel import run_jobs
 from wamlab.policy import policy_class
 from wamlab.sim.tasks import get_task
 from wamlab.studies.benchmark.cells import (
@@ -102,54 +100,17 @@ def _cache_counts() -> tuple[int, int]:
 # running
 
 
-def _cell_job(cfg: BenchmarkConfig, policy: str, task: str, stage: str
-              ) -> tuple[dict[str, Any], list[str], list[str], float]:
-    """One cell; returns its row and the cache events it caused."""
-    h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
+def _cell_job(cfg: BenchmarkConfig, policy: str, task: str, stage: str) -> dict[str, Any]:
+    """One cell's row; an exception is recorded in the row (and reported by ``claims()``)."""
     try:
-        row = run_cell(cfg, policy, task, stage=stage)
+        return run_cell(cfg, policy, task, stage=stage)
     except Exception as exc:  # noqa: BLE001 - recorded in the row and reported by claims()
-        row = _error_row(policy, task, stage, exc)
-    return row, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
+        return _error_row(policy, task, stage, exc)
 
 
-def _seeds_job(task: str, n: int, start: int, image_size: int) -> tuple[list[int], list[str], list[str], float]:
-    h0, m0, b0 = len(STATS.hits), len(STATS.misses), STATS.build_s
-    seeds = eval_seeds(task, n, start, image_size=image_size)
-    return seeds, STATS.hits[h0:], STATS.misses[m0:], STATS.build_s - b0
-
-
-def _worker_init() -> None:
-    torch.set_num_threads(1)
-
-
-def _pool_map(jobs: Sequence[tuple[Callable[..., Any], tuple]], workers: int,
-              done: Callable[[int, Any], None]) -> None:
-    """Run ``fn(*args)`` for each job in ``workers`` spawn processes of one torch thread each
-    (1: here, with this process's threads), calling
-    ``done(i, result)`` as each finishes; worker cache events are added to this process's."""
-    def merge(i: int, out: Any, here: bool) -> None:
-        value, hits, misses, build_s = out
-        if not here:
-            STATS.hits.extend(hits)
-            STATS.misses.extend(misses)
-            STATS.build_s += build_s
-        done(i, value)
-
-    if workers <= 1 or len(jobs) <= 1:
-        for i, (fn, args) in enumerate(jobs):
-            merge(i, fn(*args), True)
-        return
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init) as pool:
-        futures = {pool.submit(fn, *args): i for i, (fn, args) in enumerate(jobs)}
-        try:
-            for fut in as_completed(futures):
-                merge(futures[fut], fut.result(), False)
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+def _seeds_job(task: str, n: int, start: int, image_size: int) -> list[int]:
+    """A segment's held-out seeds (cached per task: a later cell reads them)."""
+    return eval_seeds(task, n, start, image_size=image_size)
 
 
 def run_cells(jobs: Sequence[tuple[BenchmarkConfig, str, str]], *, workers: int, stage: str,
@@ -170,7 +131,8 @@ def run_cells(jobs: Sequence[tuple[BenchmarkConfig, str, str]], *, workers: int,
             tqdm.write(f"{desc}: {row['policy']} on {row['task']} failed: {row['error']}")
 
     try:
-        _pool_map([(_cell_job, (cfg, policy, task, stage)) for cfg, policy, task in jobs], workers, done)
+        run_jobs([(_cell_job, (cfg, policy, task, stage)) for cfg, policy, task in jobs], workers=workers,
+                 done=done)
     finally:
         bar.close()
     return rows  # type: ignore[return-value]
@@ -189,8 +151,7 @@ def _run_stage(cfg: BenchmarkConfig, cells: Sequence[tuple[str, str]], stage: st
         data = dataset(t, cfg, tracks=tracks, workers=cfg.workers, progress=progress)
         cost.setdefault(t, expert_mean_length(data))
     segs = [t for t in tasks if get_task(t).segment_of is not None and get_task(t).segment]
-    _pool_map([(_seeds_job, (t, cfg.n_trials, cfg.eval_seed, cfg.image_size)) for t in segs], cfg.workers,
-              lambda i, v: None)
+    run_jobs([(_seeds_job, (t, cfg.n_trials, cfg.eval_seed, cfg.image_size)) for t in segs], workers=cfg.workers)
     order = sorted(range(len(cells)), key=lambda i: -cost[cells[i][1]])
     done = run_cells([(cfg, *cells[i]) for i in order], workers=cfg.workers, stage=stage, progress=progress,
                      desc=f"benchmark ({stage} rungs)")

@@ -22,11 +22,11 @@ from wamlab.data.collect import read_collection
 from wamlab.data.normalize import Normalizer
 from wamlab.errors import ConfigError
 from wamlab.models.rise.transitions import RolloutTrace, rerun_episode, run_subtask_sequence
+from wamlab.parallel import run_jobs
 from wamlab.sim.tasks import get_task
 from wamlab.sim.world import CONTROL_DT
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, LONG_TASK, METHODS, SLUGS
-from wamlab.studies.gating.pool import process_pool
 from wamlab.studies.gating.training import (
     assert_segmented,
     build_frozen_encoder,
@@ -165,11 +165,8 @@ def _rollout_job(cfg: GatingConfig, method: str, task: str, seed: int, checkpoin
 
 def run_rollouts(cfg: GatingConfig, jobs: Sequence[Job], runs: Mapping[str, Path]) -> list[dict[str, Any]]:
     """``jobs`` of (method, task, seed, checkpoint, cap) -> rollout dicts in job order."""
-    if cfg.workers <= 1:
-        return [rollout(cfg, m, t, s, c, runs[m], cap) for m, t, s, c, cap in jobs]
-    with process_pool(cfg.workers) as pool:
-        futures = [pool.submit(_rollout_job, cfg, m, t, s, c, cap, str(runs[m])) for m, t, s, c, cap in jobs]
-        return [f.result() for f in futures]
+    return run_jobs([(_rollout_job, (cfg, m, t, s, c, cap, str(runs[m]))) for m, t, s, c, cap in jobs],
+                    workers=cfg.workers)
 
 
 def table_jobs(cfg: GatingConfig, runs: Mapping[str, Path], caps: Mapping[str, int]) -> list[Job]:

@@ -24,12 +24,12 @@ from wamlab.encoders.registry import build_encoder, effective_preset
 from wamlab.errors import ConfigError
 from wamlab.io import load_json
 from wamlab.models.rise.config import RISEConfig
+from wamlab.parallel import run_jobs
 from wamlab.policy import make_policy
 from wamlab.rng import mix_seed
 from wamlab.sim.tasks import get_task
 from wamlab.studies.gating.config import GatingConfig
 from wamlab.studies.gating.paper import HORIZONS, METHODS, SLUGS
-from wamlab.studies.gating.pool import process_pool
 from wamlab.train import SUMMARY, TrainConfig, train
 
 # ----------------------------------------------------------------------------------
@@ -197,11 +197,8 @@ def _train_job(cfg: GatingConfig, method: str, root: str) -> str:
 
 def train_all(cfg: GatingConfig, root: str | os.PathLike) -> dict[str, Path]:
     """Every method trained (in ``cfg.workers`` processes when > 1)."""
-    if cfg.workers <= 1:
-        return {m: train_method(cfg, m, root) for m in METHODS}
-    with process_pool(cfg.workers) as pool:
-        futures = {m: pool.submit(_train_job, cfg, m, str(root)) for m in METHODS}
-        return {m: Path(f.result()) for m, f in futures.items()}
+    runs = run_jobs([(_train_job, (cfg, m, str(root))) for m in METHODS], workers=cfg.workers)
+    return {m: Path(run) for m, run in zip(METHODS, runs)}
 
 
 def training_history(run: str | os.PathLike) -> list[dict[str, Any]]:
