@@ -10,11 +10,17 @@ before records named their run folder are matched to the cached run of the same 
 task and training wall time (exactly one must match). As a check of the re-evaluation, a
 record that was measured at a cap now reported again must give the same successes there,
 cell for cell; a mismatch stops the script before anything is written.
+
+When the evaluation code itself changed (``--code-changed WHY``: a fix of how observations or
+actions are mapped), the successes are expected to differ: the check is skipped, the reason
+is recorded, and the records go to ``--out DIR`` (the originals stay where they are, to be
+shown as the earlier measurement). ``--cells policy/task ...`` re-evaluates only those cells.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import sys
@@ -44,11 +50,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("records", nargs="+", type=Path)
     ap.add_argument("--rollout-factor", type=float, default=ROLLOUT_FACTOR)
     ap.add_argument("--report-factors", type=float, nargs="*", default=list(BenchmarkConfig().report_factors))
+    ap.add_argument("--code-changed", metavar="WHY", default=None,
+                    help="the evaluation code changed: skip the same-successes check and record WHY")
+    ap.add_argument("--out", type=Path, default=None, help="write the records here (default: in place)")
+    ap.add_argument("--cells", nargs="*", default=None, metavar="POLICY/TASK", help="only these cells")
     args = ap.parse_args(argv)
+    if args.code_changed and args.out is None:
+        raise SystemExit("--code-changed needs --out: the records measured before the change are kept")
     rewritten = []
     for path in args.records:
         record = load_json(path)
         old = load_results(path)
+        if args.cells is not None:
+            keep = [r for r in old.rows if f"{r['policy']}/{r['task']}" in args.cells]
+            if not keep:
+                continue
+            old = dataclasses.replace(old, rows=keep)
         runs = {}
         for row in old.rows:
             if row.get("status") == "ok" and not row.get("run"):
@@ -63,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             if before.get("status") != "ok":
                 continue
             at = {float(b["factor"]): b for b in after["by_cap"]}
-            if old_factor in at and (at[old_factor]["k"], at[old_factor]["cap"]) != (before["k"], before["rollout_cap"]):
+            if (not args.code_changed and old_factor in at
+                    and (at[old_factor]["k"], at[old_factor]["cap"]) != (before["k"], before["rollout_cap"])):
                 raise SystemExit(f"{path}: cell {before['policy']}/{before['task']}: {at[old_factor]['k']} successes "
                                  f"within {at[old_factor]['cap']} steps now, {before['k']} within "
                                  f"{before['rollout_cap']} when recorded")
@@ -73,8 +91,12 @@ def main(argv: list[str] | None = None) -> int:
         record["reevaluated"] = {"date": datetime.date.today().isoformat(),
                                  "rollout_factor": args.rollout_factor, "report_factors": args.report_factors,
                                  "from_rollout_factor": old_factor}
-        rewritten.append((path, record))
+        if args.code_changed:
+            record["reevaluated"]["code_changed"] = args.code_changed
+            record["reevaluated"]["from_record"] = path.name
+        rewritten.append((path if args.out is None else args.out / path.name, record))
     for path, record in rewritten:  # all checks passed: write every record
+        path.parent.mkdir(parents=True, exist_ok=True)
         save_json(path, record)
     return 0
 

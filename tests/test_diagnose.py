@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from wamlab.diagnose import expert_replay_error, normalised_errors, rollout_trace
+from wamlab.diagnose import expert_replay_error, input_excursions, normalised_errors, rollout_trace
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -74,3 +74,16 @@ def test_trace_follows_the_cabinet_door_the_expert_closes(run):
     assert tr["success"] and all(isinstance(d, float) for d in door)
     assert door[0] > 20.0 and door[-1] < 5.0  # open at the start; closed (the task's 5 degree check) at the end
     assert min(door) == pytest.approx(min(door[-5:]), abs=1.0)
+
+
+def test_input_excursions_read_the_demonstration_in_range(run):
+    # the expert replaying the one demonstration the policy's stats came from (seed 0): every
+    # normalised state lies near [-1, 1], and the summary is the maximum over the rows
+    ex = input_excursions(run, TASK, 0, max_steps=STEPS, autopilot=True, threshold=1.5)
+    rows = ex["rows"]
+    assert [r["step"] for r in rows] == list(range(ex["steps"])) and ex["hold_constant"] is True
+    peak = ex["peak"]["observation.state"]
+    assert peak["max_abs"] == max(r["observation.state"]["max_abs"] for r in rows) < 1.5
+    assert ex["first_above"]["observation.state"] is None
+    low = input_excursions(run, TASK, 0, max_steps=STEPS, autopilot=True, threshold=0.0, hold_constant=False)
+    assert low["first_above"]["observation.state"] == 0 and low["hold_constant"] is False

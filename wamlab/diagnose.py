@@ -17,6 +17,11 @@ Two measurements a researcher takes when a policy with a low held-out loss score
 * :func:`rollout_trace` -- **a closed-loop trace**: per control step the palm positions,
   the base pose, the task's objects and the subtask index, from the policy's own
   rollout (or the expert's, ``autopilot=True``, for comparison).
+* :func:`input_excursions` -- **what the policy reads, normalised**: per control step the
+  largest ``|value|`` of every normalised observation key and its dimension. Quantile-
+  normalised demonstrations lie in [-1, 1]; a policy whose own states read far outside
+  (a near-constant feature divided by its tiny range) is fed inputs it never trained on,
+  and its actions stop depending on what it sees.
 
 Both use the seeds given (pass held-out seeds, see :mod:`wamlab.seeds`) and the caller's
 torch thread count.
@@ -38,7 +43,7 @@ from wamlab.sim.robot import G1Robot
 from wamlab.sim.rollout import RolloutHooks, rollout
 from wamlab.sim.scene import door_angle
 
-__all__ = ["ReplayError", "expert_replay_error", "normalised_errors", "rollout_trace"]
+__all__ = ["ReplayError", "expert_replay_error", "input_excursions", "normalised_errors", "rollout_trace"]
 
 SETTLE_STEPS = 5  # as evaluate's episodes
 
@@ -205,3 +210,90 @@ def rollout_trace(run: str | os.PathLike, task: str, seed: int, *, max_steps: in
         env.close()
     return {"policy": policy.name, "task": task, "seed": int(seed), "autopilot": bool(autopilot),
             "success": success, "steps": int(res.steps), "error": res.error, "rows": trace.rows}
+
+
+class _RecordingNormalizer:
+    """A normalizer that keeps, per call of :meth:`normalize`, the largest ``|value|`` of each
+    normalised key over its newest frame, and that value's dimension."""
+
+    def __init__(self, inner) -> None:
+        self.inner = inner
+        self.rows: list[dict[str, Any]] = []
+
+    def normalize(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        out = self.inner.normalize(batch)
+        row = {}
+        for key, mode in self.inner.modes.items():
+            value = out.get(key)
+            if mode == "identity" or value is None or not hasattr(value, "detach"):
+                continue
+            newest = value.detach().float().reshape(-1, value.shape[-1])[-1].abs()
+            dim = int(newest.argmax())
+            row[key] = {"max_abs": float(newest[dim]), "dim": dim}
+        self.rows.append(row)
+        return out
+
+    def unnormalize(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        return self.inner.unnormalize(batch)
+
+
+def input_excursions(run: str | os.PathLike, task: str, seed: int, *, max_steps: int, autopilot: bool = False,
+                     image_size: int = 64, device: str = "cpu", hold_constant: bool | None = None,
+                     threshold: float = 3.0) -> dict[str, Any]:
+    """One episode of ``task`` at ``seed`` (the policy's own, or the expert's with
+    ``autopilot``) with the policy's normalised inputs recorded at every step it reads them.
+
+    Returns ``{"success", "steps", "rows": [{"step", key: {"max_abs", "dim"}}], "peak": {key:
+    {"max_abs", "dim", "step"}}, "first_above": {key: step or None}}``: ``first_above`` is the
+    first step at which ``key`` reads beyond ``threshold`` (normalised demonstrations lie in
+    [-1, 1]). ``hold_constant`` replaces the checkpoint normalizer's rule for constant
+    outputs (:class:`wamlab.data.normalize.Normalizer`; None: as saved)."""
+    policy, normalizer, _ = _load(run, device)
+    if hold_constant is not None:
+        from wamlab.data.normalize import Normalizer
+
+        normalizer = Normalizer.from_state_dict({**normalizer.state_dict(), "hold_constant": bool(hold_constant)})
+    actor = (_ReplayActor if autopilot else _TracedActor)(policy, normalizer)
+    recorder = _RecordingNormalizer(actor.adapter.normalizer)
+    actor.adapter.normalizer = recorder
+    rc = _RunConfig(task=task, embodiment="robot", randomize=_task_axes(task, None), max_steps=int(max_steps),
+                    image_size=int(image_size), seed=int(seed))
+    env = _make_env(actor, rc)
+    steps = _StepOfEachRead(recorder)
+    try:
+        obs, info = env.reset(seed=int(seed))
+        actor.reset(env, obs, info)
+        res = rollout(env, actor, [steps], obs=obs, info=info, settle_steps=SETTLE_STEPS)
+        success = bool(env.world.success()) and res.error is None
+    finally:
+        env.close()
+    rows = [row for row in recorder.rows if "step" in row]
+    peak: dict[str, Any] = {}
+    first: dict[str, int | None] = {}
+    for row in rows:
+        for key, v in row.items():
+            if key == "step":
+                continue
+            if key not in peak or v["max_abs"] > peak[key]["max_abs"]:
+                peak[key] = {**v, "step": row["step"]}
+            first.setdefault(key, None)
+            if first[key] is None and v["max_abs"] > threshold:
+                first[key] = row["step"]
+    return {"policy": policy.name, "task": task, "seed": int(seed), "autopilot": bool(autopilot),
+            "hold_constant": normalizer.hold_constant, "success": success, "steps": int(res.steps),
+            "threshold": threshold, "peak": peak, "first_above": first, "rows": rows}
+
+
+class _StepOfEachRead(RolloutHooks):
+    """Labels each of the recorder's rows with the control step that read it."""
+
+    def __init__(self, recorder: _RecordingNormalizer) -> None:
+        self.recorder = recorder
+        self._t = 0
+        self._seen = 0
+
+    def on_step(self, env, obs, info, action) -> None:
+        for row in self.recorder.rows[self._seen:]:
+            row["step"] = self._t
+        self._seen = len(self.recorder.rows)
+        self._t += 1

@@ -48,12 +48,58 @@ def test_round_trip_is_exact(stats, mode):
     y = n.normalize(batch)
     assert y[keys.TASK] is batch[keys.TASK] and y["action_is_pad"] is batch["action_is_pad"]
     back = n.unnormalize(y)
+    varying = slice(None) if mode == "identity" else slice(0, 2)  # dim 2 is constant: held (below)
     for k in (keys.ACTION, keys.OBS_MOTION):
-        torch.testing.assert_close(back[k], batch[k], rtol=1e-6, atol=1e-5)
+        torch.testing.assert_close(back[k][..., varying], batch[k][..., varying], rtol=1e-6, atol=1e-5)
         assert back[k].dtype == batch[k].dtype
     b64 = {keys.ACTION: batch[keys.ACTION].double()}
-    torch.testing.assert_close(n.unnormalize(n.normalize(b64))[keys.ACTION], b64[keys.ACTION],
-                               rtol=1e-13, atol=1e-12)
+    torch.testing.assert_close(n.unnormalize(n.normalize(b64))[keys.ACTION][..., varying],
+                               b64[keys.ACTION][..., varying], rtol=1e-13, atol=1e-12)
+    on_data = torch.full((2, 3), 7.0, dtype=torch.float64)  # the constant dim round-trips on the data
+    on_data[:, :2] = torch.tensor(stats[keys.ACTION]["mean"][:2])
+    torch.testing.assert_close(n.unnormalize(n.normalize({keys.ACTION: on_data}))[keys.ACTION], on_data)
+
+
+def _slow_quantile(x, lo, hi, eps):
+    """The documented map, one dimension at a time: constant below ``eps``, else [lo, hi] -> [-1, 1]."""
+    out = []
+    for d in range(len(lo)):
+        half = (hi[d] - lo[d]) / 2
+        center = (hi[d] + lo[d]) / 2
+        out.append((x[..., d] - center) / (1.0 if abs(half) < eps else half))
+    return np.stack(out, -1)
+
+
+def test_an_output_the_data_never_move_is_held_at_its_constant(stats):
+    n = Normalizer(stats, {keys.ACTION: "quantile"})
+    model_out = torch.tensor([[0.3, -0.2, 0.25], [0.0, 0.0, -0.9]], dtype=torch.float64)
+    act = n.unnormalize({keys.ACTION: model_out})[keys.ACTION]
+    assert torch.all(act[:, 2] == 7.0)  # whatever the model says on the constant dim
+    st = stats[keys.ACTION]
+    half, center = (st["q99"] - st["q01"]) / 2, (st["q99"] + st["q01"]) / 2
+    np.testing.assert_allclose(act[:, :2].numpy(), model_out[:, :2].numpy() * half[:2] + center[:2], rtol=1e-12)
+    plain = Normalizer(stats, {keys.ACTION: "quantile"}, hold_constant=False)
+    torch.testing.assert_close(plain.unnormalize({keys.ACTION: model_out})[keys.ACTION][:, 2], model_out[:, 2] + 7.0)
+    old_state = {k: v for k, v in n.state_dict().items() if k != "hold_constant"}  # a checkpoint from before
+    assert Normalizer.from_state_dict(old_state).hold_constant
+    assert not Normalizer.from_state_dict(plain.state_dict()).hold_constant
+
+
+def test_a_feature_that_barely_varies_is_not_amplified():
+    # Being's left-hand closure on PushToMark: 0 in the demonstrations but for a 99th percentile of 1.6e-5
+    x = np.zeros((400, 2))
+    x[-5:, 0] = 1.64e-5
+    x[:, 1] = np.linspace(-1, 1, 400)
+    stats = {keys.OBS_STATE: feature_stats(x, FeatureSpec.vector(2, "float64"))}
+    st = stats[keys.OBS_STATE]
+    closed_loop = np.array([[0.03, 0.5]])  # the policy's own state: the hand closed a little
+    y = Normalizer(stats, {keys.OBS_STATE: "quantile"}).normalize(
+        {keys.OBS_STATE: torch.tensor(closed_loop)})[keys.OBS_STATE].numpy()
+    np.testing.assert_allclose(y, _slow_quantile(closed_loop, st["q01"], st["q99"], 1e-4), rtol=1e-12)
+    assert abs(y[0, 0]) < 0.05  # at eps = 1e-8 it read about 3,700
+    old = Normalizer(stats, {keys.OBS_STATE: "quantile"}, eps=1e-8).normalize(
+        {keys.OBS_STATE: torch.tensor(closed_loop)})[keys.OBS_STATE].numpy()
+    assert old[0, 0] > 1000
 
 
 def test_outside_values_not_clipped_unless_asked(stats):

@@ -13,8 +13,24 @@ zscore       ``mean``                               ``std`` (latent targets)
 identity     0                                      1
 ============ ====================================== =====================================
 
-Where the range (or std) is below ``eps`` the scale is 1, so constant features map to
-``x - center`` (0 on the data) without dividing by zero and still invert exactly.
+**Constant features.** Where the half-range (or std) is below ``eps`` the feature counts as
+constant: :meth:`~Normalizer.normalize` maps it to ``x - center`` (scale 1: 0 on the data,
+no division by a vanishing range) and :meth:`~Normalizer.unnormalize` returns its constant
+``center`` whatever the value. Two failures this rules out, both measured closed loop:
+
+* an input that barely varies in the demonstrations (Being's left-hand closure on
+  PushToMark: 99th percentile 1.6e-5, half-range 8e-6 at ``eps = 1e-8``) is amplified by
+  the inverse of its tiny range once the policy's own state leaves it (a closure of 0.03
+  read as 4,000, then 60,000), and the policy's output stops depending on its observation;
+  ``eps = 1e-4`` (diffusion_policy's ``range_eps``) treats such a feature as constant;
+* an output the demonstrations never move (that left hand, whose command is 0 in every
+  demonstration) would otherwise pass the policy's error through unscaled: a flow head's
+  sampling error there commands a hand the expert never uses. Held at its constant, the
+  policy cannot command anything but the demonstrations' value on it.
+
+The inverse is exact on the data (a constant feature equals its centre there) and
+elsewhere on every non-constant feature; ``hold_constant=False`` gives the plain affine
+inverse, exact everywhere (the map before this rule, kept to measure what it changes).
 Values outside ``[lo, hi]`` map outside [-1, 1]; ``clip=True`` clamps the normalized
 quantile / minmax values to [-1, 1] (then the inverse is exact only inside the range).
 
@@ -56,7 +72,10 @@ class Normalizer:
         modes: batch key -> one of :data:`MODES`.
         quantiles: the two quantile stats used by ``"quantile"``.
         clip: clamp normalized quantile/minmax values to [-1, 1].
-        eps: ranges / stds below this get scale 1.
+        eps: a half-range / std below this makes the feature constant (see the module
+            docstring; the default is diffusion_policy's ``range_eps``).
+        hold_constant: :meth:`unnormalize` returns a constant feature's constant (see the
+            module docstring); False: ``y * 1 + center`` there.
         sources: batch key -> stats key, for keys whose stats have another name.
         hidden: batch key -> indices of its last axis set to 0 after normalizing (see the
             module docstring); each key must be normalized (a mode other than identity).
@@ -69,7 +88,8 @@ class Normalizer:
         quantiles: Sequence[str] = ("q01", "q99"),
         *,
         clip: bool = False,
-        eps: float = 1e-8,
+        eps: float = 1e-4,
+        hold_constant: bool = True,
         sources: Mapping[str, str] | None = None,
         hidden: Mapping[str, Sequence[int]] | None = None,
     ):
@@ -79,11 +99,13 @@ class Normalizer:
         self.quantiles = (str(quantiles[0]), str(quantiles[1]))
         self.clip = bool(clip)
         self.eps = float(eps)
+        self.hold_constant = bool(hold_constant)
         self.sources = dict(sources or {})
         self.stats: dict[str, dict[str, np.ndarray]] = {}
         self._center: dict[str, np.ndarray] = {}
         self._scale: dict[str, np.ndarray] = {}
-        self._cache: dict[tuple[str, torch.device, torch.dtype], tuple[torch.Tensor, torch.Tensor]] = {}
+        self._inverse_scale: dict[str, np.ndarray] = {}  # 0 on constant features: unnormalize holds them
+        self._cache: dict[tuple[str, torch.device, torch.dtype], tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
         for key, mode in self.modes.items():
             if mode not in MODES:
                 raise ConfigError(f"mode of {key!r} must be one of {MODES}, got {mode!r}")
@@ -107,7 +129,9 @@ class Normalizer:
             else:
                 center, scale = (a + b) / 2.0, (b - a) / 2.0
             self._center[key] = center
-            self._scale[key] = np.where(np.abs(scale) < self.eps, 1.0, scale)
+            constant = np.abs(scale) < self.eps
+            self._scale[key] = np.where(constant, 1.0, scale)
+            self._inverse_scale[key] = np.where(constant, 0.0 if self.hold_constant else 1.0, scale)
         self.hidden: dict[str, tuple[int, ...]] = {}
         self._hidden_cache: dict[tuple[str, torch.device], torch.Tensor] = {}
         for key, dims in (hidden or {}).items():
@@ -131,12 +155,13 @@ class Normalizer:
                 return alt
         return None
 
-    def _params(self, key: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _params(self, key: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(center, scale, inverse scale)`` of ``key`` as tensors of ``x``'s device and dtype."""
         dtype = x.dtype if x.is_floating_point() else torch.float32
         ck = (key, x.device, dtype)
         if ck not in self._cache:
-            self._cache[ck] = (torch.as_tensor(self._center[key], dtype=dtype, device=x.device),
-                               torch.as_tensor(self._scale[key], dtype=dtype, device=x.device))
+            self._cache[ck] = tuple(torch.as_tensor(v[key], dtype=dtype, device=x.device)
+                                    for v in (self._center, self._scale, self._inverse_scale))
         return self._cache[ck]
 
     def _apply(self, batch: Mapping[str, Any], inverse: bool) -> dict[str, Any]:
@@ -147,10 +172,10 @@ class Normalizer:
             x = batch[key]
             if not isinstance(x, torch.Tensor):
                 raise TypeError(f"batch[{key!r}] must be a tensor, got {type(x).__name__}")
-            center, scale = self._params(key, x)
+            center, scale, inverse_scale = self._params(key, x)
             x = x if x.is_floating_point() else x.to(center.dtype)
             if inverse:
-                out[key] = x * scale + center
+                out[key] = x * inverse_scale + center
             else:
                 y = (x - center) / scale
                 if self.clip and mode in ("quantile", "minmax"):
@@ -180,6 +205,7 @@ class Normalizer:
             "quantiles": list(self.quantiles),
             "clip": self.clip,
             "eps": self.eps,
+            "hold_constant": self.hold_constant,
             "stats": {k: {s: v.tolist() for s, v in d.items()} for k, d in self.stats.items()},
             **({"hidden": {k: list(v) for k, v in self.hidden.items()}} if self.hidden else {}),
         }
@@ -188,4 +214,5 @@ class Normalizer:
     def from_state_dict(cls, state: Mapping[str, Any]) -> Normalizer:
         """Rebuild a normalizer saved with :meth:`state_dict`."""
         return cls(state["stats"], state["modes"], tuple(state["quantiles"]),
-                   clip=bool(state["clip"]), eps=float(state["eps"]), hidden=state.get("hidden"))
+                   clip=bool(state["clip"]), eps=float(state["eps"]), hidden=state.get("hidden"),
+                   hold_constant=bool(state.get("hold_constant", True)))

@@ -2,7 +2,8 @@
 
 Training is the cost of a cell; evaluation is minutes. When only how cells are rolled out
 changes -- the rollout cap (``rollout_factor``), the shorter caps reported beside it
-(``report_factors``), how a policy executes its chunks (``eval_overrides``) --
+(``report_factors``), how a policy executes its chunks (``eval_overrides``), or the
+evaluation code itself (a fix of how observations and actions are mapped) --
 :func:`reevaluate` rolls each recorded cell's tested checkpoint out again through the
 benchmark's own cached evaluation (:func:`~wamlab.studies.benchmark.cells.eval_fields` of
 the same seeds), and its best-loss checkpoint where the row compares one (``by_loss``), and
@@ -30,6 +31,7 @@ from wamlab.cache import cache_root
 from wamlab.checkpoint import CHECKPOINTS
 from wamlab.errors import ConfigError
 from wamlab.evaluate import EvalResult
+from wamlab.selection import checkpoint_step
 from wamlab.studies.benchmark.cells import (
     _by_cap,
     _rate_fields,
@@ -98,13 +100,17 @@ def reevaluate(results: BenchmarkResults, *, runs: Mapping[str, str | os.PathLik
         cap = rollout_cap(mean, cfg.rollout_factor, cfg.rollout_cap_max)
         chosen = row.get("selected_step") is not None and row.get("checkpoint")
         tested = run_dir / CHECKPOINTS / row["checkpoint"] if chosen else run_dir
-        fields = eval_fields(_rollouts(cfg, tested, policy, task, seeds, cap), mean, cfg)
+        tested_result = _rollouts(cfg, tested, policy, task, seeds, cap)
+        fields = eval_fields(tested_result, mean, cfg)
         if row.get("checkpoint") and fields["checkpoint"] != row["checkpoint"]:
             raise ConfigError(f"reevaluate: cell {policy}/{task}: evaluated {fields['checkpoint']}, the row "
                               f"recorded {row['checkpoint']}")
         fields["eval_overrides"] = dict(cfg.eval_overrides.get(policy) or {})
         if row.get("by_loss"):
-            by_loss = _rollouts(cfg, run_dir / CHECKPOINTS / row["by_loss"]["checkpoint"], policy, task, seeds, cap)
+            # the best-loss checkpoint of the tested step holds the tested weights: its rollouts are those
+            same = chosen and checkpoint_step(row["by_loss"]["checkpoint"]) == checkpoint_step(row["checkpoint"])
+            by_loss = tested_result if same else _rollouts(
+                cfg, run_dir / CHECKPOINTS / row["by_loss"]["checkpoint"], policy, task, seeds, cap)
             fields["by_loss"] = {"checkpoint": row["by_loss"]["checkpoint"], **_rate_fields(by_loss),
                                  "by_cap": _by_cap(by_loss, mean, cfg)}
         rows.append({**row, **fields, "run": row.get("run") or _relative_run(run_dir)})

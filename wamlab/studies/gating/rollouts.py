@@ -23,6 +23,7 @@ from wamlab.data.normalize import Normalizer
 from wamlab.errors import ConfigError
 from wamlab.models.rise.transitions import RolloutTrace, rerun_episode, run_subtask_sequence
 from wamlab.parallel import run_jobs
+from wamlab.selection import checkpoint_step
 from wamlab.sim.tasks import get_task
 from wamlab.sim.world import CONTROL_DT
 from wamlab.studies.gating.config import GatingConfig
@@ -30,7 +31,6 @@ from wamlab.studies.gating.paper import HORIZONS, LONG_TASK, METHODS, SLUGS
 from wamlab.studies.gating.training import (
     assert_segmented,
     build_frozen_encoder,
-    checkpoint_step,
     dataset,
     kept_checkpoints,
     policy_config,

@@ -225,11 +225,6 @@ def kept_checkpoints(run: str | os.PathLike) -> list[str]:
     return sorted(names, key=lambda name: int(name[5:]))
 
 
-def checkpoint_step(name: str) -> int:
-    """The optimizer step of checkpoint folder ``name`` (``step_00000500`` / ``best_00000400``)."""
-    return int(name.rsplit("_", 1)[1])
-
-
 def training_record(cfg: GatingConfig, run: str | os.PathLike) -> dict[str, Any]:
     """What the training of ``run`` reports: the step cap, the stop step, the best step and
     its held-out loss, the stop reason, ``converged`` (True: a plateau stop; False: the cap
