@@ -93,9 +93,10 @@ def reevaluate(results: BenchmarkResults, *, runs: Mapping[str, str | os.PathLik
         _check_same_training(row, run_dir)
         task, policy = row["task"], row["policy"]
         seeds = eval_seeds(task, cfg.n_trials, cfg.eval_seed, image_size=cfg.image_size)
-        if (seeds[0], seeds[-1]) != (row["eval_seed_first"], row["eval_seed_last"]):
-            raise ConfigError(f"reevaluate: cell {policy}/{task}: seeds {seeds[0]}..{seeds[-1]} are not the "
-                              f"recorded {row['eval_seed_first']}..{row['eval_seed_last']}")
+        recorded = (row["eval_seed_first"], row.get("eval_seed_last", seeds[-1]), row["n"])
+        if (seeds[0], seeds[-1], len(seeds)) != recorded:  # records before eval_seed_last: first seed and count
+            raise ConfigError(f"reevaluate: cell {policy}/{task}: {len(seeds)} seeds {seeds[0]}..{seeds[-1]} are "
+                              f"not the recorded {recorded[2]} seeds {recorded[0]}..{recorded[1]}")
         mean = float(row["expert_mean_length"])
         cap = rollout_cap(mean, cfg.rollout_factor, cfg.rollout_cap_max)
         chosen = row.get("selected_step") is not None and row.get("checkpoint")
