@@ -197,19 +197,24 @@ def rollout_trace(run: str | os.PathLike, task: str, seed: int, *, max_steps: in
     :func:`wamlab.evaluate.evaluate`'s do."""
     policy, normalizer, _ = _load(run, device, config_overrides)
     actor = (_ReplayActor if autopilot else _TracedActor)(policy, normalizer)
+    trace = _Trace()
+    success, res = _episode(actor, trace, task, seed, max_steps, image_size)
+    return {"policy": policy.name, "task": task, "seed": int(seed), "autopilot": bool(autopilot),
+            "success": success, "steps": int(res.steps), "error": res.error, "rows": trace.rows}
+
+
+def _episode(actor, hook: RolloutHooks, task: str, seed: int, max_steps: int, image_size: int):
+    """One episode of ``task`` at ``seed`` driven by ``actor`` with ``hook``: ``(success, RolloutResult)``."""
     rc = _RunConfig(task=task, embodiment="robot", randomize=_task_axes(task, None), max_steps=int(max_steps),
                     image_size=int(image_size), seed=int(seed))
     env = _make_env(actor, rc)
-    trace = _Trace()
     try:
         obs, info = env.reset(seed=int(seed))
         actor.reset(env, obs, info)
-        res = rollout(env, actor, [trace], obs=obs, info=info, settle_steps=SETTLE_STEPS)
-        success = bool(env.world.success()) and res.error is None
+        res = rollout(env, actor, [hook], obs=obs, info=info, settle_steps=SETTLE_STEPS)
+        return bool(env.world.success()) and res.error is None, res
     finally:
         env.close()
-    return {"policy": policy.name, "task": task, "seed": int(seed), "autopilot": bool(autopilot),
-            "success": success, "steps": int(res.steps), "error": res.error, "rows": trace.rows}
 
 
 class _RecordingNormalizer:
@@ -256,17 +261,7 @@ def input_excursions(run: str | os.PathLike, task: str, seed: int, *, max_steps:
     actor = (_ReplayActor if autopilot else _TracedActor)(policy, normalizer)
     recorder = _RecordingNormalizer(actor.adapter.normalizer)
     actor.adapter.normalizer = recorder
-    rc = _RunConfig(task=task, embodiment="robot", randomize=_task_axes(task, None), max_steps=int(max_steps),
-                    image_size=int(image_size), seed=int(seed))
-    env = _make_env(actor, rc)
-    steps = _StepOfEachRead(recorder)
-    try:
-        obs, info = env.reset(seed=int(seed))
-        actor.reset(env, obs, info)
-        res = rollout(env, actor, [steps], obs=obs, info=info, settle_steps=SETTLE_STEPS)
-        success = bool(env.world.success()) and res.error is None
-    finally:
-        env.close()
+    success, res = _episode(actor, _StepOfEachRead(recorder), task, seed, max_steps, image_size)
     rows = [row for row in recorder.rows if "step" in row]
     peak: dict[str, Any] = {}
     first: dict[str, int | None] = {}
