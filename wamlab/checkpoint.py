@@ -39,7 +39,9 @@ each written atomically by :func:`save_checkpoint`::
     extra.json            step, world size, last metrics, "normalization": the
                           normalizer's state_dict() (None without a normalizer),
                           "best_step" / "best_val_loss" (None without validation),
-                          "data": facts about the training data (when given)
+                          "data": facts about the training data (when given),
+                          "frozen_encoders": the cache folders of the frozen encoders
+                          the policy reads (``wamlab.encoders.registry``; loading pins them)
     ema.safetensors       EMA weights (when ema_decay is set)
     training_state.pt     optimizer, scheduler, grad scaler, sampler state, the
                           RNG states (torch, CUDA, Python, NumPy) of every rank and
@@ -505,6 +507,11 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
             raise CheckpointNotFoundError(f"no wamlab checkpoint in {path}")
         path = found
     state, config, extra = load_checkpoint(path)
+    if extra.get("frozen_encoders"):
+        # lazy: a cycle (the registry saves its checkpoints here)
+        from wamlab.encoders import registry
+
+        registry.pin_encoders(extra["frozen_encoders"], where=str(path))
     if "policy" not in config:
         raise CheckpointError(f"{path} is not a wamlab training checkpoint (config has no 'policy')")
     rec = config["policy"]
@@ -530,6 +537,19 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
     return policy, extra.get("normalization")
 
 
+def _frozen_encoders(policy: Policy) -> dict[str, Any]:
+    """``{"frozen_encoders": {...}}``: the cache folders of the frozen encoders ``policy`` reads
+    (``Policy.frozen_encoders``), as this code builds them; :func:`load_policy` pins them."""
+    declared = getattr(policy, "frozen_encoders", None)  # a module of the loop's contract need not say
+    encoders = declared() if declared is not None else ()
+    if not encoders:
+        return {}
+    # lazy: a cycle (the registry saves its checkpoints here)
+    from wamlab.encoders import registry
+
+    return {"frozen_encoders": registry.encoder_record(encoders)}
+
+
 def save_best_checkpoint(out: Path, step: int, value: float, policy: Policy, ema, normalizer, config: TrainConfig,
                d: Dist, data_record: Mapping[str, Any] | None = None) -> Path | None:
     """Write the new best checkpoint ``checkpoints/best_<step>`` (rank 0)."""
@@ -537,7 +557,8 @@ def save_best_checkpoint(out: Path, step: int, value: float, policy: Policy, ema
         return None
     files = {EMA_FILE: _safetensors_bytes(ema.state_dict())} if ema is not None else None
     norm = normalizer.state_dict() if normalizer is not None else None
-    extra = {"step": step, "world_size": d.world, "best_step": step, "best_val_loss": value, "normalization": norm}
+    extra = {"step": step, "world_size": d.world, "best_step": step, "best_val_loss": value, "normalization": norm,
+             **_frozen_encoders(policy)}
     if data_record is not None:
         extra["data"] = dict(data_record)
     cfg = {"policy": _policy_record(policy), "train": config.to_dict()}
@@ -570,7 +591,7 @@ def save_training_checkpoint(out: Path, step: int, policy: Policy, optimizer, sc
         files[EMA_FILE] = _safetensors_bytes(ema.state_dict())
     norm = normalizer.state_dict() if normalizer is not None else None
     extra = {"step": step, "world_size": d.world, "metrics": dict(metrics), "normalization": norm,
-             "best_step": plateau.best_step, "best_val_loss": plateau.best_val}
+             "best_step": plateau.best_step, "best_val_loss": plateau.best_val, **_frozen_encoders(policy)}
     if data_record is not None:
         extra["data"] = dict(data_record)
     cfg = {"policy": _policy_record(policy), "train": config.to_dict()}

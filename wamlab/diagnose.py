@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from wamlab.actors import PolicyActor
+from wamlab.data.normalize import Normalizer
 from wamlab.errors import ConfigError
 from wamlab.evaluate import _make_env, _RunConfig, _task_axes, load_for_eval
 from wamlab.sim.robot import G1Robot
@@ -255,8 +256,6 @@ def input_excursions(run: str | os.PathLike, task: str, seed: int, *, max_steps:
     outputs (:class:`wamlab.data.normalize.Normalizer`; None: as saved)."""
     policy, normalizer, _ = _load(run, device)
     if hold_constant is not None:
-        from wamlab.data.normalize import Normalizer
-
         normalizer = Normalizer.from_state_dict({**normalizer.state_dict(), "hold_constant": bool(hold_constant)})
     actor = (_ReplayActor if autopilot else _TracedActor)(policy, normalizer)
     recorder = _RecordingNormalizer(actor.adapter.normalizer)

@@ -503,6 +503,13 @@ class Policy(nn.Module):
         """Keys :meth:`forward` needs besides :meth:`input_keys`."""
         return [keys.ACTION]
 
+    def frozen_encoders(self) -> tuple[tuple[str, str], ...]:
+        """``(name, preset)`` of every frozen visual encoder (``wamlab.encoders.registry``) whose
+        features this policy reads, in training or closed loop. Its training checkpoints record
+        the encoder each names, and loading one runs the policy on that encoder whatever the
+        current code would build (``registry.pin_encoders``). Default: none."""
+        return ()
+
     def observation_history(self) -> tuple[int, int]:
         """``(frames, stride)``: the observation history the policy reads.
 

@@ -287,3 +287,74 @@ def test_training_on_a_cache_miss_leaves_the_callers_rng_alone(cache):
     random.seed(7)
     expected = (torch.rand(3), np.random.rand(), random.random())  # noqa: NPY002
     assert torch.equal(after_miss[0], expected[0]) and after_miss[1:] == expected[1:]
+
+
+# ----------------------------------------------------------------------------- pinned encoders
+
+
+@pytest.fixture
+def pins(monkeypatch):
+    """No pinned encoders during the test (the process's are restored after it)."""
+    monkeypatch.setattr(registry, "_PINNED", {})
+
+
+def _preset_encoder_folders(cache):
+    """The semantic "test" encoder trained once on a synthetic corpus, copied into the folder of
+    the preset's own key (what the current code builds) and into the folder of an older key whose
+    weights differ (what a policy trained under older code read)."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    built = registry.build_encoder("semantic", "test", corpus=_corpus(), progress=False)
+    current = registry.checkpoint_path("semantic", "test")
+    shutil.copytree(built, current)
+    older = current.parent / "test-0123456789abcdef"
+    shutil.copytree(built, older)
+    weights = load_file(str(older / "model.safetensors"))
+    save_file({k: v + 0.5 if v.is_floating_point() else v for k, v in weights.items()}, str(older / "model.safetensors"))
+    return current, older
+
+
+def test_a_checkpoint_runs_with_the_encoder_it_was_trained_on(cache, pins):
+    from wamlab import checkpoint
+    from wamlab.policy import make_policy
+
+    current, older = _preset_encoder_folders(cache)
+    x = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(0))
+    now = registry.get_encoder("semantic", "test")(x)
+    assert registry.encoder_record([("semantic", "test")]) == {"semantic/test": current.name}
+    flomo = make_policy("flomo", preset="test", device="cpu")
+    assert flomo.frozen_encoders() == (("reconstruction", "test"),)
+    assert checkpoint._frozen_encoders(flomo) == {"frozen_encoders": registry.encoder_record(
+        [("reconstruction", "test")])}
+    assert checkpoint._frozen_encoders(make_policy("bc", preset="cpu", device="cpu")) == {}
+    # a policy checkpoint whose training read the older encoder
+    policy = make_policy("bc", preset="cpu", device="cpu")
+    ckpt = checkpoint.save_checkpoint(cache / "run" / "step_00000001", policy.state_dict(),
+                                      {"policy": checkpoint._policy_record(policy)},
+                                      {"step": 1, "frozen_encoders": {"semantic/test": older.name}})
+    checkpoint.load_policy(ckpt)
+    then = registry.get_encoder("semantic", "test")(x)
+    assert not torch.allclose(then, now)
+    torch.testing.assert_close(then, registry.load_encoder_checkpoint(older, "cpu")(x))
+    # another checkpoint of the same process on the current encoder is refused, in one line
+    other = checkpoint.save_checkpoint(cache / "run" / "step_00000002", policy.state_dict(),
+                                       {"policy": checkpoint._policy_record(policy)},
+                                       {"step": 2, "frozen_encoders": {"semantic/test": current.name}})
+    with pytest.raises(ValueError, match="separate processes") as err:
+        checkpoint.load_policy(other)
+    assert "\n" not in str(err.value) and str(other) in str(err.value)
+
+
+def test_a_checkpoint_whose_encoder_is_gone_names_it(cache, pins):
+    from wamlab import checkpoint
+    from wamlab.policy import make_policy
+
+    policy = make_policy("bc", preset="cpu", device="cpu")
+    ckpt = checkpoint.save_checkpoint(cache / "run" / "step_00000001", policy.state_dict(),
+                                      {"policy": checkpoint._policy_record(policy)},
+                                      {"step": 1, "frozen_encoders": {"semantic/test": "test-fedcba9876543210"}})
+    with pytest.raises(registry.EncoderNotTrainedError, match="test-fedcba9876543210") as err:
+        checkpoint.load_policy(ckpt)
+    assert str(ckpt) in str(err.value) and registry.checkpoint_path("semantic", "test").name in str(err.value)

@@ -59,6 +59,18 @@ on a corpus of 6 tasks x 12 seeds, two of them held out), ``"paper"`` (paper-siz
 a 256-px f16c16 autoencoder, a ViT-S register model; needs a GPU and a larger corpus)
 and ``"test"`` (tiny, for unit tests).
 
+**Which encoder a trained policy reads.** A policy trained on a frozen encoder's features must
+be run with the same encoder, yet the encoder's cache key follows the code (a change to its
+training gives a new key and a new encoder). A policy names the frozen encoders it reads
+(``Policy.frozen_encoders()``); its training checkpoints store the cache folder of each as
+the code that trained it builds them (``extra.json``, ``"frozen_encoders"``: ``"<name>/<preset>"
+-> "<preset>-<key>"``; the features it trained on are keyed by the same encoder), and loading
+the checkpoint pins them (:func:`pin_encoders`): from then on ``get_encoder(name, preset)`` in
+this process (and this cache) loads the recorded folder, whatever key the current code
+would build. A
+recorded folder missing from the cache is a one-line error naming it and the current key;
+two checkpoints that pin different encoders into one process are refused.
+
 **Plugging in real weights** (never downloaded -- pass files you already have):
 
 * ``get_encoder(name, weights=PATH)`` or the environment variable
@@ -145,10 +157,14 @@ __all__ = [
     "get_encoder",
     "load_encoder_checkpoint",
     "load_weights",
+    "encoder_record",
     "main",
+    "pin_encoders",
     "register_weights_loader",
     "train_encoder",
 ]
+
+_PINNED: dict[tuple[str, str], str] = {}  # (encoder folder of a cache, preset) -> the folder get_encoder loads
 
 REGISTRY_VERSION = "2"
 """Part of every encoder cache key: bump when :func:`train_encoder` trains differently (the
@@ -642,7 +658,11 @@ def get_encoder(
     weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
     if weights:
         return load_weights(name, weights, device)
-    if train_if_missing:
+    plain = not overrides and corpus is None  # the preset's own encoder: the one a record names
+    pin = _pin_key(name, effective_preset(preset)) if plain else None
+    if pin in _PINNED:
+        path = Path(pin[0]) / _PINNED[pin]
+    elif train_if_missing:
         path = build_encoder(name, preset, overrides=overrides, corpus=corpus, progress=progress)
     else:
         preset = effective_preset(preset)
@@ -656,6 +676,42 @@ def get_encoder(
             )
     with _caller_rng_kept():  # building the module draws initial weights: not from the caller's
         return load_encoder_checkpoint(path, device)
+
+
+def encoder_record(encoders) -> dict[str, str]:
+    """``{"<name>/<preset>": "<preset>-<key>"}`` for ``(name, preset)`` pairs: the cache folder
+    of each encoder as this code builds it (what a training checkpoint records)."""
+    out = {}
+    for name, preset in encoders:
+        preset = effective_preset(preset)
+        out[f"{name}/{preset}"] = checkpoint_path(name, preset).name
+    return out
+
+
+def pin_encoders(record: dict[str, str], where: str = "checkpoint") -> None:
+    """Make :func:`get_encoder` load the encoders of ``record`` (a checkpoint's
+    ``frozen_encoders``) in this process. Raises :class:`EncoderNotTrainedError` naming
+    ``where`` when a recorded encoder is not in the cache, and ``ValueError`` when another
+    encoder of the same name and preset is pinned already."""
+    for slot, folder in record.items():
+        name, _, preset = str(slot).partition("/")
+        _spec(name)
+        current = checkpoint_path(name, preset)
+        path = current.parent / str(folder)
+        if not (path / "model.safetensors").is_file():
+            raise EncoderNotTrainedError(
+                f"{where}: trained on the frozen {name} encoder {folder}, which is not in the cache ({path}); "
+                f"this code builds {current.name}: retrain the policy, or bring that encoder folder back")
+        pin = _pin_key(name, preset)
+        if _PINNED.get(pin, folder) != folder:
+            raise ValueError(f"{where}: needs the frozen {name} encoder {folder}, but this process already "
+                             f"runs {_PINNED[pin]} for another checkpoint: load them in separate processes")
+        _PINNED[pin] = str(folder)
+
+
+def _pin_key(name: str, preset: str) -> tuple[str, str]:
+    """A pin belongs to one cache: the encoder's folder under the current cache root, and the preset."""
+    return str(cache_dir() / "encoders" / name), preset
 
 
 def encoder_info(

@@ -472,6 +472,9 @@ class BeingPolicy(Policy):
         return m * self.motion_std + self.motion_mean
 
     # -- batch contract
+    def frozen_encoders(self) -> tuple[tuple[str, str], ...]:
+        return ((self.config.encoder, self.config.encoder_preset),)
+
     def input_keys(self) -> list[str]:
         return [keys.OBS_STATE, keys.image_key("head"), keys.OBS_MOTION, keys.TASK]
 

@@ -243,6 +243,9 @@ class FlomoPolicy(Policy):
         return self._text
 
     # -- batch contract
+    def frozen_encoders(self) -> tuple[tuple[str, str], ...]:
+        return (("reconstruction", self.config.encoder_preset),)
+
     def input_keys(self) -> list[str]:
         out = [keys.image_key(cam) for cam in self.config.cameras] if self.net.use_prefix else []
         return out + ([keys.TASK] if self.config.text_encoder is not None else [])

@@ -253,6 +253,9 @@ class RISEPolicy(Policy):
         self.last_gate: Tensor | None = None  # [B, M] of the last predicted chunk
 
     # -- batch contract
+    def frozen_encoders(self) -> tuple[tuple[str, str], ...]:
+        return () if self.config.vision == "conv" else (("semantic", self.config.encoder_preset),)
+
     def input_keys(self) -> list[str]:
         out = super().input_keys()
         return out + [keys.TASK] if self.config.text_encoder is not None else out
