@@ -539,7 +539,8 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
 
 def _frozen_encoders(policy: Policy) -> dict[str, Any]:
     """``{"frozen_encoders": {...}}``: the cache folders of the frozen encoders ``policy`` reads
-    (``Policy.frozen_encoders``), as this code builds them; :func:`load_policy` pins them."""
+    (``Policy.frozen_encoders``) that are built, as this code builds them; :func:`load_policy`
+    pins them."""
     declared = getattr(policy, "frozen_encoders", None)  # a module of the loop's contract need not say
     encoders = declared() if declared is not None else ()
     if not encoders:
@@ -547,7 +548,8 @@ def _frozen_encoders(policy: Policy) -> dict[str, Any]:
     # lazy: a cycle (the registry saves its checkpoints here)
     from wamlab.encoders import registry
 
-    return {"frozen_encoders": registry.encoder_record(encoders)}
+    record = registry.encoder_record(encoders)
+    return {"frozen_encoders": record} if record else {}
 
 
 def save_best_checkpoint(out: Path, step: int, value: float, policy: Policy, ema, normalizer, config: TrainConfig,

@@ -326,8 +326,7 @@ def test_a_checkpoint_runs_with_the_encoder_it_was_trained_on(cache, pins):
     assert registry.encoder_record([("semantic", "test")]) == {"semantic/test": current.name}
     flomo = make_policy("flomo", preset="test", device="cpu")
     assert flomo.frozen_encoders() == (("reconstruction", "test"),)
-    assert checkpoint._frozen_encoders(flomo) == {"frozen_encoders": registry.encoder_record(
-        [("reconstruction", "test")])}
+    assert checkpoint._frozen_encoders(flomo) == {}  # no reconstruction encoder in this cache
     assert checkpoint._frozen_encoders(make_policy("bc", preset="cpu", device="cpu")) == {}
     # a policy checkpoint whose training read the older encoder
     policy = make_policy("bc", preset="cpu", device="cpu")

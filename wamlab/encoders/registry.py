@@ -679,12 +679,15 @@ def get_encoder(
 
 
 def encoder_record(encoders) -> dict[str, str]:
-    """``{"<name>/<preset>": "<preset>-<key>"}`` for ``(name, preset)`` pairs: the cache folder
-    of each encoder as this code builds it (what a training checkpoint records)."""
+    """``{"<name>/<preset>": "<preset>-<key>"}`` for the ``(name, preset)`` pairs that are built
+    in this cache: the cache folder of each as this code builds it (what a training checkpoint
+    records; an encoder not built here made none of the features a policy trained on)."""
     out = {}
     for name, preset in encoders:
         preset = effective_preset(preset)
-        out[f"{name}/{preset}"] = checkpoint_path(name, preset).name
+        path = checkpoint_path(name, preset)
+        if (path / "model.safetensors").is_file():
+            out[f"{name}/{preset}"] = path.name
     return out
 
 
