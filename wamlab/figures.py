@@ -108,6 +108,14 @@ GALLERY_CAPTIONS: dict[str, dict[str, str]] = {
             "per ablation (left) and closed-loop success rate of the ablations with rollouts, ours "
             "beside the paper's Table IV / Fig. 3 (right)."),
     },
+    "03_inverse_dynamics_scaling": {
+        "id_scaling": (
+            "The FLOMO network as an inverse-dynamics probe on robot (Unitree G1) PutInBowl and "
+            "PushToMark episodes with randomised appearance: the minimum held-out action error "
+            "(flow-matching loss) from the ground-truth future scene flow (motion) or future RGB (video) "
+            "against the share of robot training windows (1 / 10 / 100 %; mean +- std over seeds, left), "
+            "and the held-out curves of the first seed (right)."),
+    },
     "04_alpha_k_sensitivity": {
         "encoder_scaling": (
             "MIMO's ECM-Net encoder beside softmax-attention, Fastformer and SwiftFormer encoders "
