@@ -539,8 +539,8 @@ def load_policy(path: str | os.PathLike, *, use_ema: bool = True, device: str | 
 
 def _frozen_encoders(policy: Policy) -> dict[str, Any]:
     """``{"frozen_encoders": {...}}``: the cache folders of the frozen encoders ``policy`` reads
-    (``Policy.frozen_encoders``) that are built, as this code builds them; :func:`load_policy`
-    pins them."""
+    (``Policy.frozen_encoders``) that are built, as ``get_encoder`` loads them here;
+    :func:`load_policy` pins them."""
     declared = getattr(policy, "frozen_encoders", None)  # a module of the loop's contract need not say
     encoders = declared() if declared is not None else ()
     if not encoders:

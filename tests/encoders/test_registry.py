@@ -336,6 +336,9 @@ def test_a_checkpoint_runs_with_the_encoder_it_was_trained_on(cache, pins):
     checkpoint.load_policy(ckpt)
     then = registry.get_encoder("semantic", "test")(x)
     assert not torch.allclose(then, now)
+    # what is computed from the encoder, and what a checkpoint trained here records, name the pinned one
+    assert registry.encoder_identity("semantic", "test")["key"] == "0123456789abcdef"
+    assert registry.encoder_record([("semantic", "test")]) == {"semantic/test": older.name}
     torch.testing.assert_close(then, registry.load_encoder_checkpoint(older, "cpu")(x))
     # another checkpoint of the same process on the current encoder is refused, in one line
     other = checkpoint.save_checkpoint(cache / "run" / "step_00000002", policy.state_dict(),

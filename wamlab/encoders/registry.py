@@ -63,7 +63,7 @@ and ``"test"`` (tiny, for unit tests).
 be run with the same encoder, yet the encoder's cache key follows the code (a change to its
 training gives a new key and a new encoder). A policy names the frozen encoders it reads
 (``Policy.frozen_encoders()``); its training checkpoints store the cache folder of each as
-the code that trained it builds them (``extra.json``, ``"frozen_encoders"``: ``"<name>/<preset>"
+the process that trained it loads them (``extra.json``, ``"frozen_encoders"``: ``"<name>/<preset>"
 -> "<preset>-<key>"``; the features it trained on are keyed by the same encoder), and loading
 the checkpoint pins them (:func:`pin_encoders`): from then on ``get_encoder(name, preset)`` in
 this process (and this cache) loads the recorded folder, whatever key the current code
@@ -595,13 +595,20 @@ def encoder_identity(name: str, preset: str = "cpu", *, weights: str | os.PathLi
     process, for cache keys of what an encoder computes: ``{"name", "weights"}`` (the
     resolved path) when user weights are given or set in ``$WAMLAB_<NAME>_WEIGHTS``, else
     ``{"name", "preset", "key"}`` with the effective preset (:func:`effective_preset`) and
-    its checkpoint's :func:`cache_key`. Loads and trains nothing."""
+    the key of the checkpoint it loads (the pinned one, :func:`pin_encoders`, else the
+    current code's :func:`cache_key`). Loads and trains nothing."""
     _spec(name)
     weights = weights or os.environ.get(ENV_WEIGHTS[name]) or None
     if weights:
         return {"name": name, "weights": str(Path(weights).expanduser().resolve())}
     used = effective_preset(preset)
-    return {"name": name, "preset": used, "key": cache_key(name, used)}
+    return {"name": name, "preset": used, "key": _folder(name, used).split("-", 1)[1]}
+
+
+def _folder(name: str, preset: str) -> str:
+    """The cache folder ``get_encoder(name, preset)`` loads in this process: the pinned one
+    (:func:`pin_encoders`), else the one of the current code's key."""
+    return _PINNED.get(_pin_key(name, preset)) or checkpoint_path(name, preset).name
 
 
 def build_encoder(
@@ -680,14 +687,15 @@ def get_encoder(
 
 def encoder_record(encoders) -> dict[str, str]:
     """``{"<name>/<preset>": "<preset>-<key>"}`` for the ``(name, preset)`` pairs that are built
-    in this cache: the cache folder of each as this code builds it (what a training checkpoint
-    records; an encoder not built here made none of the features a policy trained on)."""
+    in this cache: the cache folder :func:`get_encoder` loads for each (pinned, or the current
+    code's; what a training checkpoint records; an encoder not built here made none of the
+    features a policy trained on)."""
     out = {}
     for name, preset in encoders:
         preset = effective_preset(preset)
-        path = checkpoint_path(name, preset)
-        if (path / "model.safetensors").is_file():
-            out[f"{name}/{preset}"] = path.name
+        folder = _folder(name, preset)
+        if (checkpoint_path(name, preset).parent / folder / "model.safetensors").is_file():
+            out[f"{name}/{preset}"] = folder
     return out
 
 

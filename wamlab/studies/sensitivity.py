@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from wamlab import keys
-from wamlab.cache import cached, cached_dataset, cached_json, manifest, policy_module
+from wamlab.cache import STATS, cached, cached_dataset, cached_json, manifest, policy_module
 from wamlab.data.collect import CollectConfig
 from wamlab.data.normalize import Normalizer
 from wamlab.data.reader import WamDataset
@@ -249,13 +249,17 @@ def run_cells(cells: Sequence[Mapping[str, Any]], *, workers: int = 2, dry: bool
     t0 = time.perf_counter()
     results: list[dict[str, Any] | None] = [None] * len(cells)
 
+    built = [len(STATS.misses)]  # run_jobs counts a job's cache events here before calling done
+
     def done(i: int, res: dict[str, Any]) -> None:
         results[i] = res
+        cached_cell = len(STATS.misses) == built[0]
+        built[0] = len(STATS.misses)
         if log is not None:
             sr = res.get("success_rate")
             sr_txt = "-" if sr is None else f"{sr:.2f}"
             log(f"[{time.perf_counter() - t0:6.0f} s] {res['label']}: SR {sr_txt} over {res['trials']} trial(s), "
-                f"held-out L1 {res.get('heldout_l1', float('nan')):.3f}")
+                f"held-out L1 {res.get('heldout_l1', float('nan')):.3f}" + (" (cached)" if cached_cell else ""))
 
     run_jobs([(_cell_job, (dict(c), dry)) for c in cells], workers=workers, done=done)
     return results  # type: ignore[return-value]

@@ -46,7 +46,7 @@ from torch.utils.data import Dataset
 from wamlab import keys
 from wamlab.cache import cached
 from wamlab.data.reader import WamDataset
-from wamlab.encoders.registry import cache_key, effective_preset, get_encoder
+from wamlab.encoders.registry import effective_preset, encoder_identity, get_encoder
 from wamlab.models.last.model import FUTURE_LATENT
 from wamlab.prepare import encoder_output
 
@@ -164,7 +164,7 @@ def cached_latents(dataset_root: str | Path, kind: str, cameras: Sequence[str] =
     name = _check_kind(kind)
     used = effective_preset(preset)  # `wamlab figures --quick` swaps cpu for the test encoders
     config = {"dataset": str(Path(dataset_root).resolve()), "kind": kind, "cameras": list(cameras),
-              "encoder": name, "encoder_key": cache_key(name, used), "preset": used}
+              "encoder": name, "encoder_key": encoder_identity(name, used)["key"], "preset": used}
 
     def build(work: Path) -> dict[str, Any]:
         path = precompute_latents(dataset_root, kind, cameras, work, preset=preset)
